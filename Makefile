@@ -1,0 +1,74 @@
+# redlight: every target sets up .venv itself. `make help` lists them.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+# Installed first, and only when the venv has no torch at all: a CPU build that keeps CI fast. Users with
+# their own CUDA torch in the venv are left alone; override with e.g. `make install TORCH_SPEC=torch==2.6.0`.
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+RUNS ?= runs
+DATA ?= data/synthetic/default
+PARALLEL ?= 1
+SWEEP_ARGS ?=
+
+.DEFAULT_GOAL := help
+.PHONY: help install test lint bench data sweep-2x2 sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
+        sweep-rule-tokens sweep-data-scaling report clean
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z0-9_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  %-20s %s\n", $$1, $$2}'
+
+$(BIN)/activate:
+	$(PYTHON) -m venv $(VENV)
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/activate
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $@
+
+install: $(VENV)/.installed ## create .venv and install redlight with its dev tools
+
+test: install ## run the test suite (CPU only; DDP tests use 2 gloo processes)
+	$(BIN)/python -m pytest -q
+
+lint: install ## ruff
+	$(BIN)/ruff check redlight tests benchmarks
+
+bench: install ## ratio benchmarks (numbers go to benchmarks/results/)
+	$(BIN)/python benchmarks/run_all.py
+
+data: install ## generate (or reuse) the default synthetic dataset and print its statistics
+	@test -f $(DATA)/manifest.json || $(BIN)/redlight data synth --out $(DATA)
+	$(BIN)/redlight data stats $(DATA)
+
+sweep-2x2: install ## the main job: Baseline, BR, AUX, Full on the tiny CPU model, then the report
+	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/2x2 --print
+
+sweep-4x4: install ## reweighting {off, DCCL, ACCL, both} x aux {off, TL, SL, both}
+	$(BIN)/redlight sweep sweeps/toggles_4x4.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/toggles_4x4
+
+sweep-w-max: install ## Full at w_max 1, 3, 5, 10, 15, 25
+	$(BIN)/redlight sweep sweeps/w_max.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/w_max
+
+sweep-triggers: install ## trigger-threshold variants
+	$(BIN)/redlight sweep sweeps/triggers.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/triggers
+
+sweep-aux-lambda: install ## aux loss coefficients
+	$(BIN)/redlight sweep sweeps/aux_lambda.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/aux_lambda
+
+sweep-rule-tokens: install ## n_tl, n_sl in {1, 2, 4}
+	$(BIN)/redlight sweep sweeps/rule_tokens.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/rule_tokens
+
+sweep-data-scaling: install ## Full at train_fraction 0.25..1.0 plus Baseline at 1.0
+	$(BIN)/redlight sweep sweeps/data_scaling.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/data_scaling
+
+clean: ## remove runs and caches (keeps .venv and data)
+	rm -rf $(RUNS) .pytest_cache .ruff_cache

@@ -1,0 +1,4 @@
+# Single toggle: reweighting by the acceleration weighter only.
+model:
+  loss:
+    reweighting: {weighters: [accl]}

@@ -1,0 +1,59 @@
+"""Lightning callbacks: the predictions writer and W&B tables/overlays at validation."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint
+
+PREDICTION_KEYS = ("future_delta", "tl_presence_logit", "tl_color_logit", "sl_presence_logit", "sl_rho_hat",
+                   "sl_orient_hat")
+
+
+def save_predictions(path: str | Path, sample_ids: list[str], arrays: dict[str, np.ndarray]) -> None:
+    """Atomically write a predictions npz: ``sample_id`` (N,) str, ``future_delta`` (N, 50, 2) float32,
+    plus any aux outputs."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.npz")
+    np.savez(tmp, sample_id=np.asarray(sample_ids, dtype=str), **{k: v.astype(np.float32) for k, v in arrays.items()})
+    os.replace(tmp, path)
+
+
+class PredictionWriter(BasePredictionWriter):
+    """Writes every prediction of ``redlight predict`` into one npz (gathered from all ranks).
+
+    Args:
+        output_path: the npz to write.
+    """
+
+    def __init__(self, output_path: str = "predictions.npz"):
+        super().__init__(write_interval="epoch")
+        self.output_path = output_path
+
+    def write_on_epoch_end(self, trainer: L.Trainer, pl_module, predictions, batch_indices) -> None:
+        batches = predictions[0] if predictions and isinstance(predictions[0], list) else predictions
+        ids = [sid for b in batches for sid in b["sample_id"]]
+        arrays = {k: torch.cat([b[k] for b in batches]).numpy() for k in PREDICTION_KEYS if k in batches[0]}
+        if trainer.world_size > 1:
+            gathered = [None] * trainer.world_size
+            torch.distributed.all_gather_object(gathered, (ids, arrays))
+            ids = [i for g in gathered for i in g[0]]
+            arrays = {k: np.concatenate([g[1][k] for g in gathered]) for k in arrays}
+        if trainer.is_global_zero:
+            order = np.argsort(np.asarray(ids, dtype=str), kind="stable")
+            save_predictions(self.output_path, [ids[i] for i in order], {k: v[order] for k, v in arrays.items()})
+
+
+class RunCheckpoint(ModelCheckpoint):
+    """ModelCheckpoint whose default folder is ``<trainer.default_root_dir>/checkpoints`` whatever the logger,
+    so a sweep finds ``last.ckpt`` and ``best.ckpt`` of each run in one known place."""
+
+    def setup(self, trainer, pl_module, stage):
+        if self.dirpath is None:
+            self.dirpath = os.path.join(trainer.default_root_dir, "checkpoints")
+        super().setup(trainer, pl_module, stage)

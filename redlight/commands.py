@@ -1,0 +1,118 @@
+"""The project's own verbs (argparse): data, calibrate, evaluate, sweep, report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _data_parser(sub) -> None:
+    data = sub.add_parser("data", help="generate, convert and describe datasets")
+    dsub = data.add_subparsers(dest="data_verb", required=True)
+    synth = dsub.add_parser("synth", help="generate the synthetic world into the on-disk format")
+    from redlight.data.synthetic.generate import DEFAULT_SEQUENCES, DEFAULT_TEST_FRACTION, DEFAULT_VAL_FRACTION
+
+    synth.add_argument("--out", required=True, help="dataset directory to write")
+    synth.add_argument("--sequences", type=int, default=DEFAULT_SEQUENCES, help="total sequences (all splits)")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--val-fraction", type=float, default=DEFAULT_VAL_FRACTION)
+    synth.add_argument("--test-fraction", type=float, default=DEFAULT_TEST_FRACTION)
+    synth.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    synth.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
+                       help="rendered frame size (default 64 128)")
+    synth.add_argument("--no-images", action="store_true", help="camera-less dataset")
+    stats = dsub.add_parser("stats", help="print Table 1, target figures and trigger coverage")
+    stats.add_argument("dir", help="dataset directory")
+    stats.add_argument("--json", help="also write the statistics as JSON here")
+    conv = dsub.add_parser("convert-scenarionet", help="convert ScenarioNet pickles into the on-disk format")
+    conv.add_argument("--src", required=True, help="folder of ScenarioNet scenario .pkl files")
+    conv.add_argument("--out", required=True, help="dataset directory to write")
+    conv.add_argument("--val-fraction", type=float, default=0.2)
+    conv.add_argument("--test-fraction", type=float, default=0.2)
+    conv.add_argument("--seed", type=int, default=0)
+    conv.add_argument("--frame-stride", type=int, default=10, help="steps between frames cut from a scenario")
+
+
+def _run_data(args) -> int:
+    if args.data_verb == "synth":
+        from redlight.data.synthetic.generate import generate_dataset
+        from redlight.data.synthetic.world import WorldConfig
+
+        world = WorldConfig(render_images=not args.no_images)
+        if args.image_size:
+            world.image_height, world.image_width = args.image_size
+        path = generate_dataset(args.out, args.sequences, args.seed, world, args.val_fraction,
+                                args.test_fraction, workers=args.workers)
+        print(f"wrote {path}")
+        return 0
+    if args.data_verb == "stats":
+        from redlight.data.shards import atomic_write_json
+        from redlight.data.stats import dataset_statistics, format_statistics
+
+        stats = dataset_statistics(args.dir)
+        print(format_statistics(stats))
+        if args.json:
+            atomic_write_json(args.json, stats)
+        return 0
+    if args.data_verb == "convert-scenarionet":
+        from redlight.data.scenarionet import convert_directory
+
+        summary = convert_directory(args.src, args.out, val_fraction=args.val_fraction,
+                                    test_fraction=args.test_fraction, seed=args.seed,
+                                    frame_stride=args.frame_stride)
+        print(json.dumps(summary, indent=2))
+        return 0
+    raise AssertionError(args.data_verb)
+
+
+def _calibrate_parser(sub) -> None:
+    cal = sub.add_parser("calibrate", help="trigger frequencies on the training split -> trigger weights")
+    cal.add_argument("--data", required=True, help="dataset directory")
+    cal.add_argument("--beta", type=float, default=0.5, help="exponent of the rule clip((1/f)^beta, 1, w_max)")
+    cal.add_argument("--w-max", type=float, default=15.0)
+    cal.add_argument("--out", default="experiments/calibrated.yaml", help="config file to write")
+
+
+def _run_calibrate(args) -> int:
+    from redlight.calibrate import calibrate, calibration_yaml, write_calibration
+    from redlight.data.stats import dataset_statistics
+    from redlight.reweighting import ReweightingConfig
+
+    freqs, weights = calibrate(args.data, args.beta, ReweightingConfig(w_max=args.w_max))
+    print("| trigger | train firing fraction | weight |\n|---|---|---|")
+    for name in freqs:
+        print(f"| {name} | {100 * freqs[name]:.3f}% | {weights[name]:.3f} |")
+    stats = dataset_statistics(args.data)
+    print("\nCoverage: hard brake and launch from rest, by split and TL relevance")
+    print("| split | group | hard_brake | launch_from_rest |\n|---|---|---|---|")
+    for split, s in stats.items():
+        for group in ("all", "tl_relevant", "tl_not_relevant"):
+            hb = s["coverage"][f"coverage/{group}/dccl/hard_brake"]
+            lf = s["coverage"][f"coverage/{group}/accl/launch_from_rest"]
+            fmt = lambda v: "n/a" if v != v else f"{100 * v:.2f}%"  # noqa: E731
+            print(f"| {split} | {group} | {fmt(hb)} | {fmt(lf)} |")
+    write_calibration(args.out, calibration_yaml(weights, freqs, args.data, args.beta))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+PARSERS = [_data_parser, _calibrate_parser]
+RUNNERS = {"data": _run_data, "calibrate": _run_calibrate}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="redlight", description="redlight project verbs")
+    sub = parser.add_subparsers(dest="verb", required=True)
+    for add in PARSERS:
+        add(sub)
+    return parser
+
+
+def run_project_verb(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return RUNNERS[args.verb](args)
+    except (FileNotFoundError, ValueError, RuntimeError, KeyError) as err:
+        print(f"redlight {args.verb}: error: {err}", file=sys.stderr)
+        return 2

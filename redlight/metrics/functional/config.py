@@ -1,0 +1,37 @@
+"""Named defaults of every metric definition (the README's metric section documents them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from redlight.data.targets import TargetConfig
+from redlight.reweighting import ReweightingConfig
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    """Metric definitions.
+
+    Attributes:
+        ade_horizons_s: horizons H (s) of the TL/non-TL ADE/FDE table; H covers steps 1..10·H.
+        bucket_horizon_s: horizon of the scenario-bucketed ADE.
+        rule_horizon_s: horizon of the rule-compliance and comfort metrics (frames need it fully valid).
+        speed_low: v0 below this (m/s) is stationary.
+        speed_medium: ...below this is low speed.
+        speed_high: ...below this is medium speed, at or above it high.
+        curvature_threshold: |κ| (1/m) separating low from high curvature.
+        stop_speed: speed (m/s) below which a vehicle counts as stopped (green false stop, GT proceeds).
+        triggers: the DCCL/ACCL thresholds used by the future-deceleration/acceleration buckets.
+        targets: target rules (capped stop line).
+    """
+
+    ade_horizons_s: tuple[int, ...] = (3,)
+    bucket_horizon_s: int = 5
+    rule_horizon_s: int = 5
+    speed_low: float = 1.0
+    speed_medium: float = 5.0
+    speed_high: float = 10.0
+    curvature_threshold: float = 0.02
+    stop_speed: float = 1.0
+    triggers: ReweightingConfig = field(default_factory=ReweightingConfig)
+    targets: TargetConfig = field(default_factory=TargetConfig)

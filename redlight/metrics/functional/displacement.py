@@ -1,0 +1,82 @@
+"""ADE/FDE on the TL and non-TL slices, and scenario-bucketed ADE."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from redlight.kinematics import DT, history_curvature, positions, step_curvature
+from redlight.metrics.functional.config import MetricConfig
+from redlight.metrics.functional.summary import Spec, horizon_valid, summarize, tl_slice
+from redlight.reweighting import trigger_masks
+
+BUCKETS = ("stationary", "low_speed", "medium_speed", "high_speed", "low_curvature", "high_curvature",
+           "future_decel", "future_accel", "future_high_curvature")
+SLICES = ("tl", "nontl")
+
+
+def displacement_specs(cfg: MetricConfig) -> list[Spec]:
+    """The displacement table's specs for the horizons in ``cfg``."""
+    specs = []
+    for h in cfg.ade_horizons_s:
+        for sl in SLICES:
+            specs.append(Spec(f"{sl}/ade@{h}s", f"ade@{h}s", (f"valid@{h}s", sl)))
+            specs.append(Spec(f"{sl}/fde@{h}s", f"fde@{h}s", (f"valid@{h}s", sl)))
+    h = cfg.bucket_horizon_s
+    for sl in SLICES:
+        for bucket in (*BUCKETS, "overall"):
+            masks = (f"valid@{h}s", sl) + (() if bucket == "overall" else (f"bucket/{bucket}",))
+            specs.append(Spec(f"bucket/{sl}/{bucket}/ade@{h}s", f"ade@{h}s", masks))
+    return specs
+
+
+DISPLACEMENT_SPECS = displacement_specs(MetricConfig())
+
+
+def scenario_buckets(batch: dict, cfg: MetricConfig) -> dict[str, Tensor]:
+    """One kinematic mining pass over the ground truth. Buckets overlap. Each (B,) bool."""
+    v0 = batch["v0"].float()
+    delta, mask = batch["future_delta"].float(), batch["future_mask"].bool()
+    kappa_now = history_curvature(batch["ego_history"].float(), min_speed=cfg.speed_low).abs()
+    kappa, k_valid = step_curvature(delta, mask, min_speed=cfg.speed_low)
+    future_kappa = torch.where(k_valid, kappa.abs(), torch.zeros_like(kappa)).amax(dim=1)
+    triggers = trigger_masks(delta, mask, v0, cfg.triggers, weighters=["dccl", "accl"])
+    return {
+        "stationary": v0 < cfg.speed_low,
+        "low_speed": (v0 >= cfg.speed_low) & (v0 < cfg.speed_medium),
+        "medium_speed": (v0 >= cfg.speed_medium) & (v0 < cfg.speed_high),
+        "high_speed": v0 >= cfg.speed_high,
+        "low_curvature": kappa_now <= cfg.curvature_threshold,
+        "high_curvature": kappa_now > cfg.curvature_threshold,
+        "future_decel": triggers["dccl"],
+        "future_accel": triggers["accl"],
+        "future_high_curvature": future_kappa > cfg.curvature_threshold,
+    }
+
+
+def displacement_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConfig()) -> dict[str, Tensor]:
+    """Per-sample ADE/FDE at each horizon, validity, slice and bucket membership. All (B,).
+
+    Args:
+        pred_delta: (B, 50, 2) predicted displacements (m).
+        batch: ground truth and slice fields of the contract.
+    """
+    gt = positions(batch["future_delta"].float())
+    pred = positions(pred_delta.float())
+    err = torch.linalg.vector_norm(pred - gt, dim=-1)
+    cols: dict[str, Tensor] = {}
+    for h in sorted({*cfg.ade_horizons_s, cfg.bucket_horizon_s}):
+        steps = int(round(h / DT))
+        cols[f"ade@{h}s"] = err[:, :steps].mean(dim=1)
+        cols[f"fde@{h}s"] = err[:, steps - 1]
+        cols[f"valid@{h}s"] = horizon_valid(batch["future_mask"].bool(), h)
+    tl = tl_slice(batch, cfg.targets)
+    cols["tl"], cols["nontl"] = tl, ~tl
+    for name, member in scenario_buckets(batch, cfg).items():
+        cols[f"bucket/{name}"] = member
+    return cols
+
+
+def displacement(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConfig()) -> dict[str, Tensor]:
+    """Functional twin of ``DisplacementMetrics``: ``{'tl/ade@3s': ..., 'tl/ade@3s/n': ..., ...}``."""
+    return summarize(displacement_columns(pred_delta, batch, cfg), displacement_specs(cfg))

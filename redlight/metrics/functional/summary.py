@@ -1,0 +1,56 @@
+"""Reported values as masked means of per-sample columns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from redlight.data.targets import capped_stop_line
+from redlight.kinematics import DT
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A reported number: mean of column ``value`` over the frames where every ``masks`` column is True.
+
+    ``higher_is_better`` orients paired comparisons.
+    """
+
+    key: str
+    value: str
+    masks: tuple[str, ...]
+    higher_is_better: bool = False
+
+
+def spec_mask(columns: dict[str, Tensor], spec: Spec) -> Tensor:
+    mask = torch.ones_like(columns[spec.value], dtype=torch.bool)
+    for name in spec.masks:
+        mask = mask & columns[name].bool()
+    return mask
+
+
+def summarize(columns: dict[str, Tensor], specs: list[Spec]) -> dict[str, Tensor]:
+    """``{key: mean, key + '/n': count}`` for each spec; a key with no eligible frame is NaN with n = 0."""
+    out: dict[str, Tensor] = {}
+    for spec in specs:
+        mask = spec_mask(columns, spec)
+        n = mask.sum()
+        values = columns[spec.value].double()
+        total = torch.where(mask, values, torch.zeros_like(values)).sum()
+        out[spec.key] = torch.where(n > 0, total / n.clamp_min(1), torch.full_like(total, float("nan"))).float()
+        out[f"{spec.key}/n"] = n.long()
+    return out
+
+
+def horizon_valid(future_mask: Tensor, horizon_s: int) -> Tensor:
+    """Frames whose first 10·H steps are all valid: (B,) bool."""
+    steps = int(round(horizon_s / DT))
+    return future_mask[:, :steps].all(dim=1) & (future_mask.shape[1] >= steps)
+
+
+def tl_slice(batch: dict, targets) -> Tensor:
+    """The TL slice: a resolved light (green or red) or a capped stop line. (B,) bool."""
+    capped = capped_stop_line(batch["stop_line_present"], batch["stop_line_rho"], targets)
+    return (batch["tl_state"] != 0) | capped

@@ -1,0 +1,97 @@
+"""transformers towers built from a config or loaded from a local directory, plus LoRA through peft.
+
+Nothing here touches a model hub: ``pretrained_path`` must be a local directory written by
+``save_pretrained``; a missing one fails with an error that names it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import torch
+from peft import LoraConfig, inject_adapter_in_model
+from transformers import AutoConfig, AutoModel, PretrainedConfig, PreTrainedModel
+
+TrainMode = Literal["frozen", "lora", "full"]
+
+
+@dataclass
+class LoraSettings:
+    """LoRA hyper-parameters (peft).
+
+    Attributes:
+        rank: adapter rank r.
+        alpha: scaling numerator (the update is scaled by alpha / r).
+        dropout: dropout on the adapter input.
+    """
+
+    rank: int = 8
+    alpha: float = 16.0
+    dropout: float = 0.05
+
+
+@dataclass
+class TowerConfig:
+    """One transformers tower.
+
+    Attributes:
+        model_type: a transformers model type for ``AutoConfig.for_model`` (e.g. ``qwen3``,
+            ``siglip_vision_model``); ignored when ``pretrained_path`` is set.
+        config: keyword arguments of that config class (sizes, layers, heads ...).
+        pretrained_path: local directory written by ``save_pretrained``; None random-initialises from
+            ``config``. Never a hub id.
+        train_mode: ``frozen`` (no gradients), ``lora`` (peft adapters on ``lora_targets``, base frozen) or
+            ``full``.
+        lora_targets: module-name suffixes that receive adapters.
+        lora: adapter hyper-parameters.
+    """
+
+    model_type: str = "qwen3"
+    config: dict = field(default_factory=dict)
+    pretrained_path: str | None = None
+    train_mode: TrainMode = "lora"
+    lora_targets: list[str] = field(default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj"])
+    lora: LoraSettings = field(default_factory=LoraSettings)
+
+
+def _unwrap_vision(model: PreTrainedModel) -> torch.nn.Module:
+    """A full image-text model (e.g. SiglipModel) contributes only its vision tower."""
+    if hasattr(model, "vision_model") and not getattr(model.config, "model_type", "").endswith("vision_model"):
+        return model.vision_model
+    return model
+
+
+def _inner_config(model: torch.nn.Module) -> PretrainedConfig:
+    return model.config
+
+
+def build_tower(cfg: TowerConfig, vision: bool = False) -> torch.nn.Module:
+    """Build (or load) one tower and apply its train mode. Returns the bare transformers module."""
+    if cfg.pretrained_path is not None:
+        path = Path(cfg.pretrained_path).expanduser()
+        if not path.is_dir() or not (path / "config.json").is_file():
+            raise FileNotFoundError(
+                f"pretrained_path {str(path)!r}: no such local model directory (expected config.json from "
+                "save_pretrained there); redlight never downloads weights"
+            )
+        model = AutoModel.from_pretrained(str(path), local_files_only=True)
+    else:
+        config = AutoConfig.for_model(cfg.model_type, **cfg.config)
+        model = AutoModel.from_config(config)
+    if vision:
+        model = _unwrap_vision(model)
+    if cfg.train_mode == "frozen":
+        model.requires_grad_(False)
+    elif cfg.train_mode == "lora":
+        lora = LoraConfig(r=cfg.lora.rank, lora_alpha=cfg.lora.alpha, lora_dropout=cfg.lora.dropout,
+                          target_modules=list(cfg.lora_targets))
+        model = inject_adapter_in_model(lora, model)
+    elif cfg.train_mode != "full":
+        raise ValueError(f"train_mode={cfg.train_mode!r}: expected 'frozen', 'lora' or 'full'")
+    return model
+
+
+def hidden_size(model: torch.nn.Module) -> int:
+    return int(_inner_config(model).hidden_size)

@@ -1,0 +1,137 @@
+"""Input encoders: the vision tower over the 5-frame history, ego-history tokens, route and goal tokens.
+
+Each encoder maps contract fields to tokens of the LLM width. Input scales (documented constants) bring
+metres and m/s to O(1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from redlight.data.schema import HISTORY_STEPS, IMAGE_FRAMES, ROUTE_POINTS
+from redlight.model.backbone import TowerConfig, build_tower, hidden_size
+
+SPEED_SCALE = 10.0
+"""m/s and m/s² are divided by this before the ego encoder."""
+DISTANCE_SCALE = 50.0
+"""Route and goal metres are divided by this before their encoders."""
+
+
+def _tiny_siglip() -> dict:
+    return {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2, "num_attention_heads": 4,
+            "image_size": 64, "patch_size": 16}
+
+
+@dataclass
+class VisionConfig:
+    """The vision tower and its token reduction.
+
+    Attributes:
+        enabled: False is the camera-less mode: no vision tokens on the bus, ``images`` never read.
+        tower: the transformers vision model (SigLIP family by default; any AutoConfig vision model).
+        pool_grid: per-frame token reduction: the patch grid is average-pooled to (rows, cols) tokens, so a
+            480x960 frame (30x60 patches at patch 16) costs the LLM rows*cols tokens, not 1,800.
+    """
+
+    enabled: bool = True
+    tower: TowerConfig = field(
+        default_factory=lambda: TowerConfig(
+            model_type="siglip_vision_model", config=_tiny_siglip(), train_mode="lora",
+            lora_targets=["q_proj", "k_proj", "v_proj", "out_proj"],
+        )
+    )
+    pool_grid: tuple[int, int] = (2, 4)
+
+    @property
+    def tokens_per_frame(self) -> int:
+        return self.pool_grid[0] * self.pool_grid[1]
+
+
+class VisionEncoder(nn.Module):
+    """(B, 5, 3, H, W) uint8 frames -> (B, 5 * rows * cols, d_model) tokens, oldest frame first."""
+
+    def __init__(self, cfg: VisionConfig, d_model: int):
+        super().__init__()
+        self.cfg = cfg
+        self.tower = build_tower(cfg.tower, vision=True)
+        width = hidden_size(self.tower)
+        self.patch_size = int(getattr(self.tower.config, "patch_size", 16))
+        self.proj = nn.Linear(width, d_model)
+        self.frame_embedding = nn.Parameter(torch.zeros(IMAGE_FRAMES, 1, d_model))
+        nn.init.normal_(self.frame_embedding, std=0.02)
+
+    def forward(self, images: Tensor) -> Tensor:
+        b, f, c, h, w = images.shape
+        pixels = images.reshape(b * f, c, h, w).float() / 127.5 - 1.0
+        pixels = pixels.to(next(self.tower.parameters()).dtype)
+        hidden = self.tower(pixel_values=pixels, interpolate_pos_encoding=True).last_hidden_state
+        gh, gw = h // self.patch_size, w // self.patch_size
+        if hidden.shape[1] == gh * gw + 1:  # towers with a CLS token
+            hidden = hidden[:, 1:]
+        if hidden.shape[1] == gh * gw:
+            grid = hidden.transpose(1, 2).reshape(b * f, -1, gh, gw)
+            pooled = nn.functional.adaptive_avg_pool2d(grid, self.cfg.pool_grid).flatten(2).transpose(1, 2)
+        else:  # unknown layout: pool the sequence
+            pooled = nn.functional.adaptive_avg_pool1d(hidden.transpose(1, 2), self.cfg.tokens_per_frame)
+            pooled = pooled.transpose(1, 2)
+        tokens = self.proj(pooled.float()).reshape(b, f, -1, self.proj.out_features) + self.frame_embedding
+        return tokens.reshape(b, -1, self.proj.out_features)
+
+
+class ChunkTokens(nn.Module):
+    """Split a (B, N, C) sequence into ``tokens`` equal chunks and embed each: (B, tokens, d_model)."""
+
+    def __init__(self, length: int, channels: int, tokens: int, d_model: int, scale: float):
+        super().__init__()
+        if length % tokens:
+            raise ValueError(f"{length} steps do not split into {tokens} tokens")
+        self.tokens, self.scale = tokens, scale
+        chunk = length // tokens * channels
+        self.mlp = nn.Sequential(nn.Linear(chunk, d_model), nn.GELU(), nn.Linear(d_model, d_model))
+        self.position = nn.Parameter(torch.zeros(tokens, d_model))
+        nn.init.normal_(self.position, std=0.02)
+
+    def forward(self, x: Tensor) -> Tensor:
+        b = x.shape[0]
+        return self.mlp(x.reshape(b, self.tokens, -1).float() / self.scale) + self.position
+
+
+@dataclass
+class ContextConfig:
+    """Non-image context tokens.
+
+    Attributes:
+        ego_tokens: tokens for the (16, 4) ego history (16 must split evenly).
+        route_tokens: tokens for the (20, 2) route polyline (20 must split evenly).
+    """
+
+    ego_tokens: int = 4
+    route_tokens: int = 4
+
+
+class EgoEncoder(ChunkTokens):
+    """(B, 16, 4) history [vx, vy, ax, ay] -> (B, ego_tokens, d_model)."""
+
+    def __init__(self, tokens: int, d_model: int):
+        super().__init__(HISTORY_STEPS, 4, tokens, d_model, SPEED_SCALE)
+
+
+class RouteEncoder(nn.Module):
+    """(B, 20, 2) route and (B, 2) goal -> (B, route_tokens + 1, d_model); the goal is the last token."""
+
+    def __init__(self, tokens: int, d_model: int):
+        super().__init__()
+        self.route = ChunkTokens(ROUTE_POINTS, 2, tokens, d_model, DISTANCE_SCALE)
+        self.goal = nn.Sequential(nn.Linear(2, d_model), nn.GELU(), nn.Linear(d_model, d_model))
+
+    def forward(self, route: Tensor, goal: Tensor) -> Tensor:
+        return torch.cat([self.route(route), self.goal(goal.float() / DISTANCE_SCALE)[:, None]], dim=1)
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+

@@ -1,0 +1,83 @@
+"""Auxiliary rule tokens: reserved, learned placeholders on the token bus, and the MLP heads that read the
+fused hidden states at exactly their slots.
+
+The placeholders are identical for every sample: whatever a head knows about the light or the stop line it
+must have gathered, through the LLM's attention, from the context tokens before it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclass
+class AuxTaskConfig:
+    """Which rule tasks exist and how many tokens each reserves.
+
+    Attributes:
+        tl: traffic-light task (presence and colour).
+        sl: stop-line task (capped presence, distance, orientation).
+        n_tl: placeholder tokens of the TL task (paper: 1).
+        n_sl: placeholder tokens of the SL task (paper: 2).
+        head_hidden: hidden width of each head's MLP.
+    """
+
+    tl: bool = True
+    sl: bool = True
+    n_tl: int = 1
+    n_sl: int = 2
+    head_hidden: int = 128
+
+
+class RuleHead(nn.Module):
+    """flatten -> Linear -> GELU -> LayerNorm -> Linear over the hidden states at a task's slots."""
+
+    def __init__(self, n_tokens: int, d_model: int, hidden: int, outputs: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Flatten(1), nn.Linear(n_tokens * d_model, hidden), nn.GELU(), nn.LayerNorm(hidden),
+            nn.Linear(hidden, outputs),
+        )
+
+    def forward(self, states: Tensor) -> Tensor:
+        return self.net(states.float())
+
+
+class RuleTokens(nn.Module):
+    """The placeholders of the enabled tasks and their heads.
+
+    ``tokens(batch_size)`` gives the (B, n_tl + n_sl, d) placeholders in bus order (TL first);
+    ``heads(states)`` maps the (B, n_tl + n_sl, d) fused states at those slots to the outputs:
+    ``tl_presence_logit``, ``tl_color_logit`` (red vs green) (B,); ``sl_presence_logit``, ``sl_rho_hat``
+    (rho / 40) (B,), ``sl_orient_hat`` (B, 2) as (sin, cos).
+    """
+
+    def __init__(self, cfg: AuxTaskConfig, d_model: int):
+        super().__init__()
+        self.cfg = cfg
+        self.n_tl = cfg.n_tl if cfg.tl else 0
+        self.n_sl = cfg.n_sl if cfg.sl else 0
+        self.placeholders = nn.Parameter(torch.zeros(self.n_tl + self.n_sl, d_model))
+        nn.init.normal_(self.placeholders, std=0.02)
+        self.tl_head = RuleHead(self.n_tl, d_model, cfg.head_hidden, 2) if self.n_tl else None
+        self.sl_head = RuleHead(self.n_sl, d_model, cfg.head_hidden, 4) if self.n_sl else None
+
+    @property
+    def count(self) -> int:
+        return self.n_tl + self.n_sl
+
+    def tokens(self, batch_size: int) -> Tensor:
+        return self.placeholders.unsqueeze(0).expand(batch_size, -1, -1)
+
+    def heads(self, states: Tensor) -> dict[str, Tensor]:
+        out: dict[str, Tensor] = {}
+        if self.tl_head is not None:
+            tl = self.tl_head(states[:, : self.n_tl])
+            out["tl_presence_logit"], out["tl_color_logit"] = tl[:, 0], tl[:, 1]
+        if self.sl_head is not None:
+            sl = self.sl_head(states[:, self.n_tl :])
+            out["sl_presence_logit"], out["sl_rho_hat"], out["sl_orient_hat"] = sl[:, 0], sl[:, 1], sl[:, 2:4]
+        return out

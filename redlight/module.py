@@ -1,0 +1,182 @@
+"""RedLightModule: the thin LightningModule. It wires batch -> VLA -> losses.total_loss -> self.log, and
+rollout -> metric collections; the model, the losses and the metrics live in their own modules."""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict
+from pathlib import Path
+from typing import Literal
+
+import lightning as L
+import torch
+from torch import Tensor
+
+from redlight.data.targets import capped_stop_line, tl_is_red, tl_presence
+from redlight.losses import LossConfig, total_loss
+from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals
+from redlight.metrics.collection import stage_collections
+from redlight.metrics.functional.config import MetricConfig
+from redlight.model.vla import VLA, VLAConfig
+from redlight.optim import OptimConfig, build_optimizer
+from redlight.data.shards import atomic_write_json
+
+
+def json_safe(obj):
+    """NaN and inf become null, so the file is strict JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+class NonFiniteError(RuntimeError):
+    """A batch or loss is NaN/inf. The message names the step and the sample ids."""
+
+
+class RedLightModule(L.LightningModule):
+    """Trains and evaluates one RedLight-VLA condition.
+
+    Args:
+        vla: the model (towers, bus, rule tokens, decoder).
+        loss: loss coefficients, behavioral reweighting and target rules.
+        optim: AdamW groups and the warmup-hold-cosine schedule.
+        metrics: metric definitions.
+        bootstrap: CI settings used at test time.
+        on_nonfinite: ``raise`` stops the run naming the step and sample ids; ``skip`` skips the step on every
+            rank and counts it in ``train/skipped_nonfinite``.
+        metrics_path: where ``test`` writes its metrics JSON (values, n, CIs); None = the logger's folder.
+    """
+
+    def __init__(
+        self,
+        vla: VLAConfig = VLAConfig(),  # noqa: B008 (never mutated; copied below)
+        loss: LossConfig = LossConfig(),  # noqa: B008 (never mutated; copied below)
+        optim: OptimConfig = OptimConfig(),  # noqa: B008 (never mutated; copied below)
+        metrics: MetricConfig = MetricConfig(),  # noqa: B008 (never mutated; copied below)
+        bootstrap: BootstrapConfig = BootstrapConfig(),  # noqa: B008 (never mutated; copied below)
+        on_nonfinite: Literal["raise", "skip"] = "raise",
+        metrics_path: str | None = None,
+    ):
+        super().__init__()
+        vla, loss, optim = copy.deepcopy(vla), copy.deepcopy(loss), copy.deepcopy(optim)
+        self.save_hyperparameters({"vla": asdict(vla), "loss": asdict(loss), "optim": asdict(optim),
+                                   "on_nonfinite": on_nonfinite})
+        self.vla_config, self.loss_config, self.optim_config = vla, loss, optim
+        self.metric_config, self.bootstrap_config = metrics, bootstrap
+        self.on_nonfinite, self.metrics_path = on_nonfinite, metrics_path
+        self.vla = VLA(vla)
+        collections = stage_collections(metrics)
+        self.val_metrics, self.test_metrics = collections["val"], collections["test"]
+        self.skipped_nonfinite = 0
+        self.last_test_results: dict | None = None
+
+    # ----- training -------------------------------------------------------------------------------------
+    def _check_finite(self, batch: dict, loss: Tensor | None) -> str | None:
+        for name, value in batch.items():
+            if isinstance(value, Tensor) and value.is_floating_point() and not torch.isfinite(value).all():
+                bad = (~torch.isfinite(value.reshape(value.shape[0], -1))).any(1).nonzero().flatten().tolist()
+                return f"batch field {name!r} is non-finite for samples {[batch['sample_id'][i] for i in bad]}"
+        if loss is not None and not torch.isfinite(loss):
+            return f"loss is {loss.item()} on samples {list(batch['sample_id'])}"
+        return None
+
+    def _nonfinite(self, problem: str | None) -> bool:
+        """True when this step must be skipped (on every rank). Raises in ``raise`` mode."""
+        bad = self.trainer.strategy.reduce_boolean_decision(problem is not None, all=False)
+        if not bad:
+            return False
+        if self.on_nonfinite == "raise":
+            raise NonFiniteError(f"step {self.global_step}: {problem or 'another rank saw a non-finite value'}")
+        self.skipped_nonfinite += 1
+        self.log("train/skipped_nonfinite", float(self.skipped_nonfinite), rank_zero_only=True)
+        return True
+
+    def training_step(self, batch: dict, batch_idx: int):
+        if self._nonfinite(self._check_finite(batch, None)):
+            return None
+        out = self.vla(batch)
+        losses = total_loss(out, batch, self.loss_config, self.vla_config.decoder)
+        if self._nonfinite(self._check_finite({"sample_id": batch["sample_id"]}, losses["loss"])):
+            return None
+        bs = batch["future_delta"].shape[0]
+        weights = losses.pop("weights")
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=bs, sync_dist=True,
+                      prog_bar=False)
+        self.log("train/loss_step", losses["loss"].detach(), batch_size=bs, prog_bar=True)
+        self.log_dict({
+            "train/weight_mean": weights.mean(), "train/weight_max": weights.max(),
+            "train/weight_frac_gt1": (weights > 1).float().mean(),
+        }, batch_size=bs, sync_dist=True)
+        self.log_dict(self._head_accuracies(out, batch, "train"), batch_size=bs, sync_dist=True)
+        return losses["loss"]
+
+    def _head_accuracies(self, out: dict, batch: dict, stage: str) -> dict[str, Tensor]:
+        acc = {}
+        if "tl_presence_logit" in out:
+            present = tl_presence(batch["tl_state"])
+            acc[f"{stage}/aux_acc/tl_presence"] = ((out["tl_presence_logit"] > 0) == present).float().mean()
+            if present.any():
+                hit = (out["tl_color_logit"] > 0).float() == tl_is_red(batch["tl_state"])
+                acc[f"{stage}/aux_acc/tl_color"] = hit[present].float().mean()
+        if "sl_presence_logit" in out:
+            capped = capped_stop_line(batch["stop_line_present"], batch["stop_line_rho"], self.loss_config.targets)
+            acc[f"{stage}/aux_acc/sl_presence"] = ((out["sl_presence_logit"] > 0) == capped).float().mean()
+        return {k: v.detach() for k, v in acc.items()}
+
+    # ----- evaluation -------------------------------------------------------------------------------------
+    def _eval_step(self, batch: dict, metrics) -> None:
+        out = self.vla.rollout(batch)
+        metrics.update({k: v.float() for k, v in out.items()}, batch)
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, self.val_metrics)
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, self.test_metrics)
+
+    def _log_collection(self, collection) -> dict[str, Tensor]:
+        results = collection.compute()
+        # Synced by torchmetrics already; Lightning must not reduce again. NaN (n = 0) is logged as NaN.
+        self.log_dict({k: v.float() for k, v in results.items()}, sync_dist=False, rank_zero_only=False)
+        return results
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_collection(self.val_metrics)
+        self.val_metrics.reset()
+
+    def on_test_epoch_end(self) -> None:
+        results = self._log_collection(self.test_metrics)
+        intervals = {}
+        for name, metric in self.test_metrics.items(keep_base=True):
+            with metric.sync_context():
+                columns = metric.gathered()
+            for key, ci in bootstrap_intervals(columns, metric.spec_list, self.bootstrap_config).items():
+                intervals[f"test/{key}"] = ci
+        self.last_test_results = {
+            k: {"value": float(results[k]), "n": int(results[f"{k}/n"]), "ci95": list(intervals.get(k, (math.nan,) * 2))}
+            for k in results if not k.endswith("/n")
+        }
+        self.test_metrics.reset()
+        if self.trainer.is_global_zero:
+            path = self.metrics_path
+            if path is None and self.trainer.log_dir:
+                path = str(Path(self.trainer.log_dir) / "test_metrics.json")
+            if path:
+                atomic_write_json(path, json_safe(self.last_test_results))
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        out = self.vla.rollout(batch)
+        return {"sample_id": list(batch["sample_id"]), **{k: v.float().cpu() for k, v in out.items()}}
+
+    # ----- optimisation -------------------------------------------------------------------------------------
+    def configure_optimizers(self):
+        trainer = self.trainer
+        global_batch = (self.trainer.datamodule.batch_size * trainer.world_size
+                        * trainer.accumulate_grad_batches) if trainer.datamodule is not None else 32
+        total = int(trainer.estimated_stepping_batches)
+        return build_optimizer(self, self.optim_config, global_batch, total)
