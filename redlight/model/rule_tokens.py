@@ -50,7 +50,7 @@ class RuleTokens(nn.Module):
     """The placeholders of the enabled tasks and their heads.
 
     ``tokens(batch_size)`` gives the (B, n_tl + n_sl, d) placeholders in bus order (TL first);
-    ``heads(states)`` maps the (B, n_tl + n_sl, d) fused states at those slots to the outputs:
+    ``forward(states)`` maps the (B, n_tl + n_sl, d) fused states at those slots to the outputs:
     ``tl_presence_logit``, ``tl_color_logit`` (red vs green) (B,); ``sl_presence_logit``, ``sl_rho_hat``
     (rho / 40) (B,), ``sl_orient_hat`` (B, 2) as (sin, cos).
     """
@@ -60,19 +60,17 @@ class RuleTokens(nn.Module):
         self.cfg = cfg
         self.n_tl = cfg.n_tl if cfg.tl else 0
         self.n_sl = cfg.n_sl if cfg.sl else 0
-        self.placeholders = nn.Parameter(torch.zeros(self.n_tl + self.n_sl, d_model))
-        nn.init.normal_(self.placeholders, std=0.02)
+        self.count = self.n_tl + self.n_sl
+        # No zero-size parameter when both tasks are off: DDP would see it as unused.
+        self.placeholders = nn.Parameter(torch.randn(self.count, d_model) * 0.02) if self.count else None
         self.tl_head = RuleHead(self.n_tl, d_model, cfg.head_hidden, 2) if self.n_tl else None
         self.sl_head = RuleHead(self.n_sl, d_model, cfg.head_hidden, 4) if self.n_sl else None
 
-    @property
-    def count(self) -> int:
-        return self.n_tl + self.n_sl
 
     def tokens(self, batch_size: int) -> Tensor:
         return self.placeholders.unsqueeze(0).expand(batch_size, -1, -1)
 
-    def heads(self, states: Tensor) -> dict[str, Tensor]:
+    def forward(self, states: Tensor) -> dict[str, Tensor]:
         out: dict[str, Tensor] = {}
         if self.tl_head is not None:
             tl = self.tl_head(states[:, : self.n_tl])

@@ -135,7 +135,7 @@ class VLA(nn.Module):
         """Teacher-forced pass for training: decoder outputs plus rule-head outputs."""
         hidden = self.encode(batch)
         out = self.decoder(hidden[:, self.query_slots()], batch["future_delta"], batch["v0"])
-        out.update(self.rules.heads(hidden[:, self.rule_slots()]))
+        out.update(self.rules(hidden[:, self.rule_slots()]))
         return out
 
     @torch.no_grad()
@@ -143,5 +143,5 @@ class VLA(nn.Module):
         """Inference: ``future_delta`` (B, 50, 2) metres rolled out autoregressively, plus rule-head outputs."""
         hidden = self.encode(batch)
         out = {"future_delta": self.decoder.rollout(hidden[:, self.query_slots()], batch["v0"])}
-        out.update(self.rules.heads(hidden[:, self.rule_slots()]))
+        out.update(self.rules(hidden[:, self.rule_slots()]))
         return out

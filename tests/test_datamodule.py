@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+import torch
+
+from redlight.data.datamodule import DrivingDataModule, EvalShardSampler, SyntheticDataModule, nested_fraction_indices
+from redlight.data.shards import SplitData, read_manifest
+from redlight.data.synthetic.generate import split_assignment
+from redlight.data.synthetic.world import WorldConfig
+
+
+def test_splits_are_disjoint_by_sequence(tiny_dataset):
+    manifest = read_manifest(tiny_dataset)
+    ids = {s: set(manifest["splits"][s]["sequence_ids"]) for s in ("train", "val", "test")}
+    assert not ids["train"] & ids["val"] and not ids["train"] & ids["test"] and not ids["val"] & ids["test"]
+    for split in ids:
+        assert set(SplitData(tiny_dataset, split).sequence_ids) == ids[split]
+    parts = split_assignment(100, 3, 0.2, 0.3)
+    assert sorted(parts["train"] + parts["val"] + parts["test"]) == list(range(100))
+    assert (len(parts["val"]), len(parts["test"])) == (20, 30)
+
+
+def test_train_fractions_are_nested(tiny_dataset):
+    index = SplitData(tiny_dataset, "train").sequence_index()
+    subsets = [set(nested_fraction_indices(index, f, seed=0).tolist()) for f in (0.25, 0.5, 0.75, 1.0)]
+    assert subsets[0] < subsets[1] < subsets[2] < subsets[3]
+    assert len(subsets[3]) == sum(len(v) for v in index.values())
+    # Whole sequences only.
+    data = SplitData(tiny_dataset, "train")
+    chosen = {data.sequence_ids[i] for i in subsets[0]}
+    assert subsets[0] == {i for sid in chosen for i in index[sid]}
+    with pytest.raises(ValueError, match="train_fraction"):
+        nested_fraction_indices(index, 0.0, seed=0)
+
+
+def test_eval_sharding_covers_every_row_once():
+    parts = [list(EvalShardSampler(11, r, 3)) for r in range(3)]
+    assert sorted(sum(parts, [])) == list(range(11))
+
+
+def test_loaders_deliver_contract_batches_deterministically(tiny_dataset):
+    dm = DrivingDataModule(str(tiny_dataset), batch_size=8)
+    a = next(iter(dm.train_dataloader()))
+    b = next(iter(DrivingDataModule(str(tiny_dataset), batch_size=8).train_dataloader()))
+    assert a["sample_id"] == b["sample_id"] and torch.equal(a["images"], b["images"])
+    assert a["images"].dtype == torch.uint8 and a["future_delta"].shape == (8, 50, 2)
+    val_ids = [sid for batch in dm.val_dataloader() for sid in batch["sample_id"]]
+    assert val_ids == list(SplitData(tiny_dataset, "val").sample_ids)
+    assert "images" not in next(iter(DrivingDataModule(str(tiny_dataset), camera_less=True).val_dataloader()))
+
+
+def test_synthetic_datamodule_generates_once_into_a_config_keyed_cache(tmp_path):
+    dm = SyntheticDataModule(cache_dir=str(tmp_path), sequences=6, seed=2, val_fraction=0.34,
+                             test_fraction=0.34, world=WorldConfig(render_images=False), generate_workers=1)
+    dm.prepare_data()
+    path = dm.dataset_path()
+    stamp = (path / "manifest.json").stat().st_mtime_ns
+    dm.prepare_data()
+    assert (path / "manifest.json").stat().st_mtime_ns == stamp
+    other = SyntheticDataModule(cache_dir=str(tmp_path), sequences=6, seed=3, val_fraction=0.34,
+                                test_fraction=0.34, world=WorldConfig(render_images=False))
+    assert other.dataset_path() != path
+    assert len(np.unique(SplitData(path, "train").sequence_ids)) == 2

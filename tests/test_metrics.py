@@ -1,0 +1,253 @@
+"""Metric definitions by hand-built known answers, class == functional twin, DDP == one process, bootstrap."""
+
+import math
+
+import pytest
+import torch
+
+from ddp_helpers import run_on_ranks
+from redlight.data.schema import collate
+from redlight.data.shards import SplitData
+from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals, paired_bootstrap
+from redlight.metrics.collection import metric_template, stage_collections
+from redlight.metrics.displacement import DisplacementMetrics
+from redlight.metrics.functional import (
+    RULE_SPECS,
+    aux_agreement,
+    comfort,
+    coverage,
+    displacement,
+    rule_compliance,
+    rule_columns,
+)
+from redlight.metrics.rules import RuleComplianceMetrics
+
+DT = 0.1
+
+
+def deltas(speeds, steps=50):
+    d = torch.zeros(steps, 2)
+    d[: len(speeds), 0] = torch.tensor(speeds, dtype=torch.float32) * DT
+    return d
+
+
+def frame(gt_speeds, tl_state=0, rho=0.0, present=False, valid=50, sid="s", seq=None, v0=None):
+    gt = deltas(gt_speeds)
+    mask = torch.arange(50) < valid
+    v0 = float(gt_speeds[0]) if v0 is None else v0
+    hist = torch.zeros(16, 4)
+    hist[:, 0] = v0
+    return {"future_delta": gt * mask[:, None], "future_mask": mask, "v0": torch.tensor(v0),
+            "ego_history": hist, "tl_state": torch.tensor(tl_state), "stop_line_present": torch.tensor(present),
+            "stop_line_rho": torch.tensor(rho), "stop_line_sincos": torch.tensor([0.0, 1.0]),
+            "tl_any_raw": torch.tensor(tl_state > 0), "tl_ego_relevant_raw": torch.tensor(tl_state > 0),
+            "sample_id": sid, "sequence_id": seq or sid}
+
+
+def batch_of(frames):
+    out = {k: torch.stack([f[k] for f in frames]) for k in frames[0] if k not in ("sample_id", "sequence_id")}
+    out["sample_id"] = [f["sample_id"] for f in frames]
+    out["sequence_id"] = [f["sequence_id"] for f in frames]
+    return out
+
+
+def test_ade_fde_known_answer_and_padding():
+    batch = batch_of([frame([10.0] * 50, sid="a"), frame([10.0] * 50, valid=20, sid="short")])
+    pred = torch.stack([deltas([11.0] * 50)] * 2)
+    res = displacement(pred, batch)
+    # Error grows 0.1 m per step: ADE@3s = mean(0.1 .. 3.0) = 1.55 m, FDE@3s = 3.0 m.
+    assert res["nontl/ade@3s"].item() == pytest.approx(1.55, abs=1e-5)
+    assert res["nontl/fde@3s"].item() == pytest.approx(3.0, abs=1e-5)
+    assert res["nontl/ade@3s/n"].item() == 1  # the 20-step sample is not eligible at 3 s
+    assert math.isnan(res["tl/ade@3s"].item()) and res["tl/ade@3s/n"].item() == 0
+    assert res["bucket/nontl/high_speed/ade@5s"].item() == pytest.approx(2.55, abs=1e-5)
+    assert res["bucket/nontl/stationary/ade@5s/n"].item() == 0
+
+
+def test_red_overshoot_known_answers():
+    stop_at_15 = [10.0] * 10 + [5.0] * 10 + [0.0] * 30  # never reaches the line at 20 m
+    frames = [
+        frame(stop_at_15, tl_state=2, rho=20.0, present=True, sid="eligible"),
+        frame([10.0] * 50, tl_state=2, rho=5.0, present=True, sid="gt_crosses"),   # not eligible
+        frame(stop_at_15, tl_state=2, rho=45.0, present=True, sid="beyond_cap"),   # not capped
+        frame(stop_at_15, tl_state=1, rho=20.0, present=True, sid="green"),        # not red
+    ]
+    batch = batch_of(frames)
+    pred = torch.stack([deltas([8.0] * 50)] * 4)  # 8 m/s: crosses 20 m after 2.5 s
+    res = rule_compliance(pred, batch)
+    assert res["rule/red_overshoot"].item() == 1.0 and res["rule/red_overshoot/n"].item() == 1
+    cols = rule_columns(pred, batch)
+    assert cols["red_overshoot_eligible"].tolist() == [True, False, False, False]
+    res_stop = rule_compliance(batch["future_delta"], batch)  # the expert itself never overshoots
+    assert res_stop["rule/red_overshoot"].item() == 0.0
+
+
+def test_stop_line_velocity_error_uses_closest_approach_or_first_crossing():
+    stop_at_15 = [10.0] * 10 + [5.0] * 10 + [0.0] * 30
+    frames = [
+        frame(stop_at_15, tl_state=2, rho=20.0, present=True, sid="no_cross"),
+        # Crosses 12 m at step 15 (10 m after 10 steps at 10 m/s, then 0.5 m per step): speed there 5 m/s.
+        frame([10.0] * 10 + [5.0] * 40, tl_state=2, rho=12.0, present=True, sid="cross"),
+    ]
+    pred = torch.stack([deltas([8.0] * 50)] * 2)
+    cols = rule_columns(pred, batch_of(frames))
+    # No crossing: closest approach is the first step at x = 15 (step 20, GT speed 5 m/s): |8 - 5| = 3.
+    assert cols["stopline_vel_err"].tolist() == pytest.approx([3.0, 3.0], abs=1e-4)
+    assert cols["stopline_vel_eligible"].tolist() == [True, True]
+
+
+def test_green_false_stop_known_answers():
+    frames = [frame([10.0] * 50, tl_state=1, sid="go"),
+              frame([10.0] * 20 + [0.5] * 30, tl_state=1, sid="gt_stops")]  # GT stops: not eligible
+    pred = torch.stack([deltas([10.0] * 25 + [0.5] * 25), deltas([10.0] * 50)])
+    res = rule_compliance(pred, batch_of(frames))
+    assert res["rule/green_false_stop"].item() == 1.0 and res["rule/green_false_stop/n"].item() == 1
+
+
+def test_zero_eligible_is_nan_with_n_zero_never_a_crash():
+    batch = batch_of([frame([10.0] * 50)])
+    res = rule_compliance(deltas([10.0] * 50)[None], batch)
+    for spec in RULE_SPECS:
+        assert math.isnan(res[spec.key].item()) and res[f"{spec.key}/n"].item() == 0
+    metric = RuleComplianceMetrics()
+    out = metric.compute()  # before any update
+    assert math.isnan(out["rule/red_overshoot"].item()) and out["rule/red_overshoot/n"].item() == 0
+
+
+def test_aux_agreement_known_answers():
+    frames = [frame([10.0] * 50, tl_state=2, rho=10.0, present=True, sid="a"),
+              frame([10.0] * 50, tl_state=1, sid="b"), frame([10.0] * 50, tl_state=0, sid="c")]
+    batch = batch_of(frames)
+    outputs = {"tl_presence_logit": torch.tensor([1.0, 1.0, 1.0]),   # 2 of 3 right
+               "tl_color_logit": torch.tensor([1.0, 1.0, 0.0]),      # red right, green wrong
+               "sl_presence_logit": torch.tensor([1.0, -1.0, -1.0]),  # all right
+               "sl_rho_hat": torch.tensor([0.3, 0.0, 0.0]),           # 12 m vs 10 m
+               "sl_orient_hat": torch.tensor([[math.sin(0.1), math.cos(0.1)], [0, 1], [0, 1]])}
+    res = aux_agreement(outputs, batch)
+    assert res["aux/tl_presence_acc"].item() == pytest.approx(2 / 3)
+    assert res["aux/tl_color_acc"].item() == pytest.approx(0.5) and res["aux/tl_color_acc/n"].item() == 2
+    assert res["aux/sl_presence_acc"].item() == 1.0
+    assert res["aux/sl_rho_mae"].item() == pytest.approx(2.0, abs=1e-5)
+    assert res["aux/sl_orient_mae_deg"].item() == pytest.approx(math.degrees(0.1), abs=1e-3)
+    absent = aux_agreement({}, batch)
+    assert math.isnan(absent["aux/tl_presence_acc"].item()) and absent["aux/tl_presence_acc/n"].item() == 0
+
+
+def test_comfort_and_coverage_known_answers():
+    batch = batch_of([frame([10.0] * 25 + [7.0] * 25, sid="brake"), frame([10.0] * 50, sid="cruise")])
+    res = comfort(batch["future_delta"], batch)
+    assert res["comfort/nontl/gt_max_decel"].item() == pytest.approx((30.0 + 0.0) / 2, abs=1e-3)
+    cov = coverage(batch)
+    assert cov["coverage/all/dccl/hard_brake"].item() == 0.5
+    assert math.isnan(cov["coverage/tl_relevant/dccl"].item())
+
+
+def real_batches(root, n_batches=4, size=16):
+    data = SplitData(root, "val")
+    return [collate([data.sample(i) for i in range(k * size, min((k + 1) * size, len(data)))])
+            for k in range(n_batches) if k * size < len(data)]
+
+
+def fake_predictions(batch, seed):
+    gen = torch.Generator().manual_seed(seed)
+    b = batch["future_delta"].shape[0]
+    out = {"future_delta": batch["future_delta"] * (1 + 0.3 * torch.rand(b, 1, 1, generator=gen))}
+    out.update({"tl_presence_logit": torch.randn(b, generator=gen), "tl_color_logit": torch.randn(b, generator=gen),
+                "sl_presence_logit": torch.randn(b, generator=gen), "sl_rho_hat": torch.rand(b, generator=gen),
+                "sl_orient_hat": torch.randn(b, 2, generator=gen)})
+    return out
+
+
+def assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        x, y = a[k].double(), b[k].double()
+        assert (torch.isnan(x) and torch.isnan(y)) or torch.allclose(x, y, atol=1e-5), (k, x, y)
+
+
+def test_class_equals_functional_twin(tiny_dataset):
+    batches = real_batches(tiny_dataset)
+    metric = DisplacementMetrics()
+    for i, b in enumerate(batches):
+        metric.update(fake_predictions(b, i), b)
+    whole = {k: (torch.cat([b[k] for b in batches]) if torch.is_tensor(batches[0][k]) else sum((b[k] for b in batches), []))
+             for k in batches[0]}
+    preds = torch.cat([fake_predictions(b, i)["future_delta"] for i, b in enumerate(batches)])
+    assert_same(metric.compute(), displacement(preds, whole))
+
+
+def _ddp_metrics(rank, world, batches):
+    collection = metric_template()
+    for i, b in enumerate(batches):
+        if i % world == rank:  # ranks hold different data (and different amounts of it)
+            collection.update(fake_predictions(b, i), b)
+    return {k: v.clone() for k, v in collection.compute().items()}
+
+
+def test_two_ranks_equal_one_rank_on_all_the_data(tiny_dataset):
+    batches = real_batches(tiny_dataset, n_batches=5, size=13)
+    ranks = run_on_ranks(_ddp_metrics, batches, timeout_s=120)
+    single = metric_template()
+    for i, b in enumerate(batches):
+        single.update(fake_predictions(b, i), b)
+    expected = single.compute()
+    for result in ranks:
+        assert_same(result, expected)
+
+
+def test_stage_collections_are_prefixed_clones():
+    cols = stage_collections()
+    assert set(cols) == {"val", "test"} and cols["val"] is not cols["test"]
+    batch = batch_of([frame([10.0] * 50)])
+    cols["val"].update({"future_delta": batch["future_delta"]}, batch)
+    keys = cols["val"].compute().keys()
+    assert "val/tl/ade@3s" in keys and "val/rule/red_overshoot/n" in keys and "val/bucket/tl/future_decel/ade@5s" in keys
+
+
+def synthetic_columns(n_groups, per_group=5, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    g = torch.arange(n_groups).repeat_interleave(per_group)
+    group_effect = torch.randn(n_groups, generator=gen)[g]
+    value = 1.0 + group_effect + 0.5 * torch.randn(len(g), generator=gen)
+    return {"groups": g, "value": value, "ok": torch.ones(len(g), dtype=torch.bool)}
+
+
+def test_bootstrap_ci_contains_point_estimate_and_shrinks_with_n():
+    from redlight.metrics.functional.summary import Spec, summarize
+
+    spec = [Spec("m", "value", ("ok",))]
+    widths = []
+    for n in (20, 80, 320):
+        cols = synthetic_columns(n)
+        point = summarize(cols, spec)["m"].item()
+        low, high = bootstrap_intervals(cols, spec, BootstrapConfig(resamples=500, seed=1))["m"]
+        assert low <= point <= high
+        widths.append(high - low)
+    assert widths[0] > widths[1] > widths[2]
+    # Deterministic for a seed.
+    cols = synthetic_columns(50)
+    assert bootstrap_intervals(cols, spec, BootstrapConfig(seed=3)) == bootstrap_intervals(cols, spec, BootstrapConfig(seed=3))
+
+
+def test_bootstrap_resamples_sequences_not_frames():
+    from redlight.metrics.functional.summary import Spec
+
+    spec = [Spec("m", "value", ("ok",))]
+    cols = synthetic_columns(30, per_group=10)
+    seq_ci = bootstrap_intervals(cols, spec, BootstrapConfig(seed=0))["m"]
+    frames = dict(cols, groups=torch.arange(len(cols["groups"])))  # pretend every frame is independent
+    frame_ci = bootstrap_intervals(frames, spec, BootstrapConfig(seed=0))["m"]
+    assert (seq_ci[1] - seq_ci[0]) > 1.5 * (frame_ci[1] - frame_ci[0])  # correlated frames: wider CI
+
+
+def test_paired_bootstrap_detects_a_real_difference():
+    from redlight.metrics.functional.summary import Spec
+
+    spec = [Spec("err", "value", ("ok",))]
+    a = synthetic_columns(100)
+    b = dict(a, value=a["value"] - 0.2)  # B is 0.2 better on every frame
+    out = paired_bootstrap(a, b, spec, BootstrapConfig(seed=0))["err"]
+    assert out["delta"] == pytest.approx(-0.2, abs=1e-6)
+    assert out["high"] < 0 and out["p_b_better"] == 1.0
+    with pytest.raises(ValueError, match="not aligned"):
+        paired_bootstrap(a, dict(a, groups=a["groups"].flip(0)), spec)

@@ -1,0 +1,72 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED
+from redlight.data.targets import (
+    LightObservation,
+    RoadLine,
+    capped_stop_line,
+    crosses_stop_line,
+    resolve_traffic_light,
+    stop_line_fields,
+)
+
+
+def transverse_line(x, y=0.0, angle_deg=0.0, half=5.0, kind="solid"):
+    """A line through (x, y) whose forward normal makes ``angle_deg`` with the ego x-axis."""
+    a = math.radians(angle_deg)
+    direction = np.array([-math.sin(a), math.cos(a)])
+    c = np.array([x, y])
+    return RoadLine(np.stack([c - half * direction, c + half * direction]), kind)
+
+
+def capped(line):
+    present, rho, _ = stop_line_fields([line])
+    return bool(capped_stop_line(torch.tensor([present]), torch.tensor([rho]))[0])
+
+
+def test_straight_line_ahead_counts_with_exact_geometry():
+    present, rho, sincos = stop_line_fields([transverse_line(20.0, angle_deg=10.0)])
+    assert present and rho == pytest.approx(20.0)
+    assert sincos == pytest.approx([math.sin(math.radians(10)), math.cos(math.radians(10))], abs=1e-6)
+    assert capped(transverse_line(20.0))
+
+
+@pytest.mark.parametrize("line", [
+    transverse_line(20.0, angle_deg=31.0),           # past 30 deg of perpendicular
+    transverse_line(20.0, y=11.5, half=5.0),         # nearest point 6.5 m to the side
+    transverse_line(41.0),                           # beyond 40 m
+    transverse_line(-3.0),                           # behind the ego
+    transverse_line(20.0, kind="dashed"),            # not a solid line
+])
+def test_lines_that_do_not_count_for_the_capped_target(line):
+    assert not capped(line)
+
+
+def test_corridor_and_angle_boundaries_are_inclusive():
+    assert capped(transverse_line(20.0, angle_deg=29.9))
+    assert capped(transverse_line(20.0, y=10.9, half=5.0))  # nearest point 5.9 m
+
+
+def test_nearest_line_ahead_wins_over_one_behind():
+    present, rho, _ = stop_line_fields([transverse_line(-2.0), transverse_line(35.0), transverse_line(15.0)])
+    assert present and rho == pytest.approx(15.0)
+
+
+def test_crossing_definition():
+    pts = torch.tensor([[[9.0, 0.0], [10.0, 0.0], [10.5, 0.0]]])
+    crossed = crosses_stop_line(pts, torch.tensor([10.0]), torch.tensor([[0.0, 1.0]]))
+    assert crossed.tolist() == [[False, False, True]]
+
+
+def test_traffic_light_resolution():
+    lights = [LightObservation(TL_GREEN, ego_relevant=False, distance=5.0),
+              LightObservation(TL_NONE, ego_relevant=True, distance=10.0),
+              LightObservation(TL_RED, ego_relevant=True, distance=30.0)]
+    assert resolve_traffic_light(lights) == (TL_RED, True, True)
+    assert resolve_traffic_light(lights[:2]) == (TL_NONE, True, True)
+    assert resolve_traffic_light(lights[:1]) == (TL_NONE, True, False)
+    assert resolve_traffic_light([]) == (TL_NONE, False, False)
