@@ -4,34 +4,26 @@ rollout -> metric collections; the model, the losses and the metrics live in the
 from __future__ import annotations
 
 import copy
-import math
+import random
 from dataclasses import asdict
 from pathlib import Path
 from typing import Literal
 
 import lightning as L
+import numpy as np
 import torch
 from torch import Tensor
 
+from redlight.data.shards import atomic_write_json
 from redlight.data.targets import capped_stop_line, tl_is_red, tl_presence
 from redlight.losses import LossConfig, total_loss
-from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals
+from redlight.metrics.bootstrap import BootstrapConfig
 from redlight.metrics.collection import stage_collections
 from redlight.metrics.functional.config import MetricConfig
+from redlight.metrics.results import collection_results, json_safe
 from redlight.model.vla import VLA, VLAConfig
 from redlight.optim import OptimConfig, build_optimizer
-from redlight.data.shards import atomic_write_json
-
-
-def json_safe(obj):
-    """NaN and inf become null, so the file is strict JSON."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+from redlight.reweighting import weighted_masked_mean
 
 
 class NonFiniteError(RuntimeError):
@@ -116,16 +108,21 @@ class RedLightModule(L.LightningModule):
         return losses["loss"]
 
     def _head_accuracies(self, out: dict, batch: dict, stage: str) -> dict[str, Tensor]:
+        """Batch accuracies of the rule heads. Each is a global masked mean (``weighted_masked_mean`` all-reduces
+        its denominator), so every rank logs every key, a rank without lights joins the collective, and the
+        ``sync_dist`` mean over ranks is the accuracy on the global batch."""
         acc = {}
         if "tl_presence_logit" in out:
             present = tl_presence(batch["tl_state"])
-            acc[f"{stage}/aux_acc/tl_presence"] = ((out["tl_presence_logit"] > 0) == present).float().mean()
-            if present.any():
-                hit = (out["tl_color_logit"] > 0).float() == tl_is_red(batch["tl_state"])
-                acc[f"{stage}/aux_acc/tl_color"] = hit[present].float().mean()
+            everyone = torch.ones_like(present)
+            hit_p = ((out["tl_presence_logit"] > 0) == present).float()
+            hit_c = ((out["tl_color_logit"] > 0).float() == tl_is_red(batch["tl_state"])).float()
+            acc[f"{stage}/aux_acc/tl_presence"] = weighted_masked_mean(hit_p, everyone)
+            acc[f"{stage}/aux_acc/tl_color"] = weighted_masked_mean(hit_c, present)
         if "sl_presence_logit" in out:
             capped = capped_stop_line(batch["stop_line_present"], batch["stop_line_rho"], self.loss_config.targets)
-            acc[f"{stage}/aux_acc/sl_presence"] = ((out["sl_presence_logit"] > 0) == capped).float().mean()
+            hit = ((out["sl_presence_logit"] > 0) == capped).float()
+            acc[f"{stage}/aux_acc/sl_presence"] = weighted_masked_mean(hit, torch.ones_like(capped))
         return {k: v.detach() for k, v in acc.items()}
 
     # ----- evaluation -------------------------------------------------------------------------------------
@@ -150,17 +147,9 @@ class RedLightModule(L.LightningModule):
         self.val_metrics.reset()
 
     def on_test_epoch_end(self) -> None:
-        results = self._log_collection(self.test_metrics)
-        intervals = {}
-        for name, metric in self.test_metrics.items(keep_base=True):
-            with metric.sync_context():
-                columns = metric.gathered()
-            for key, ci in bootstrap_intervals(columns, metric.spec_list, self.bootstrap_config).items():
-                intervals[f"test/{key}"] = ci
-        self.last_test_results = {
-            k: {"value": float(results[k]), "n": int(results[f"{k}/n"]), "ci95": list(intervals.get(k, (math.nan,) * 2))}
-            for k in results if not k.endswith("/n")
-        }
+        self.last_test_results = collection_results(self.test_metrics, self.bootstrap_config)
+        self.log_dict({k: torch.tensor(v["value"]) for k, v in self.last_test_results.items()}, sync_dist=False)
+        self.log_dict({f"{k}/n": float(v["n"]) for k, v in self.last_test_results.items()}, sync_dist=False)
         self.test_metrics.reset()
         if self.trainer.is_global_zero:
             path = self.metrics_path
@@ -172,6 +161,34 @@ class RedLightModule(L.LightningModule):
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         out = self.vla.rollout(batch)
         return {"sample_id": list(batch["sample_id"]), **{k: v.float().cpu() for k, v in out.items()}}
+
+    # ----- checkpoints -------------------------------------------------------------------------------------
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Store the RNG streams (dropout, LoRA dropout) so a resumed run draws the same masks. Lightning
+        saves on rank 0 only, so under DDP the other ranks' streams are not restored exactly."""
+        _, keys, pos, has_gauss, cached = np.random.get_state()
+        version, py_state, gauss = random.getstate()
+        # Plain tensors and numbers only, so the checkpoint loads with torch.load(weights_only=True).
+        checkpoint["redlight_rng"] = {
+            "torch": torch.get_rng_state(),
+            "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "cached": float(cached)},
+            "python": {"version": version, "state": torch.tensor(py_state, dtype=torch.int64), "gauss": gauss},
+        }
+        if torch.cuda.is_available():
+            checkpoint["redlight_rng"]["cuda"] = torch.cuda.get_rng_state_all()
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        rng = checkpoint.get("redlight_rng")
+        if not rng:
+            return
+        torch.set_rng_state(rng["torch"])
+        n = rng["numpy"]
+        np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+        p = rng["python"]
+        random.setstate((p["version"], tuple(int(x) for x in p["state"].tolist()), p["gauss"]))
+        if "cuda" in rng and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(rng["cuda"])
 
     # ----- optimisation -------------------------------------------------------------------------------------
     def configure_optimizers(self):

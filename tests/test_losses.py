@@ -1,7 +1,7 @@
 import pytest
 import torch
-
 from ddp_helpers import run_on_ranks
+
 from redlight.losses import AuxLossConfig, LossConfig, aux_losses, primary_losses, total_loss
 from redlight.model.action_decoder import DecoderConfig, motion_targets
 from redlight.model.rule_tokens import AuxTaskConfig, RuleTokens

@@ -4,9 +4,9 @@ import math
 
 import pytest
 import torch
-
 from ddp_helpers import run_on_ranks
-from redlight.data.schema import collate
+
+from redlight.data.schema import collate, concat_batches
 from redlight.data.shards import SplitData
 from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals, paired_bootstrap
 from redlight.metrics.collection import metric_template, stage_collections
@@ -17,8 +17,8 @@ from redlight.metrics.functional import (
     comfort,
     coverage,
     displacement,
-    rule_compliance,
     rule_columns,
+    rule_compliance,
 )
 from redlight.metrics.rules import RuleComplianceMetrics
 
@@ -170,8 +170,7 @@ def test_class_equals_functional_twin(tiny_dataset):
     metric = DisplacementMetrics()
     for i, b in enumerate(batches):
         metric.update(fake_predictions(b, i), b)
-    whole = {k: (torch.cat([b[k] for b in batches]) if torch.is_tensor(batches[0][k]) else sum((b[k] for b in batches), []))
-             for k in batches[0]}
+    whole = concat_batches(batches)
     preds = torch.cat([fake_predictions(b, i)["future_delta"] for i, b in enumerate(batches)])
     assert_same(metric.compute(), displacement(preds, whole))
 
@@ -201,7 +200,8 @@ def test_stage_collections_are_prefixed_clones():
     batch = batch_of([frame([10.0] * 50)])
     cols["val"].update({"future_delta": batch["future_delta"]}, batch)
     keys = cols["val"].compute().keys()
-    assert "val/tl/ade@3s" in keys and "val/rule/red_overshoot/n" in keys and "val/bucket/tl/future_decel/ade@5s" in keys
+    for key in ("val/tl/ade@3s", "val/rule/red_overshoot/n", "val/bucket/tl/future_decel/ade@5s"):
+        assert key in keys
 
 
 def synthetic_columns(n_groups, per_group=5, seed=0):
@@ -226,7 +226,8 @@ def test_bootstrap_ci_contains_point_estimate_and_shrinks_with_n():
     assert widths[0] > widths[1] > widths[2]
     # Deterministic for a seed.
     cols = synthetic_columns(50)
-    assert bootstrap_intervals(cols, spec, BootstrapConfig(seed=3)) == bootstrap_intervals(cols, spec, BootstrapConfig(seed=3))
+    again = bootstrap_intervals(cols, spec, BootstrapConfig(seed=3))
+    assert bootstrap_intervals(cols, spec, BootstrapConfig(seed=3)) == again
 
 
 def test_bootstrap_resamples_sequences_not_frames():

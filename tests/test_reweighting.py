@@ -2,8 +2,8 @@ import math
 
 import pytest
 import torch
-
 from ddp_helpers import run_on_ranks
+
 from redlight.kinematics import DT
 from redlight.reweighting import (
     WEIGHTERS,
@@ -187,7 +187,7 @@ def test_ddp_gradient_equals_single_process_on_the_concatenated_batch():
     pred = model(torch.cat(xs)).squeeze(-1)
     loss = weighted_masked_mean((pred - torch.cat(ys)) ** 2, torch.cat(ms), torch.cat(ws))
     loss.backward()
-    for rank_loss, rank_grad in results:
+    for _rank_loss, rank_grad in results:
         assert torch.allclose(rank_grad, model.weight.grad, atol=1e-6)
     # The mean of the per-rank values (what sync_dist logs) is the global loss.
     assert torch.allclose(sum(r[0] for r in results) / 2, loss.detach(), atol=1e-6)

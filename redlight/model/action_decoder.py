@@ -120,7 +120,7 @@ class ActionDecoder(nn.Module):
         b = memory.shape[0]
         mem = self.memory_proj(memory)
         chunks = torch.zeros(b, 1, self.cfg.chunk_len, 2, device=memory.device, dtype=mem.dtype)
-        for k in range(self.n_chunks):
+        for _ in range(self.n_chunks):
             step = self._decode(self._embed(chunks, v0), mem)["delta"][:, -self.cfg.chunk_len :]
             chunks = torch.cat([chunks, step.reshape(b, 1, self.cfg.chunk_len, 2).to(chunks.dtype)], dim=1)
         return chunks[:, 1:].reshape(b, FUTURE_STEPS, 2).float()

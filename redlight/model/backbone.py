@@ -12,7 +12,7 @@ from typing import Literal
 
 import torch
 from peft import LoraConfig, inject_adapter_in_model
-from transformers import AutoConfig, AutoModel, PretrainedConfig, PreTrainedModel
+from transformers import AutoConfig, AutoModel, PreTrainedModel
 
 TrainMode = Literal["frozen", "lora", "full"]
 
@@ -63,10 +63,6 @@ def _unwrap_vision(model: PreTrainedModel) -> torch.nn.Module:
     return model
 
 
-def _inner_config(model: torch.nn.Module) -> PretrainedConfig:
-    return model.config
-
-
 def build_tower(cfg: TowerConfig, vision: bool = False) -> torch.nn.Module:
     """Build (or load) one tower and apply its train mode. Returns the bare transformers module."""
     if cfg.pretrained_path is not None:
@@ -90,8 +86,19 @@ def build_tower(cfg: TowerConfig, vision: bool = False) -> torch.nn.Module:
         model = inject_adapter_in_model(lora, model)
     elif cfg.train_mode != "full":
         raise ValueError(f"train_mode={cfg.train_mode!r}: expected 'frozen', 'lora' or 'full'")
+    _freeze_unused(model, vision)
     return model
 
 
+def _freeze_unused(model: torch.nn.Module, vision: bool) -> None:
+    """Parameters the VLA never uses get no gradient, so DDP needs no unused-parameter search: the LLM is fed
+    ``inputs_embeds`` (its token embedding is unused) and the vision tower is read at its last hidden state
+    (a pooling ``head``, as in SigLIP, is unused)."""
+    if not vision and hasattr(model, "get_input_embeddings") and model.get_input_embeddings() is not None:
+        model.get_input_embeddings().requires_grad_(False)
+    if vision and isinstance(getattr(model, "head", None), torch.nn.Module):
+        model.head.requires_grad_(False)
+
+
 def hidden_size(model: torch.nn.Module) -> int:
-    return int(_inner_config(model).hidden_size)
+    return int(model.config.hidden_size)

@@ -7,8 +7,8 @@ import math
 import torch
 from torch import Tensor
 
-from redlight.data.targets import capped_stop_line, tl_presence
 from redlight.data.schema import TL_RED
+from redlight.data.targets import capped_stop_line, tl_presence
 from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.summary import Spec, summarize
 

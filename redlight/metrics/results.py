@@ -1,0 +1,48 @@
+"""Turn an updated metric collection into the stored results: value, n and a 95% bootstrap CI per key.
+
+One function serves ``test`` (RedLightModule) and ``redlight evaluate``, so both write identical files.
+"""
+
+from __future__ import annotations
+
+import math
+
+from torch import Tensor
+from torchmetrics import MetricCollection
+
+from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals
+
+
+def collection_results(collection: MetricCollection, bootstrap: BootstrapConfig | None = BootstrapConfig()):
+    """``{prefixed key: {"value", "n", "ci95": [low, high]}}``; ``bootstrap=None`` skips the CIs.
+
+    Under DDP every rank must call this (the columns are gathered); every rank gets the same answer.
+    """
+    values: dict[str, Tensor] = collection.compute()
+    prefix = collection.prefix or ""
+    intervals: dict[str, tuple[float, float]] = {}
+    columns_by_metric = {}
+    for name, metric in collection.items(keep_base=True):
+        with metric.sync_context():
+            columns_by_metric[name] = metric.gathered()
+        if bootstrap is not None:
+            for key, ci in bootstrap_intervals(columns_by_metric[name], metric.spec_list, bootstrap).items():
+                intervals[prefix + key] = ci
+    out = {}
+    for key, value in values.items():
+        if key.endswith("/n"):
+            continue
+        out[key] = {"value": float(value), "n": int(values[f"{key}/n"]),
+                    "ci95": list(intervals.get(key, (math.nan, math.nan)))}
+    return out
+
+
+def json_safe(obj):
+    """NaN and inf become null, so the file is strict JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

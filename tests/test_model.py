@@ -1,0 +1,124 @@
+"""The VLA: bus layout, rule slots, camera-less mode, towers from config or a local directory, LoRA."""
+
+import pytest
+import torch
+from transformers import AutoConfig, AutoModel
+
+from redlight.data.schema import collate
+from redlight.data.shards import SplitData
+from redlight.model.action_decoder import ActionDecoder, DecoderConfig
+from redlight.model.backbone import LoraSettings, TowerConfig, build_tower
+from redlight.model.encoders import VisionConfig
+from redlight.model.rule_tokens import AuxTaskConfig
+from redlight.model.vla import VLA, VLAConfig, _tiny_qwen3
+
+
+@pytest.fixture(scope="module")
+def batch(tiny_dataset):
+    data = SplitData(tiny_dataset, "train")
+    return collate([data.sample(i) for i in range(3)])
+
+
+def test_bus_order_and_rule_slots():
+    model = VLA(VLAConfig(aux=AuxTaskConfig(n_tl=2, n_sl=4)))
+    names = [name for name, _, _ in model.bus.segments]
+    assert names == ["vision", "ego", "route", "rule", "query"]
+    assert model.rule_slots() == slice(40 + 4 + 5, 40 + 4 + 5 + 6)
+    assert model.query_slots().stop == model.bus.length
+    off = VLA(VLAConfig(aux=AuxTaskConfig(tl=False, sl=False), vision=VisionConfig(enabled=False)))
+    assert [n for n, _, _ in off.bus.segments] == ["ego", "route", "query"]
+    assert off.rules.placeholders is None
+
+
+def test_forward_and_rollout_shapes(batch):
+    torch.manual_seed(0)
+    model = VLA()
+    out = model(batch)
+    assert out["delta"].shape == (3, 50, 2) and out["accel_logits"].shape[:2] == (3, 50)
+    assert out["tl_presence_logit"].shape == (3,) and out["sl_orient_hat"].shape == (3, 2)
+    roll = model.eval().rollout(batch)
+    assert roll["future_delta"].shape == (3, 50, 2) and roll["future_delta"].dtype == torch.float32
+
+
+def test_rule_heads_read_states_that_depend_on_the_context(batch):
+    torch.manual_seed(0)
+    model = VLA().eval()
+    a = model.rollout(batch)["tl_presence_logit"]
+    changed = dict(batch, images=batch["images"].flip(-1))
+    b = model.rollout(changed)["tl_presence_logit"]
+    assert not torch.allclose(a, b)  # placeholders are identical; their states are not
+
+
+def test_camera_less_mode_never_reads_images(batch):
+    torch.manual_seed(0)
+    model = VLA(VLAConfig(vision=VisionConfig(enabled=False))).eval()
+    without = {k: v for k, v in batch.items() if k != "images"}
+    assert torch.equal(model.rollout(batch)["future_delta"], model.rollout(without)["future_delta"])
+    with pytest.raises(KeyError, match="vision.enabled"):
+        VLA().rollout(without)
+
+
+def test_autoregressive_rollout_matches_teacher_forcing_on_its_own_output():
+    torch.manual_seed(0)
+    dec = ActionDecoder(DecoderConfig(), memory_dim=16).eval()
+    memory, v0 = torch.randn(2, 4, 16), torch.tensor([3.0, 8.0])
+    rolled = dec.rollout(memory, v0)
+    forced = dec(memory, rolled, v0)["delta"]
+    assert torch.allclose(forced, rolled, atol=1e-5)
+
+
+def test_tower_loads_from_a_local_save_pretrained_directory(tmp_path):
+    torch.manual_seed(0)
+    config = AutoConfig.for_model("qwen3", **_tiny_qwen3())
+    original = AutoModel.from_config(config)
+    original.save_pretrained(tmp_path / "llm")
+    loaded = build_tower(TowerConfig(pretrained_path=str(tmp_path / "llm"), train_mode="full"))
+    for (n1, p1), (n2, p2) in zip(original.state_dict().items(), loaded.state_dict().items()):
+        assert n1 == n2 and torch.equal(p1, p2)
+    x = torch.randn(1, 7, 64)
+    assert torch.allclose(original(inputs_embeds=x).last_hidden_state, loaded(inputs_embeds=x).last_hidden_state)
+
+
+def test_vision_tower_loads_from_a_full_siglip_directory(tmp_path):
+    from transformers import SiglipConfig, SiglipModel
+
+    cfg = SiglipConfig(vision_config=VisionConfig().tower.config,
+                       text_config={"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1,
+                                    "num_attention_heads": 2, "vocab_size": 50})
+    SiglipModel(cfg).save_pretrained(tmp_path / "siglip")
+    tower = build_tower(TowerConfig(pretrained_path=str(tmp_path / "siglip"), train_mode="frozen",
+                                    lora_targets=["q_proj"]), vision=True)
+    out = tower(pixel_values=torch.randn(2, 3, 64, 128), interpolate_pos_encoding=True).last_hidden_state
+    assert out.shape == (2, 32, 64)
+    assert not any(p.requires_grad for p in tower.parameters())
+
+
+def test_missing_pretrained_path_names_the_path(tmp_path):
+    missing = tmp_path / "no_such_model"
+    with pytest.raises(FileNotFoundError, match="no_such_model"):
+        build_tower(TowerConfig(pretrained_path=str(missing)))
+
+
+def test_train_modes():
+    lora = build_tower(TowerConfig(config=_tiny_qwen3(), train_mode="lora", lora=LoraSettings(rank=4)))
+    trainable = [n for n, p in lora.named_parameters() if p.requires_grad]
+    assert trainable and all("lora_" in n for n in trainable)
+    assert {n.split(".")[-4] for n in trainable} == {"q_proj", "k_proj", "v_proj", "o_proj"}
+    full = build_tower(TowerConfig(config=_tiny_qwen3(), train_mode="full"))
+    frozen = [n for n, p in full.named_parameters() if not p.requires_grad]
+    assert frozen == ["embed_tokens.weight"]  # fed inputs_embeds: the token table is never used
+    with pytest.raises(ValueError, match="train_mode"):
+        build_tower(TowerConfig(config=_tiny_qwen3(), train_mode="half"))
+    vision = VLA(VLAConfig()).vision.tower
+    assert any("lora_" in n for n, p in vision.named_parameters() if p.requires_grad)
+
+
+def test_every_trainable_parameter_gets_a_gradient(batch):
+    # DDP runs without find_unused_parameters: nothing trainable may be left out of the loss.
+    from redlight.losses import LossConfig, total_loss
+
+    for aux in (AuxTaskConfig(), AuxTaskConfig(tl=False, sl=False)):
+        model = VLA(VLAConfig(aux=aux, llm=TowerConfig(config=_tiny_qwen3(), train_mode="full")))
+        total_loss(model(batch), batch, LossConfig(), model.cfg.decoder)["loss"].backward()
+        missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+        assert not missing, missing
