@@ -28,10 +28,10 @@ class PredictionWriter(BasePredictionWriter):
     """Writes every prediction of ``redlight predict`` into one npz (gathered from all ranks).
 
     Args:
-        output_path: the npz to write.
+        output_path: the npz to write; None = ``<trainer.default_root_dir>/predictions.npz``.
     """
 
-    def __init__(self, output_path: str = "predictions.npz"):
+    def __init__(self, output_path: str | None = None):
         super().__init__(write_interval="epoch")
         self.output_path = output_path
 
@@ -45,8 +45,10 @@ class PredictionWriter(BasePredictionWriter):
             ids = [i for g in gathered for i in g[0]]
             arrays = {k: np.concatenate([g[1][k] for g in gathered]) for k in arrays}
         if trainer.is_global_zero:
+            path = self.output_path or os.path.join(trainer.default_root_dir, "predictions.npz")
             order = np.argsort(np.asarray(ids, dtype=str), kind="stable")
-            save_predictions(self.output_path, [ids[i] for i in order], {k: v[order] for k, v in arrays.items()})
+            save_predictions(path, [ids[i] for i in order], {k: v[order] for k, v in arrays.items()})
+            self.written = path
 
 
 class RunCheckpoint(ModelCheckpoint):

@@ -97,8 +97,44 @@ def _run_calibrate(args) -> int:
     return 0
 
 
-PARSERS = [_data_parser, _calibrate_parser]
-RUNNERS = {"data": _run_data, "calibrate": _run_calibrate}
+def _evaluate_parser(sub) -> None:
+    ev = sub.add_parser("evaluate", help="score a predictions npz on a split (tables + JSON with CIs)")
+    ev.add_argument("--data", required=True, help="dataset directory")
+    ev.add_argument("--split", default="val")
+    ev.add_argument("--predictions", help="predictions npz (sample_id, future_delta, aux outputs)")
+    ev.add_argument("--compare", nargs=2, metavar=("A", "B"), help="paired bootstrap of B - A")
+    ev.add_argument("--out", help="JSON file to write")
+    ev.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples")
+    ev.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+
+
+def _run_evaluate(args) -> int:
+    from redlight.data.shards import atomic_write_json
+    from redlight.evaluate import compare, evaluate, format_comparison
+    from redlight.metrics.bootstrap import BootstrapConfig
+    from redlight.metrics.results import json_safe
+    from redlight.report.tables import run_tables
+
+    boot = BootstrapConfig(resamples=args.resamples, seed=args.seed)
+    if args.compare:
+        result = compare(args.data, args.split, *args.compare, bootstrap=boot)
+        print(format_comparison(result, *args.compare))
+        payload = {"data": args.data, "split": args.split, "a": args.compare[0], "b": args.compare[1],
+                   "comparison": result}
+    elif args.predictions:
+        result = evaluate(args.data, args.split, args.predictions, bootstrap=boot)
+        print(run_tables(result, f"{args.split}/"))
+        payload = {"data": args.data, "split": args.split, "predictions": args.predictions, "metrics": result}
+    else:
+        raise ValueError("give --predictions FILE or --compare A B")
+    if args.out:
+        atomic_write_json(args.out, json_safe(payload))
+        print(f"wrote {args.out}")
+    return 0
+
+
+PARSERS = [_data_parser, _calibrate_parser, _evaluate_parser]
+RUNNERS = {"data": _run_data, "calibrate": _run_calibrate, "evaluate": _run_evaluate}
 
 
 def build_parser() -> argparse.ArgumentParser:
