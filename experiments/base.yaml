@@ -31,6 +31,8 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
+    # W&B tables (buckets, rules) and BEV overlay images at each validation; inert without W&B.
+    - class_path: redlight.callbacks.WandbDashboard
     # `redlight predict` writes <default_root_dir>/predictions.npz (read by `redlight evaluate`).
     - class_path: redlight.callbacks.PredictionWriter
 model:

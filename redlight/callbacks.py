@@ -59,3 +59,42 @@ class RunCheckpoint(ModelCheckpoint):
         if self.dirpath is None:
             self.dirpath = os.path.join(trainer.default_root_dir, "checkpoints")
         super().setup(trainer, pl_module, stage)
+
+
+class WandbDashboard(L.Callback):
+    """At each validation end: per-bucket and rule tables as ``wandb.Table`` and the BEV overlay image.
+
+    Does nothing unless the trainer logs to W&B (any WandbLogger). Runs on rank 0 only.
+    """
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        from lightning.pytorch.loggers import WandbLogger
+
+        loggers = [lg for lg in trainer.loggers if isinstance(lg, WandbLogger)]
+        results = getattr(pl_module, "last_val_results", None)
+        if not loggers or not results or not trainer.is_global_zero or trainer.sanity_checking:
+            return
+        import wandb
+
+        from redlight.metrics.functional.displacement import BUCKETS
+        from redlight.report.figures import overlay_figure
+
+        buckets = wandb.Table(columns=["slice", "bucket", "ade@5s", "n"])
+        for sl in ("tl", "nontl"):
+            for b in (*BUCKETS, "overall"):
+                key = f"val/bucket/{sl}/{b}/ade@5s"
+                buckets.add_data(sl, b, results.get(key), int(results.get(f"{key}/n", 0)))
+        rules = wandb.Table(columns=["metric", "value", "n"])
+        for name in ("red_overshoot", "green_false_stop", "stopline_vel_err"):
+            key = f"val/rule/{name}"
+            rules.add_data(name, results.get(key), int(results.get(f"{key}/n", 0)))
+        payload = {"val/tables/buckets": buckets, "val/tables/rules": rules}
+        frames = pl_module.qualitative_frames()
+        if frames is not None:
+            import matplotlib.pyplot as plt
+
+            fig = overlay_figure(frames)
+            payload["val/overlays"] = wandb.Image(fig)
+            plt.close(fig)
+        for lg in loggers:
+            lg.experiment.log({**payload, "trainer/global_step": trainer.global_step})

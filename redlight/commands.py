@@ -133,8 +133,65 @@ def _run_evaluate(args) -> int:
     return 0
 
 
-PARSERS = [_data_parser, _calibrate_parser, _evaluate_parser]
-RUNNERS = {"data": _run_data, "calibrate": _run_calibrate, "evaluate": _run_evaluate}
+def _sweep_parser(sub) -> None:
+    sw = sub.add_parser("sweep", help="run a W&B-format sweep YAML locally (resumable), or write SLURM scripts")
+    sw.add_argument("yaml", help="sweep YAML (method: grid)")
+    sw.add_argument("--runs", default="runs", help="parent folder of runs/<sweep>/<run>")
+    sw.add_argument("--dry-run", action="store_true", help="print the fit and test commands only")
+    sw.add_argument("--parallel", type=int, default=1, help="runs at a time")
+    sw.add_argument("--gpus", help="comma-separated GPU ids handed out one per parallel slot")
+    sw.add_argument("--devices", type=int, help="devices per run (multi-GPU DDP)")
+    sw.add_argument("--seeds", help="comma-separated seeds: adds a seed_everything axis to any sweep")
+    sw.add_argument("--only", help="comma-separated run indices (used by SLURM array tasks)")
+    sw.add_argument("--slurm", action="store_true", help="write runs/<sweep>/sweep.sbatch instead of running")
+    sw.add_argument("--slurm-gpus", type=int, default=1, help="GPUs per run per node under SLURM")
+    sw.add_argument("--slurm-nodes", type=int, default=1)
+    sw.add_argument("--slurm-time", default="24:00:00")
+    sw.add_argument("--slurm-partition")
+
+
+def _ints(text):
+    return [int(x) for x in text.split(",") if x.strip()] if text else None
+
+
+def _run_sweep(args) -> int:
+    from pathlib import Path
+
+    from redlight.sweep import dry_run, load_sweep, run_sweep, write_slurm
+
+    sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds))
+    if args.dry_run:
+        dry_run(sweep, args.devices)
+        return 0
+    if args.slurm:
+        script = write_slurm(sweep, Path(args.runs) / sweep.name / "sweep.sbatch", args.slurm_gpus,
+                             args.slurm_nodes, args.slurm_time, args.slurm_partition)
+        print(f"wrote {script}; submit with: sbatch {script}")
+        return 0
+    gpus = args.gpus.split(",") if args.gpus else None
+    return run_sweep(sweep, args.parallel, args.devices, gpus, only=_ints(args.only))
+
+
+def _report_parser(sub) -> None:
+    rp = sub.add_parser("report", help="tables, figures and one HTML page from runs/<sweep>")
+    rp.add_argument("sweep_dir", help="runs/<sweep>")
+    rp.add_argument("--out", help="output folder (default: <sweep_dir>/report)")
+    rp.add_argument("--print", action="store_true", help="also print the Markdown tables")
+
+
+def _run_report(args) -> int:
+    from redlight.report.build import build_report
+
+    md, page, text = build_report(args.sweep_dir, args.out)
+    if args.print:
+        print(text)
+    print(f"wrote {md} and {page}")
+    return 0
+
+
+PARSERS = [_data_parser, _calibrate_parser, _evaluate_parser, _sweep_parser, _report_parser]
+RUNNERS = {"data": _run_data, "calibrate": _run_calibrate, "evaluate": _run_evaluate, "sweep": _run_sweep,
+           "report": _run_report}
 
 
 def build_parser() -> argparse.ArgumentParser:

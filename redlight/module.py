@@ -26,6 +26,10 @@ from redlight.optim import OptimConfig, build_optimizer
 from redlight.reweighting import weighted_masked_mean
 
 
+QUALITATIVE_FRAMES = 6
+"""TL frames kept per evaluation epoch for the BEV overlays (W&B images, the report)."""
+
+
 class NonFiniteError(RuntimeError):
     """A batch or loss is NaN/inf. The message names the step and the sample ids."""
 
@@ -66,6 +70,8 @@ class RedLightModule(L.LightningModule):
         self.val_metrics, self.test_metrics = collections["val"], collections["test"]
         self.skipped_nonfinite = 0
         self.last_test_results: dict | None = None
+        self.last_val_results: dict | None = None
+        self.qualitative: list[dict] = []
 
     # ----- training -------------------------------------------------------------------------------------
     def _check_finite(self, batch: dict, loss: Tensor | None) -> str | None:
@@ -127,8 +133,42 @@ class RedLightModule(L.LightningModule):
 
     # ----- evaluation -------------------------------------------------------------------------------------
     def _eval_step(self, batch: dict, metrics) -> None:
-        out = self.vla.rollout(batch)
-        metrics.update({k: v.float() for k, v in out.items()}, batch)
+        out = {k: v.float() for k, v in self.vla.rollout(batch).items()}
+        metrics.update(out, batch)
+        self._keep_qualitative(out, batch)
+
+    def _keep_qualitative(self, out: dict, batch: dict) -> None:
+        """Keep the first ``QUALITATIVE_FRAMES`` TL frames with a capped stop line, for BEV overlays."""
+        room = QUALITATIVE_FRAMES - sum(len(f["sample_id"]) for f in self.qualitative)
+        if room <= 0:
+            return
+        capped = capped_stop_line(batch["stop_line_present"], batch["stop_line_rho"], self.loss_config.targets)
+        pick = ((batch["tl_state"] != 0) & capped).nonzero().flatten()[:room]
+        if len(pick) == 0:
+            return
+        idx = pick.tolist()
+        frame = {"sample_id": np.asarray([batch["sample_id"][i] for i in idx]),
+                 "gt_delta": batch["future_delta"][pick], "pred_delta": out["future_delta"][pick],
+                 "future_mask": batch["future_mask"][pick], "v0": batch["v0"][pick],
+                 "tl_state": batch["tl_state"][pick], "stop_line_rho": batch["stop_line_rho"][pick],
+                 "stop_line_sincos": batch["stop_line_sincos"][pick], "stop_line_capped": capped[pick]}
+        if "tl_presence_logit" in out:
+            frame["pred_tl_present"] = torch.sigmoid(out["tl_presence_logit"][pick])
+            frame["pred_tl_red"] = torch.sigmoid(out["tl_color_logit"][pick])
+        self.qualitative.append({k: v if isinstance(v, np.ndarray) else v.detach().cpu().numpy()
+                                 for k, v in frame.items()})
+
+    def qualitative_frames(self) -> dict[str, np.ndarray] | None:
+        """The kept overlay frames, stacked; None if there are none."""
+        if not self.qualitative:
+            return None
+        return {k: np.concatenate([f[k] for f in self.qualitative]) for k in self.qualitative[0]}
+
+    def on_validation_epoch_start(self) -> None:
+        self.qualitative = []
+
+    def on_test_epoch_start(self) -> None:
+        self.qualitative = []
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, self.val_metrics)
@@ -143,7 +183,8 @@ class RedLightModule(L.LightningModule):
         return results
 
     def on_validation_epoch_end(self) -> None:
-        self._log_collection(self.val_metrics)
+        results = self._log_collection(self.val_metrics)
+        self.last_val_results = {k: float(v) for k, v in results.items()}
         self.val_metrics.reset()
 
     def on_test_epoch_end(self) -> None:
@@ -157,6 +198,12 @@ class RedLightModule(L.LightningModule):
                 path = str(Path(self.trainer.log_dir) / "test_metrics.json")
             if path:
                 atomic_write_json(path, json_safe(self.last_test_results))
+                frames = self.qualitative_frames()
+                if frames is not None:
+                    qual = Path(path).with_name("qualitative.npz")
+                    tmp = qual.with_name(".qualitative.tmp.npz")
+                    np.savez(tmp, **frames)
+                    tmp.replace(qual)
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         out = self.vla.rollout(batch)

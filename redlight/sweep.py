@@ -1,0 +1,348 @@
+"""``redlight sweep``: expand a W&B-format sweep YAML and run it locally, resumably, or write SLURM scripts.
+
+The same YAML runs under ``wandb sweep`` + ``wandb agent`` (its ``command`` uses ``${env}``/``${args}``) and
+here, with no server: every grid combination becomes one run folder ``runs/<sweep>/<run-name>/`` holding
+``run.json`` (command, parameters, status), ``fit.log``/``test.log``, the resolved config, checkpoints and
+``metrics.json`` (test on the best checkpoint, with CIs). A run with ``metrics.json`` is finished and skipped;
+one with ``checkpoints/last.ckpt`` resumes from it; a failed run is listed at the end with its log path and
+the sweep exits non-zero. SIGTERM stops the children, keeps finished runs, and a rerun picks up the rest.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from redlight.data.shards import atomic_write_json
+
+SHORT_NAMES = {
+    "model.loss.reweighting.w_max": "wmax",
+    "model.loss.reweighting.weighters": "br",
+    "model.loss.reweighting.dccl.sustained_accel": "sus",
+    "model.loss.reweighting.dccl.hard_brake_accel": "hb",
+    "model.loss.reweighting.accl.hard_accel": "ha",
+    "model.vla.aux.tl": "tl",
+    "model.vla.aux.sl": "sl",
+    "model.vla.aux.n_tl": "ntl",
+    "model.vla.aux.n_sl": "nsl",
+    "model.loss.aux.tl_presence": "ltlp",
+    "model.loss.aux.tl_color": "ltlc",
+    "model.loss.aux.sl_presence": "lslp",
+    "model.loss.aux.sl_distance": "lsld",
+    "data.init_args.train_fraction": "frac",
+    "seed_everything": "seed",
+}
+"""Short labels of common keys in run names; other keys use their last dotted component."""
+
+
+class SweepError(ValueError):
+    """A sweep YAML is malformed; the message names the file and the key."""
+
+
+@dataclass
+class Run:
+    """One grid point: its name, parameters and folder."""
+
+    name: str
+    params: dict
+    folder: Path
+    condition: str
+
+    @property
+    def finished(self) -> bool:
+        return (self.folder / "metrics.json").is_file()
+
+    @property
+    def last_checkpoint(self) -> Path:
+        return self.folder / "checkpoints" / "last.ckpt"
+
+    @property
+    def best_checkpoint(self) -> Path:
+        return self.folder / "checkpoints" / "best.ckpt"
+
+
+@dataclass
+class Sweep:
+    name: str
+    path: Path
+    command: list[str]
+    parameters: dict[str, list]
+    runs: list[Run] = field(default_factory=list)
+
+
+def _value_label(value) -> str:
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, (list, tuple)):
+        return "+".join(str(v) for v in value) if value else "none"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def run_name(params: dict) -> str:
+    """e.g. ``full-wmax15-seed0``: the condition file's stem first, then short key labels."""
+    parts = []
+    for key, value in params.items():
+        if key == "config":
+            parts.insert(0, Path(str(value)).stem)
+        else:
+            label = SHORT_NAMES.get(key, key.split(".")[-1])
+            parts.append(f"{label}{_value_label(value)}")
+    return "-".join(parts).replace("/", "_") or "run"
+
+
+def format_arg(key: str, value) -> str:
+    """``--key=value`` as W&B's ``${args}`` writes it (lists and bools in YAML form jsonargparse reads)."""
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, (list, tuple, dict)):
+        text = json.dumps(value)
+    else:
+        text = str(value)
+    return f"--{key}={text}"
+
+
+def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int] | None = None) -> Sweep:
+    """Parse and expand a sweep YAML. ``seeds`` adds (or replaces) a ``seed_everything`` axis."""
+    path = Path(path)
+    try:
+        spec = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise SweepError(f"{path}: cannot read sweep YAML ({err})") from err
+    if not isinstance(spec, dict):
+        raise SweepError(f"{path}: a sweep YAML is a mapping")
+    if spec.get("method") != "grid":
+        raise SweepError(f"{path}: method must be 'grid' (got {spec.get('method')!r})")
+    command = spec.get("command")
+    if not isinstance(command, list) or "${args}" not in command:
+        raise SweepError(f"{path}: 'command' must be a list containing '${{args}}'")
+    params = spec.get("parameters")
+    if not isinstance(params, dict) or not params:
+        raise SweepError(f"{path}: 'parameters' must be a non-empty mapping")
+    axes: dict[str, list] = {}
+    for key, body in params.items():
+        if isinstance(body, dict) and "values" in body and isinstance(body["values"], list) and body["values"]:
+            axes[key] = body["values"]
+        elif isinstance(body, dict) and "value" in body:
+            axes[key] = [body["value"]]
+        else:
+            raise SweepError(f"{path}: parameters.{key} needs 'values: [...]' (or 'value') for a grid")
+    if seeds is not None:
+        axes["seed_everything"] = list(seeds)
+    name = str(spec.get("name") or path.stem)
+    sweep = Sweep(name=name, path=path, command=[str(c) for c in command], parameters=axes)
+    root = Path(runs_root) / name
+    keys = list(axes)
+    seen = set()
+    for combo in itertools.product(*(axes[k] for k in keys)):
+        p = dict(zip(keys, combo))
+        rn = run_name(p)
+        if rn in seen:
+            raise SweepError(f"{path}: two grid points share the run name {rn!r}")
+        seen.add(rn)
+        condition = Path(str(p["config"])).stem if "config" in p else name
+        sweep.runs.append(Run(name=rn, params=p, folder=root / rn, condition=condition))
+    return sweep
+
+
+def base_command(sweep: Sweep, run: Run) -> list[str]:
+    """The YAML's command with ``${env}`` dropped, ``redlight`` bound to this interpreter, ``${args}`` filled."""
+    out: list[str] = []
+    for part in sweep.command:
+        if part in ("${env}", "${interpreter}"):
+            continue
+        if part == "${program}":
+            continue
+        if part == "${args}" or part == "${args_no_hyphens}":
+            out += [format_arg(k, v) for k, v in run.params.items()]
+        elif part == "redlight" and not out:
+            out += [sys.executable, "-m", "redlight"]
+        else:
+            out.append(part)
+    return out
+
+
+def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None) -> list[str]:
+    """The fit or test command of a run, with its folder, logger fields and checkpoint wired in."""
+    cmd = base_command(sweep, run)
+    if "fit" not in cmd:
+        raise SweepError(f"{sweep.path}: the command must run 'redlight fit'")
+    cmd[cmd.index("fit")] = stage
+    folder = str(run.folder)
+    cmd += [f"--trainer.default_root_dir={folder}",
+            f"--trainer.logger.init_args.save_dir={folder}",
+            f"--trainer.logger.init_args.group={sweep.name}",
+            f"--trainer.logger.init_args.job_type={run.condition}",
+            f"--trainer.logger.init_args.name={run.name}" + ("" if stage == "fit" else f"-{stage}"),
+            f"--trainer.logger.init_args.tags={json.dumps([sweep.name, run.condition])}"]
+    if devices:
+        cmd += [f"--trainer.devices={devices}", "--trainer.strategy=ddp"]
+    if stage == "fit":
+        if run.last_checkpoint.is_file():
+            cmd.append(f"--ckpt_path={run.last_checkpoint}")
+    else:
+        ckpt = run.best_checkpoint if run.best_checkpoint.is_file() else run.last_checkpoint
+        cmd += [f"--ckpt_path={ckpt}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
+    return cmd
+
+
+def _write_status(run: Run, status: str, **extra) -> None:
+    if os.environ.get("SLURM_PROCID", "0") != "0":
+        return  # under srun with several tasks only the first writes
+    info = {"name": run.name, "condition": run.condition, "params": run.params, "status": status,
+            "updated": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
+    atomic_write_json(run.folder / "run.json", info)
+
+
+class _Stop(Exception):
+    pass
+
+
+def _run_stage(cmd: list[str], log: Path, env: dict, children: list) -> int:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as fh:
+        fh.write(f"\n$ {shlex.join(cmd)}\n")
+        fh.flush()
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        children.append(proc)
+        try:
+            return proc.wait()
+        finally:
+            children.remove(proc)
+
+
+def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children: list, stopping) -> str:
+    """Fit (resuming if possible), then test on the best checkpoint. Returns the final status."""
+    if run.finished:
+        return "finished"
+    run.folder.mkdir(parents=True, exist_ok=True)
+    fit_cmd = stage_command(sweep, run, "fit", devices)
+    _write_status(run, "running", fit_command=fit_cmd)
+    code = _run_stage(fit_cmd, run.folder / "fit.log", env, children)
+    if stopping():
+        _write_status(run, "interrupted")
+        return "interrupted"
+    if code != 0:
+        _write_status(run, "failed", stage="fit", returncode=code, log=str(run.folder / "fit.log"))
+        return "failed"
+    test_cmd = stage_command(sweep, run, "test", devices)
+    code = _run_stage(test_cmd, run.folder / "test.log", env, children)
+    if stopping():
+        _write_status(run, "interrupted")
+        return "interrupted"
+    if code != 0 or not run.finished:
+        _write_status(run, "failed", stage="test", returncode=code, log=str(run.folder / "test.log"))
+        return "failed"
+    _write_status(run, "finished", fit_command=fit_cmd, test_command=test_cmd)
+    return "finished"
+
+
+def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus: list[str] | None = None,
+              only: list[int] | None = None, out=sys.stdout) -> int:
+    """Run (or resume) every run of the sweep; returns the exit code (non-zero if any run failed)."""
+    runs = [r for i, r in enumerate(sweep.runs) if only is None or i in only]
+    children: list[subprocess.Popen] = []
+    state = {"stop": False}
+
+    def on_term(signum, frame):
+        state["stop"] = True
+        for proc in list(children):
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    results: dict[str, str] = {}
+    try:
+        pending = [r for r in runs if not r.finished]
+        for r in runs:
+            if r.finished:
+                results[r.name] = "finished"
+                print(f"[skip] {r.name}: finished", file=out, flush=True)
+        active: list = []
+        import threading
+
+        lock = threading.Lock()
+
+        def worker(run: Run, slot: int):
+            env = dict(os.environ)
+            if gpus:
+                env["CUDA_VISIBLE_DEVICES"] = gpus[slot % len(gpus)]
+            status = execute_run(sweep, run, devices, env, children, lambda: state["stop"])
+            with lock:
+                results[run.name] = status
+                print(f"[{status}] {run.name}", file=out, flush=True)
+
+        slots = list(range(max(1, parallel)))
+        while pending and not state["stop"]:
+            while pending and len(active) < len(slots) and not state["stop"]:
+                run = pending.pop(0)
+                used = {s for _, s in active}
+                slot = next(s for s in slots if s not in used)
+                print(f"[start] {run.name}", file=out, flush=True)
+                t = threading.Thread(target=worker, args=(run, slot), daemon=True)
+                t.start()
+                active.append((t, slot))
+            time.sleep(0.2)
+            active = [(t, s) for t, s in active if t.is_alive()]
+        for t, _ in active:
+            t.join()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    failed = [r for r in runs if results.get(r.name) == "failed"]
+    if state["stop"]:
+        print("sweep interrupted by SIGTERM: finished runs are kept; rerun to continue", file=out, flush=True)
+        return 143
+    if failed:
+        print("failed runs:", file=out)
+        for r in failed:
+            info = json.loads((r.folder / "run.json").read_text())
+            print(f"  {r.name}: {info.get('stage')} exited {info.get('returncode')}; log {info.get('log')}", file=out)
+        return 1
+    print(f"sweep {sweep.name}: {len(runs)} runs finished under {sweep.runs[0].folder.parent}", file=out)
+    return 0
+
+
+def dry_run(sweep: Sweep, devices: int | None = None, out=sys.stdout) -> None:
+    for run in sweep.runs:
+        state = "finished" if run.finished else ("resume" if run.last_checkpoint.is_file() else "new")
+        print(f"# {run.name} ({state})", file=out)
+        print(shlex.join(stage_command(sweep, run, "fit", devices)), file=out)
+        print(shlex.join(stage_command(sweep, run, "test", devices)), file=out)
+
+
+def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 1, time_limit: str = "24:00:00",
+                partition: str | None = None, extra: list[str] | None = None) -> Path:
+    """An sbatch array script: task i runs ``redlight sweep YAML --only i`` (same resume logic), one DDP
+    run over ``nodes`` x ``gpus_per_run`` GPUs, ranks started by srun (Lightning reads SLURM's variables)."""
+    n = len(sweep.runs)
+    lines = ["#!/bin/bash", f"#SBATCH --job-name=redlight-{sweep.name}", f"#SBATCH --array=0-{n - 1}",
+             f"#SBATCH --nodes={nodes}", f"#SBATCH --ntasks-per-node={gpus_per_run}",
+             f"#SBATCH --gpus-per-node={gpus_per_run}", "#SBATCH --cpus-per-task=8", f"#SBATCH --time={time_limit}",
+             f"#SBATCH --output={sweep.runs[0].folder.parent}/slurm-%A_%a.out", "#SBATCH --signal=SIGTERM@120"]
+    if partition:
+        lines.append(f"#SBATCH --partition={partition}")
+    lines += [f"#SBATCH {e}" for e in extra or []]
+    devices = gpus_per_run if gpus_per_run > 1 or nodes > 1 else None
+    cmd = [sys.executable, "-m", "redlight", "sweep", str(sweep.path), "--runs",
+           str(sweep.runs[0].folder.parent.parent), "--only", "${SLURM_ARRAY_TASK_ID}"]
+    if devices:
+        cmd += ["--devices", str(devices)]
+    lines += ["set -euo pipefail", f"cd {shlex.quote(os.getcwd())}",
+              "srun " + " ".join(c if c.startswith("${") else shlex.quote(c) for c in cmd), ""]
+    script.parent.mkdir(parents=True, exist_ok=True)
+    script.write_text("\n".join(lines))
+    script.chmod(0o755)
+    return script

@@ -1,0 +1,134 @@
+"""Sweeps: every shipped YAML expands, names say what runs are, the runner resumes, SIGTERM loses nothing."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from redlight.sweep import SweepError, format_arg, load_sweep, run_name, stage_command, write_slurm
+
+ROOT = Path(__file__).resolve().parents[1]
+SWEEPS = sorted((ROOT / "sweeps").glob("*.yaml"))
+EXPECTED_RUNS = {"2x2": 4, "toggles_4x4": 16, "w_max": 6, "triggers": 27, "aux_lambda": 9, "rule_tokens": 9,
+                 "data_scaling": 5}
+
+
+@pytest.mark.parametrize("path", SWEEPS, ids=[p.stem for p in SWEEPS])
+def test_every_shipped_sweep_expands_into_parseable_commands(path, capsys):
+    from redlight.cli import lightning_cli
+
+    sweep = load_sweep(path, "runs")
+    assert len(sweep.runs) == EXPECTED_RUNS[sweep.name]
+    spec = yaml.safe_load(path.read_text())
+    assert spec["method"] == "grid" and "${args}" in spec["command"] and spec["command"][0] == "${env}"
+    cmd = stage_command(sweep, sweep.runs[-1], "fit")
+    os.chdir(ROOT)
+    with pytest.raises(SystemExit) as exit_info:  # the LightningCLI accepts every key the sweep sets
+        lightning_cli(cmd[cmd.index("fit"):] + ["--print_config"])
+    assert exit_info.value.code in (0, None)
+    capsys.readouterr()
+
+
+def test_run_names_say_what_they_are():
+    assert run_name({"config": "experiments/full.yaml", "model.loss.reweighting.w_max": 15.0,
+                     "seed_everything": 0}) == "full-wmax15-seed0"
+    assert run_name({"model.loss.reweighting.weighters": [], "model.vla.aux.tl": True}) == "brnone-tlon"
+    assert format_arg("model.loss.reweighting.weighters", ["dccl"]) == '--model.loss.reweighting.weighters=["dccl"]'
+    names = [r.name for r in load_sweep(ROOT / "sweeps" / "2x2.yaml", "runs", seeds=[0, 1]).runs]
+    assert names == [f"{c}-seed{s}" for c in ("baseline", "br", "aux", "full") for s in (0, 1)]
+
+
+def test_bad_sweep_yaml_names_the_problem(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("method: random\nparameters: {a: {values: [1]}}\ncommand: [redlight, fit]\n")
+    with pytest.raises(SweepError, match="method must be 'grid'"):
+        load_sweep(bad)
+    bad.write_text("method: grid\nparameters: {a: {min: 1, max: 2}}\ncommand:\n  - redlight\n  - fit\n  - ${args}\n")
+    with pytest.raises(SweepError, match="parameters.a"):
+        load_sweep(bad)
+
+
+def test_slurm_script_is_an_array_over_the_runs(tmp_path):
+    sweep = load_sweep(ROOT / "sweeps" / "w_max.yaml", tmp_path)
+    script = write_slurm(sweep, tmp_path / "w.sbatch", gpus_per_run=4, nodes=2)
+    text = script.read_text()
+    assert "#SBATCH --array=0-5" in text and "--ntasks-per-node=4" in text and "--nodes=2" in text
+    assert "srun" in text and "--only ${SLURM_ARRAY_TASK_ID}" in text and "--devices 4" in text
+
+
+def tiny_sweep(tmp_path, data, conditions=("baseline", "full"), extra=()):
+    spec = {
+        "name": "tiny", "method": "grid",
+        "parameters": {"config": {"values": [str(ROOT / "experiments" / f"{c}.yaml") for c in conditions]}},
+        "command": ["${env}", "redlight", "fit", "--config", str(ROOT / "experiments" / "base.yaml"),
+                    "--config", str(ROOT / "experiments" / "model" / "tiny.yaml"),
+                    "--data", "redlight.data.datamodule.DrivingDataModule", "--data.path", str(data),
+                    "--data.batch_size", "4", "--data.num_workers", "0", "--data.val_max_frames", "200",
+                    "--trainer.max_steps", "4", "--trainer.val_check_interval", "2",
+                    "--trainer.enable_progress_bar", "false", *extra, "${args}"],
+    }
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def sweep_cmd(path, runs):
+    return [sys.executable, "-m", "redlight", "sweep", str(path), "--runs", str(runs)]
+
+
+def test_sigterm_keeps_finished_runs_and_a_rerun_duplicates_none(tiny_dataset, tmp_path):
+    path, runs = tiny_sweep(tmp_path, tiny_dataset), tmp_path / "runs"
+    first, second = runs / "tiny" / "baseline", runs / "tiny" / "full"
+    proc = subprocess.Popen(sweep_cmd(path, runs), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 240
+    while not (first / "metrics.json").is_file():
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "first run did not finish"
+        time.sleep(0.5)
+    stamp = (first / "metrics.json").stat().st_mtime_ns
+    time.sleep(1.0)  # let the second run start
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 143, out
+    assert not (second / "metrics.json").is_file()
+    rerun = subprocess.run(sweep_cmd(path, runs), capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    assert "[skip] baseline: finished" in rerun.stdout
+    assert (first / "metrics.json").stat().st_mtime_ns == stamp  # untouched
+    assert (first / "fit.log").read_text().count("\n$ ") == 1  # trained once
+    assert json.loads((second / "run.json").read_text())["status"] == "finished"
+    metrics = json.loads((second / "metrics.json").read_text())
+    assert "test/tl/ade@3s" in metrics and len(metrics["test/tl/ade@3s"]["ci95"]) == 2
+    assert (second / "config.yaml").is_file() and (second / "checkpoints" / "last.ckpt").is_file()
+
+    # The W&B run of a sweep run carries group, job type, the tables and the overlay image.
+    from redlight.report.wandb_offline import logged_keys, run_config
+
+    wandb_runs = sorted((second / "wandb").glob("offline-run-*"))  # fit (interrupted), fit (resumed), test
+    keys = set().union(*(logged_keys(r) for r in wandb_runs))
+    for r in wandb_runs:
+        info = run_config(r)
+        assert info["group"] == "tiny" and info["job_type"] == "full" and "tiny" in info["tags"]
+    assert {"val/tables/buckets", "val/tables/rules", "val/overlays", "val/rule/red_overshoot",
+            "test/rule/red_overshoot"} <= keys
+    assert any(list((r / "files" / "media" / "table").rglob("*.table.json")) for r in wandb_runs)
+
+    # The report from these runs.
+    from redlight.report.build import build_report
+
+    md, page, text = build_report(runs / "tiny")
+    assert "Rule compliance" in text and "Δ" in text and "full" in text
+    assert page.read_text().count("data:image/png;base64,") >= 2  # coverage + overlays inlined
+
+
+def test_failed_runs_are_listed_and_the_sweep_exits_non_zero(tiny_dataset, tmp_path):
+    path = tiny_sweep(tmp_path, tiny_dataset, conditions=("baseline",), extra=("--data.path=/nonexistent/dir",))
+    result = subprocess.run(sweep_cmd(path, tmp_path / "runs"), capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1
+    assert "failed runs:" in result.stdout and "fit.log" in result.stdout
