@@ -1,0 +1,41 @@
+"""Data: generation time of the default-size dataset and the loader's rate.
+
+Generation is timed on ``--sequences`` (default 2,000) with 2 workers; the loader rate is samples/s of the
+training DataLoader (batch 32) including decoding and collation."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+
+from common import bench_dataset, write_result
+
+
+def main(sequences: int = 2000) -> dict:
+    from redlight.data.datamodule import DrivingDataModule
+    from redlight.data.synthetic.generate import generate_dataset
+
+    tmp = tempfile.mkdtemp()
+    try:
+        t = time.perf_counter()
+        generate_dataset(f"{tmp}/d", sequences=sequences, seed=5, workers=2, progress=False)
+        gen_s = time.perf_counter() - t
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    dm = DrivingDataModule(str(bench_dataset()), batch_size=32, num_workers=0)
+    loader = dm.train_dataloader()
+    t, n = time.perf_counter(), 0
+    for _ in range(3):
+        for batch in loader:
+            n += len(batch["sample_id"])
+    rate = n / (time.perf_counter() - t)
+    return write_result("data", {"sequences": sequences, "generate_seconds": round(gen_s, 2),
+                                 "generate_under_2_min": gen_s < 120, "loader_samples_per_s": round(rate, 1)})
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--sequences", type=int, default=2000)
+    main(parser.parse_args().sequences)

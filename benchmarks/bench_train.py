@@ -1,0 +1,132 @@
+"""Training cost ratios on the tiny config, batch 32, one process:
+
+- Full vs Baseline step time (target <= 1.05x);
+- a Lightning step vs a plain torch loop on the same model and batches (target <= 1.10x);
+- loader rate vs training consumption (target >= 5x);
+- peak RSS of a tiny ``redlight fit`` run (reported).
+"""
+
+from __future__ import annotations
+
+import resource
+import subprocess
+import sys
+import time
+
+import torch
+from common import ROOT, bench_dataset, timeit, tiny_config, write_result
+
+
+def _batches(n: int, batch_size: int = 32):
+    from redlight.data.datamodule import DrivingDataModule
+
+    loader = DrivingDataModule(str(bench_dataset()), batch_size=batch_size).train_dataloader()
+    out = []
+    while len(out) < n:
+        for b in loader:
+            out.append(b)
+            if len(out) == n:
+                break
+    return out
+
+
+def _step_fn(full: bool, batches):
+    from redlight.losses import LossConfig, total_loss
+    from redlight.model.vla import VLA
+    from redlight.reweighting import ReweightingConfig
+
+    torch.manual_seed(0)
+    model = VLA(tiny_config(full))
+    cfg = LossConfig(reweighting=ReweightingConfig(weighters=["dccl", "accl"] if full else []))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    state = {"i": 0}
+
+    def step():
+        batch = batches[state["i"] % len(batches)]
+        state["i"] += 1
+        opt.zero_grad(set_to_none=True)
+        total_loss(model(batch), batch, cfg, model.cfg.decoder)["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+
+    return step
+
+
+class _StepTimer:
+    def __init__(self):
+        import lightning as L
+
+        class Timer(L.Callback):
+            def __init__(self):
+                self.stamps = []
+
+            def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+                self.stamps.append(time.perf_counter())
+
+        self.callback = Timer()
+
+
+def _lightning_step_seconds(batches, steps: int) -> float:
+    import lightning as L
+    from torch.utils.data import DataLoader
+
+    from redlight.module import RedLightModule
+    from redlight.optim import OptimConfig
+
+    timer = _StepTimer().callback
+    module = RedLightModule(vla=tiny_config(True), optim=OptimConfig(warmup_steps=1))
+    loader = DataLoader(batches, batch_size=None, shuffle=False)
+    trainer = L.Trainer(max_steps=steps, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, limit_val_batches=0, gradient_clip_val=1.0,
+                        callbacks=[timer], accelerator="cpu", devices=1)
+    trainer.fit(module, train_dataloaders=loader)
+    gaps = [b - a for a, b in zip(timer.stamps[2:], timer.stamps[3:])]
+    return sorted(gaps)[len(gaps) // 2]
+
+
+def _peak_rss_of_fit() -> float:
+    data = bench_dataset()
+    cmd = [sys.executable, "-m", "redlight", "fit", "--config", str(ROOT / "experiments/base.yaml"),
+           "--config", str(ROOT / "experiments/model/tiny.yaml"), "--config", str(ROOT / "experiments/full.yaml"),
+           "--data=redlight.data.datamodule.DrivingDataModule", f"--data.path={data}", "--trainer.max_steps=30",
+           "--trainer.limit_val_batches=0", "--trainer.logger=false", "--trainer.callbacks=[]",
+           "--trainer.enable_checkpointing=false", "--trainer.enable_progress_bar=false",
+           f"--trainer.default_root_dir={ROOT / 'benchmarks/.cache/fit'}"]
+    subprocess.run(cmd, check=True, capture_output=True)
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+
+
+def main(steps: int = 20) -> dict:
+    batches = _batches(8)
+    full, base = _step_fn(True, batches), _step_fn(False, batches)
+    # Interleave the two so that machine noise hits both alike.
+    t_full, t_base = [], []
+    for _ in range(3):
+        t_full.append(timeit(full, repeat=5))
+        t_base.append(timeit(base, repeat=5))
+    t_full, t_base = min(t_full), min(t_base)
+    plain = timeit(full, repeat=steps)
+    lightning = _lightning_step_seconds(batches, steps + 4)
+    from redlight.data.datamodule import DrivingDataModule
+
+    loader = DrivingDataModule(str(bench_dataset()), batch_size=32).train_dataloader()
+    t, n = time.perf_counter(), 0
+    for _ in range(2):
+        for b in loader:
+            n += len(b["sample_id"])
+    loader_rate = n / (time.perf_counter() - t)
+    train_rate = 32 / t_full
+    return write_result("train", {
+        "batch_size": 32,
+        "full_step_ms": round(1e3 * t_full, 1), "baseline_step_ms": round(1e3 * t_base, 1),
+        "full_over_baseline": round(t_full / t_base, 3),
+        "plain_loop_step_ms": round(1e3 * plain, 1), "lightning_step_ms": round(1e3 * lightning, 1),
+        "lightning_over_plain": round(lightning / plain, 3),
+        "loader_samples_per_s": round(loader_rate, 1), "train_samples_per_s": round(train_rate, 1),
+        "loader_over_training": round(loader_rate / train_rate, 2),
+        "peak_rss_mib_tiny_fit": round(_peak_rss_of_fit(), 1),
+    })
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,14 @@
+"""Run every ratio benchmark (``make bench``); results go to benchmarks/results/*.json."""
+
+import bench_data
+import bench_metrics
+import bench_reweighting
+import bench_train
+import gpu_step
+
+if __name__ == "__main__":
+    bench_data.main()
+    bench_reweighting.main()
+    bench_train.main()
+    bench_metrics.main()
+    gpu_step.main()
