@@ -25,7 +25,6 @@ from redlight.model.vla import VLA, VLAConfig
 from redlight.optim import OptimConfig, build_optimizer
 from redlight.reweighting import weighted_masked_mean
 
-
 QUALITATIVE_FRAMES = 6
 """TL frames kept per evaluation epoch for the BEV overlays (W&B images, the report)."""
 

@@ -1,0 +1,60 @@
+"""The report from run folders (fake metrics): tables with Δ vs Baseline, data-scaling and w_max figures,
+and one self-contained HTML page."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from redlight.report.build import build_report, collect_runs
+
+
+def fake_run(root, name, weighters, aux, fraction=1.0, w_max=15.0, ade=1.0, overshoot=0.2):
+    folder = root / name
+    folder.mkdir(parents=True)
+    metrics = {"test/tl/ade@3s": {"value": ade, "n": 100, "ci95": [ade - 0.1, ade + 0.1]},
+               "test/nontl/ade@3s": {"value": ade + 0.5, "n": 300, "ci95": [ade + 0.4, ade + 0.6]},
+               "test/rule/red_overshoot": {"value": overshoot, "n": 50, "ci95": [overshoot - 0.05, overshoot + 0.05]},
+               "test/rule/stopline_vel_err": {"value": 1.0, "n": 80, "ci95": [0.9, 1.1]},
+               "test/bucket/tl/future_decel/ade@5s": {"value": ade * 2, "n": 30, "ci95": [ade * 2 - 0.2, ade * 2 + 0.2]},
+               "test/aux/tl_color_acc": {"value": None, "n": 0, "ci95": [None, None]},
+               "test/coverage/all/dccl": {"value": 0.1, "n": 400, "ci95": [0.09, 0.11]}}
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    (folder / "run.json").write_text(json.dumps({"status": "finished"}))
+    config = {"model": {"loss": {"reweighting": {"weighters": weighters, "w_max": w_max}},
+                        "vla": {"aux": {"tl": aux, "sl": aux}}},
+              "data": {"init_args": {"train_fraction": fraction}}}
+    (folder / "config.yaml").write_text(yaml.safe_dump(config))
+    frames = {"sample_id": np.array(["a", "b"]), "gt_delta": np.full((2, 50, 2), 0.5), "pred_delta": np.full((2, 50, 2), 0.6),
+              "future_mask": np.ones((2, 50), bool), "v0": np.array([5.0, 5.0]), "tl_state": np.array([2, 1]),
+              "stop_line_rho": np.array([10.0, 20.0]), "stop_line_sincos": np.array([[0.0, 1.0], [0.1, 0.995]]),
+              "stop_line_capped": np.array([True, True])}
+    np.savez(folder / "qualitative.npz", **frames)
+
+
+def test_data_scaling_report(tmp_path):
+    for f, ade in ((0.25, 1.6), (0.5, 1.3), (0.75, 1.1), (1.0, 1.0)):
+        fake_run(tmp_path, f"full_f{int(f * 100):03d}-seed0", ["dccl", "accl"], True, fraction=f, ade=ade)
+    fake_run(tmp_path, "baseline_f100-seed0", [], False, ade=1.2, overshoot=0.4)
+    md, page, text = build_report(tmp_path)
+    assert "Δ -0.200" in text  # full at 1.0 vs baseline: 1.0 - 1.2
+    assert "n/a (n=0)" in text
+    assert (tmp_path / "report" / "data_scaling.png").is_file() and (tmp_path / "report" / "coverage.png").is_file()
+    assert "![data scaling](data_scaling.png)" in text and "w_max.png" not in text
+    html = page.read_text()
+    assert html.count("data:image/png;base64,") == 2 + 5 and "<table>" in html and "src=\"data_scaling" not in html
+
+
+def test_w_max_curve_and_run_selection(tmp_path):
+    for w in (1.0, 5.0, 15.0):
+        fake_run(tmp_path, f"full-wmax{w:g}-seed0", ["dccl", "accl"], True, w_max=w, ade=1.0 + 0.01 * w)
+    build_report(tmp_path, tmp_path / "out")
+    assert (tmp_path / "out" / "w_max.png").is_file()
+    runs = collect_runs(tmp_path)
+    assert [r.w_max for r in runs] and all(r.is_full for r in runs)
+
+
+def test_missing_sweep_folder_is_an_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such sweep folder"):
+        build_report(tmp_path / "nope")
