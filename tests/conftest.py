@@ -18,7 +18,6 @@ def hermetic_environment(monkeypatch):
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
-    monkeypatch.setenv("HOME", os.environ.get("HOME", "/tmp"))
     yield
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()

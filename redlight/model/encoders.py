@@ -129,9 +129,3 @@ class RouteEncoder(nn.Module):
 
     def forward(self, route: Tensor, goal: Tensor) -> Tensor:
         return torch.cat([self.route(route), self.goal(goal.float() / DISTANCE_SCALE)[:, None]], dim=1)
-
-
-def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
-    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
-
-
