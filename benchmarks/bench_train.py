@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -96,17 +97,27 @@ def _peak_rss_of_fit() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
 
 
-def main(steps: int = 20) -> dict:
+def main(steps: int = 40, rounds: int = 5) -> dict:
     batches = _batches(8)
     full, base = _step_fn(True, batches), _step_fn(False, batches)
-    # Interleave the two so that machine noise hits both alike.
-    t_full, t_base = [], []
+    # Interleave the two, several rounds, and keep each one's best median: machine noise (about 10% here)
+    # hits both alike and drops out of the ratio.
+    plain, lightning = [], []
     for _ in range(3):
-        t_full.append(timeit(full, repeat=5))
-        t_base.append(timeit(base, repeat=5))
-    t_full, t_base = min(t_full), min(t_base)
-    plain = timeit(full, repeat=steps)
-    lightning = _lightning_step_seconds(batches, steps + 4)
+        full(), base()  # warm-up
+    t_full, t_base = [], []
+    for _ in range(rounds * 12):  # alternate single steps: slow drifts of the machine cancel pairwise
+        t = time.perf_counter()
+        full()
+        t_full.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        base()
+        t_base.append(time.perf_counter() - t)
+    for _ in range(2):
+        plain.append(timeit(full, repeat=steps))
+        lightning.append(_lightning_step_seconds(batches, steps + 4))
+    t_full, t_base = statistics.median(t_full), statistics.median(t_base)
+    plain, lightning = min(plain), min(lightning)
     from redlight.data.datamodule import DrivingDataModule
 
     loader = DrivingDataModule(str(bench_dataset()), batch_size=32).train_dataloader()

@@ -102,15 +102,21 @@ class RedLightModule(L.LightningModule):
             return None
         bs = batch["future_delta"].shape[0]
         weights = losses.pop("weights")
-        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=bs, sync_dist=True,
-                      prog_bar=False)
         self.log("train/loss_step", losses["loss"].detach(), batch_size=bs, prog_bar=True)
-        self.log_dict({
-            "train/weight_mean": weights.mean(), "train/weight_max": weights.max(),
-            "train/weight_frac_gt1": (weights > 1).float().mean(),
-        }, batch_size=bs, sync_dist=True)
-        self.log_dict(self._head_accuracies(out, batch, "train"), batch_size=bs, sync_dist=True)
+        if self._logging_step():
+            # Components, weight statistics and head accuracies only on the steps the logger writes: each
+            # self.log costs about 0.7 ms, which is 15% of a tiny-model step when done every step.
+            logs = {f"train/{k}": v.detach() for k, v in losses.items()}
+            logs.update({"train/weight_mean": weights.mean(), "train/weight_max": weights.max(),
+                         "train/weight_frac_gt1": (weights > 1).float().mean()})
+            logs.update(self._head_accuracies(out, batch, "train"))
+            self.log_dict(logs, batch_size=bs, sync_dist=True)
         return losses["loss"]
+
+    def _logging_step(self) -> bool:
+        """Whether the logger writes this step (the same answer on every rank, so collectives stay paired)."""
+        connector = getattr(self.trainer, "_logger_connector", None)
+        return bool(getattr(connector, "should_update_logs", True)) or self.trainer.fast_dev_run
 
     def _head_accuracies(self, out: dict, batch: dict, stage: str) -> dict[str, Tensor]:
         """Batch accuracies of the rule heads. Each is a global masked mean (``weighted_masked_mean`` all-reduces

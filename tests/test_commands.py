@@ -28,7 +28,8 @@ def test_data_synth_and_stats(tmp_path, capsys):
 
 def test_calibration_rule_and_file(tiny_dataset, tmp_path, capsys):
     assert calibrated_weight(0.01, 0.5, 15.0) == pytest.approx(10.0)
-    assert calibrated_weight(0.0001, 0.5, 15.0) == 15.0 and calibrated_weight(0.9, 0.5, 15.0) == pytest.approx(1.054, abs=1e-3)
+    assert calibrated_weight(0.0001, 0.5, 15.0) == 15.0
+    assert calibrated_weight(0.9, 0.5, 15.0) == pytest.approx(1.054, abs=1e-3)
     assert calibrated_weight(0.0, 0.5, 15.0) == 15.0
     out = tmp_path / "cal.yaml"
     assert run_project_verb(["calibrate", "--data", str(tiny_dataset), "--out", str(out)]) == 0

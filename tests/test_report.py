@@ -17,7 +17,8 @@ def fake_run(root, name, weighters, aux, fraction=1.0, w_max=15.0, ade=1.0, over
                "test/nontl/ade@3s": {"value": ade + 0.5, "n": 300, "ci95": [ade + 0.4, ade + 0.6]},
                "test/rule/red_overshoot": {"value": overshoot, "n": 50, "ci95": [overshoot - 0.05, overshoot + 0.05]},
                "test/rule/stopline_vel_err": {"value": 1.0, "n": 80, "ci95": [0.9, 1.1]},
-               "test/bucket/tl/future_decel/ade@5s": {"value": ade * 2, "n": 30, "ci95": [ade * 2 - 0.2, ade * 2 + 0.2]},
+               "test/bucket/tl/future_decel/ade@5s": {"value": ade * 2, "n": 30,
+                                                      "ci95": [ade * 2 - 0.2, ade * 2 + 0.2]},
                "test/aux/tl_color_acc": {"value": None, "n": 0, "ci95": [None, None]},
                "test/coverage/all/dccl": {"value": 0.1, "n": 400, "ci95": [0.09, 0.11]}}
     (folder / "metrics.json").write_text(json.dumps(metrics))
@@ -26,7 +27,8 @@ def fake_run(root, name, weighters, aux, fraction=1.0, w_max=15.0, ade=1.0, over
                         "vla": {"aux": {"tl": aux, "sl": aux}}},
               "data": {"init_args": {"train_fraction": fraction}}}
     (folder / "config.yaml").write_text(yaml.safe_dump(config))
-    frames = {"sample_id": np.array(["a", "b"]), "gt_delta": np.full((2, 50, 2), 0.5), "pred_delta": np.full((2, 50, 2), 0.6),
+    frames = {"sample_id": np.array(["a", "b"]), "gt_delta": np.full((2, 50, 2), 0.5),
+              "pred_delta": np.full((2, 50, 2), 0.6),
               "future_mask": np.ones((2, 50), bool), "v0": np.array([5.0, 5.0]), "tl_state": np.array([2, 1]),
               "stop_line_rho": np.array([10.0, 20.0]), "stop_line_sincos": np.array([[0.0, 1.0], [0.1, 0.995]]),
               "stop_line_capped": np.array([True, True])}

@@ -157,6 +157,7 @@ def test_real_logs_camera_less_end_to_end(tmp_path):
     ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
     run("test", *cfg, f"--ckpt_path={ckpt}", f"--model.metrics_path={tmp_path / 'metrics.json'}")
     run("predict", *cfg, f"--ckpt_path={ckpt}")
-    out = run("evaluate", "--data", str(data), "--split", "test", "--predictions", str(tmp_path / "run" / "predictions.npz"))
+    predictions = tmp_path / "run" / "predictions.npz"
+    out = run("evaluate", "--data", str(data), "--split", "test", "--predictions", str(predictions))
     assert "Rule compliance" in out and "Aux agreement" in out and "Scenario-bucketed" in out
     assert "(n=0)" in out  # metrics with no eligible frame say so
