@@ -99,6 +99,7 @@ def test_bad_files_are_named_and_short_scenarios_are_counted(tmp_path):
     for i in range(3):
         (src / f"ok{i}.pkl").write_bytes(pickle.dumps(fixture(10.0)))
     (src / "short.pkl").write_bytes(pickle.dumps(fixture(10.0, steps=12)))
+    (src / "dataset_summary.pkl").write_bytes(pickle.dumps({"index": "of a ScenarioNet database"}))
     summary = convert_directory(src, tmp_path / "out")
     assert summary["skipped_too_short"] == 1 and summary["skipped_files"] == ["short.pkl"]
     assert set(summary["frames"]) == {"train", "val", "test"}
