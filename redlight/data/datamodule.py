@@ -1,0 +1,275 @@
+"""Lightning datamodules over the on-disk format: any dataset directory, or the synthetic world cached by
+config hash.
+
+Training batches are a pure function of (seed, global batch number, rank): ``StepIndexedBatchSampler``
+starts each pass at the trainer's restored step, so a run resumed from any checkpoint, at an epoch boundary
+or mid-epoch, sees exactly the batches an uninterrupted run would (Lightning's own mid-epoch restart does
+not fast-forward a plain DataLoader; this sampler makes it unnecessary). Evaluation shards rows round-robin
+without padding, so metrics gathered across ranks see each frame once. The trainer must run with
+``use_distributed_sampler: false`` (``experiments/base.yaml`` sets it) so Lightning keeps these samplers.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from redlight.data.schema import collate
+from redlight.data.shards import SplitData
+from redlight.data.synthetic.generate import (
+    DEFAULT_SEQUENCES,
+    DEFAULT_TEST_FRACTION,
+    DEFAULT_VAL_FRACTION,
+    config_hash,
+    generate_dataset,
+)
+from redlight.data.synthetic.world import WorldConfig
+
+
+class FrameDataset(Dataset):
+    """Map-style view of a split restricted to ``indices`` (rows of the split)."""
+
+    def __init__(self, data: SplitData, indices: np.ndarray | None = None, drop_images: bool = False):
+        self.data = data
+        self.indices = np.arange(len(data)) if indices is None else np.asarray(indices)
+        self.drop_images = drop_images
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict:
+        sample = self.data.sample(int(self.indices[i]))
+        if self.drop_images:
+            sample.pop("images", None)
+        return sample
+
+
+class StepIndexedBatchSampler(Sampler[list[int]]):
+    """Batches of a seeded, per-epoch permutation, addressed by global batch number.
+
+    Global batch k lies in epoch e = k // n and slot j = k % n (n = batches per epoch, the remainder
+    dropped); rank r of W takes rows [(j·W + r)·B, (j·W + r + 1)·B) of permutation(seed, e). Each
+    ``__iter__`` starts at ``position()`` (the number of batches already trained) and runs to the end of that
+    epoch, so iteration after a restore continues exactly where the interrupted run stopped.
+    """
+
+    def __init__(self, length: int, batch_size: int, rank: int = 0, world_size: int = 1, seed: int = 0,
+                 position=None):
+        self.length, self.batch_size, self.rank, self.world = length, batch_size, rank, world_size
+        self.seed = seed
+        self.position = position or (lambda: 0)
+        self.per_epoch = length // (batch_size * world_size)
+        if self.per_epoch == 0:
+            raise ValueError(f"{length} training frames cannot fill one batch of {batch_size} x {world_size} ranks")
+
+    def batch(self, k: int) -> list[int]:
+        epoch, slot = divmod(k, self.per_epoch)
+        perm = torch.randperm(self.length, generator=torch.Generator().manual_seed(self.seed * 1_000_003 + epoch))
+        start = (slot * self.world + self.rank) * self.batch_size
+        return perm[start : start + self.batch_size].tolist()
+
+    def __iter__(self):
+        k = int(self.position())
+        end = (k // self.per_epoch + 1) * self.per_epoch
+        for i in range(k, end):
+            yield self.batch(i)
+
+    def __len__(self) -> int:
+        return self.per_epoch
+
+
+class EvalShardSampler(Sampler[int]):
+    """Rows rank, rank + world, ... in order: every row exactly once across ranks, no padding."""
+
+    def __init__(self, length: int, rank: int = 0, world_size: int = 1):
+        self.indices = list(range(rank, length, world_size))
+
+    def __iter__(self):
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def nested_fraction_indices(sequence_index: dict[str, list[int]], fraction: float, seed: int) -> np.ndarray:
+    """Rows of a seeded, nested subset of sequences: the first ceil(fraction * n) of one fixed order.
+
+    The order depends only on ``seed`` and the sequence ids, so 0.25 ⊂ 0.5 ⊂ 0.75 ⊂ 1.0.
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"train_fraction={fraction}: must lie in (0, 1]")
+    ids = sorted(sequence_index)
+    order = np.random.default_rng([seed, 0x5EED]).permutation(len(ids))
+    keep = sorted(ids[j] for j in order[: math.ceil(fraction * len(ids))])
+    return np.asarray(sorted(i for sid in keep for i in sequence_index[sid]), dtype=np.int64)
+
+
+class DrivingDataModule(L.LightningDataModule):
+    """Reads any redlight dataset directory (synthetic or converted real logs).
+
+    Args:
+        path: dataset directory holding ``manifest.json``.
+        batch_size: samples per batch and per device.
+        num_workers: DataLoader worker processes.
+        train_fraction: keep a nested, seeded subset of training sequences (0.25 ⊂ 0.5 ⊂ 0.75 ⊂ 1.0).
+        fraction_seed: seed of that subset's order.
+        shuffle_seed: seed of the per-epoch shuffle (combined with the epoch number).
+        val_split: split used by ``validate`` and during ``fit``.
+        test_split: split used by ``test``.
+        predict_split: split used by ``predict``.
+        camera_less: drop ``images`` even when the dataset has them.
+        val_max_frames: use only the first N validation frames during fit (None = all); ``test`` always
+            uses the whole split.
+    """
+
+    def __init__(
+        self,
+        path: str = "data/synthetic",
+        batch_size: int = 32,
+        num_workers: int = 0,
+        train_fraction: float = 1.0,
+        fraction_seed: int = 0,
+        shuffle_seed: int = 0,
+        val_split: str = "val",
+        test_split: str = "test",
+        predict_split: str = "test",
+        camera_less: bool = False,
+        val_max_frames: int | None = None,
+    ):
+        super().__init__()
+        self.path = path
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.train_fraction = train_fraction
+        self.fraction_seed = fraction_seed
+        self.shuffle_seed = shuffle_seed
+        self.val_split, self.test_split, self.predict_split = val_split, test_split, predict_split
+        self.camera_less = camera_less
+        self.val_max_frames = val_max_frames
+        self._splits: dict[str, SplitData] = {}
+
+    def dataset_path(self) -> Path:
+        return Path(self.path)
+
+    def split(self, name: str) -> SplitData:
+        if name not in self._splits:
+            self._splits[name] = SplitData(self.dataset_path(), name)
+        return self._splits[name]
+
+    def _world(self) -> tuple[int, int]:
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return 0, 1
+        return trainer.global_rank, trainer.world_size
+
+    def _loader(self, dataset: Dataset, sampler: Sampler | None = None, batch_sampler: Sampler | None = None):
+        batching = {"batch_sampler": batch_sampler} if batch_sampler is not None else {
+            "batch_size": self.batch_size, "sampler": sampler}
+        # An own generator: creating an iterator must not draw from the global RNG that dropout uses, or a
+        # resumed run (which creates iterators at other points) would draw different dropout masks.
+        return DataLoader(dataset, num_workers=self.num_workers, collate_fn=collate,
+                          persistent_workers=self.num_workers > 0,
+                          generator=torch.Generator().manual_seed(self.shuffle_seed), **batching)
+
+    def _batches_done(self) -> int:
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return 0
+        return int(trainer.global_step) * int(trainer.accumulate_grad_batches)
+
+    def train_dataset(self) -> FrameDataset:
+        data = self.split("train")
+        indices = None
+        if self.train_fraction < 1.0:
+            indices = nested_fraction_indices(data.sequence_index(), self.train_fraction, self.fraction_seed)
+        return FrameDataset(data, indices, drop_images=self.camera_less)
+
+    def train_dataloader(self) -> DataLoader:
+        dataset = self.train_dataset()
+        rank, world = self._world()
+        sampler = StepIndexedBatchSampler(len(dataset), self.batch_size, rank, world, self.shuffle_seed,
+                                          position=self._batches_done)
+        return self._loader(dataset, batch_sampler=sampler)
+
+    def _eval_loader(self, split: str, max_frames: int | None = None) -> DataLoader:
+        data = self.split(split)
+        indices = np.arange(len(data) if max_frames is None else min(max_frames, len(data)))
+        dataset = FrameDataset(data, indices, drop_images=self.camera_less)
+        rank, world = self._world()
+        return self._loader(dataset, sampler=EvalShardSampler(len(dataset), rank, world))
+
+    def val_dataloader(self) -> DataLoader:
+        return self._eval_loader(self.val_split, self.val_max_frames)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._eval_loader(self.test_split)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._eval_loader(self.predict_split)
+
+
+class SyntheticDataModule(DrivingDataModule):
+    """The synthetic world, generated into ``cache_dir/<config hash>`` only if missing, then read as usual.
+
+    Args:
+        cache_dir: parent directory of the cached datasets.
+        sequences: total sequences over the three splits.
+        seed: world seed.
+        world: the world's knobs.
+        val_fraction: share of sequences in the val split.
+        test_fraction: share of sequences in the test split.
+        generate_workers: processes used to generate.
+        batch_size: see DrivingDataModule (and the other loader arguments).
+    """
+
+    def __init__(
+        self,
+        cache_dir: str = "data/synthetic",
+        sequences: int = DEFAULT_SEQUENCES,
+        seed: int = 0,
+        world: WorldConfig = WorldConfig(),  # noqa: B008 (never mutated; copied below)
+        val_fraction: float = DEFAULT_VAL_FRACTION,
+        test_fraction: float = DEFAULT_TEST_FRACTION,
+        generate_workers: int = 2,
+        batch_size: int = 32,
+        num_workers: int = 0,
+        train_fraction: float = 1.0,
+        fraction_seed: int = 0,
+        shuffle_seed: int = 0,
+        camera_less: bool = False,
+        val_max_frames: int | None = None,
+    ):
+        super().__init__(
+            path=cache_dir, batch_size=batch_size, num_workers=num_workers, train_fraction=train_fraction,
+            fraction_seed=fraction_seed, shuffle_seed=shuffle_seed, camera_less=camera_less,
+            val_max_frames=val_max_frames,
+        )
+        self.cache_dir, self.sequences, self.seed, self.world = cache_dir, sequences, seed, copy.deepcopy(world)
+        self.val_fraction, self.test_fraction = val_fraction, test_fraction
+        self.generate_workers = generate_workers
+
+    def dataset_path(self) -> Path:
+        key = config_hash(self.sequences, self.seed, self.world, self.val_fraction, self.test_fraction)
+        return Path(self.cache_dir) / key
+
+    def prepare_data(self) -> None:
+        path = self.dataset_path()
+        if not (path / "manifest.json").is_file():
+            generate_dataset(path, self.sequences, self.seed, self.world, self.val_fraction, self.test_fraction,
+                             workers=self.generate_workers)
+
+    def setup(self, stage: str) -> None:
+        self.prepare_data()  # a no-op when cached; covers direct use without a Trainer
+
+    def describe(self) -> dict:
+        return {"path": str(self.dataset_path()), "world": asdict(self.world)}
+
+
+

@@ -1,0 +1,332 @@
+"""Real driving logs: ScenarioNet's unified scenario format (WOMD, nuScenes, nuPlan, Argoverse 2, Lyft ...)
+converted into the project's on-disk format, camera-less.
+
+A ScenarioNet scenario is a pickled dict of numpy arrays: ``tracks[sdc_id]['state']`` (position, heading,
+velocity, valid), ``dynamic_map_states[id]`` (per-step ``object_state``, a ``stop_point`` and the controlled
+``lane``; both the integer-code layout of older converters and the ``LANE_STATE_*`` string layout are read),
+``map_features`` (lanes with ``polyline`` and ``exit_lanes``, road lines by type, ...) and ``metadata``
+(``sdc_id``, ``ts``, ``dataset``).
+
+Per ego frame (t0 every ``frame_stride`` steps with a full 1.6 s history):
+
+- ``ego_history``: logged velocity in the t0 ego frame, acceleration by backward finite differences.
+- ``future_delta``/``future_mask``: from logged positions and valid flags (a valid prefix).
+- ``route``: the lane-graph path from the ego's lane at t0, 20 points 5 m apart. At a fork it takes the exit
+  lane the logged trajectory enters (what a navigation route knows), and it always runs the full 95 m,
+  continuing straight past the map's end, so it says where the road goes but nothing about how fast or how
+  far the ego drives (no speed leak). With no usable lane, the proxy is the ego's logged path over the whole
+  scenario, extended straight along its last heading to 95 m; it is coarse (5 m) and length-normalised for
+  the same reason. ``goal`` is the route point 100 m ahead.
+- ``tl_state``: the light controlling the ego's lane or the next lanes of its route, by ``TL_STATE_TABLE``.
+- stop-line fields: a line through each light's ``stop_point``, transverse to its lane, put through the same
+  target builder as the synthetic world (corridor 6 m, 30 deg, capped at 40 m).
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+from pathlib import Path
+
+import numpy as np
+
+from redlight.data.schema import FUTURE_STEPS, HISTORY_STEPS, ROUTE_POINTS, ROUTE_SPACING_M, TL_GREEN, TL_NONE, TL_RED
+from redlight.data.shards import clear_incomplete, write_manifest, write_split
+from redlight.data.synthetic.generate import split_assignment
+from redlight.data.targets import LightObservation, RoadLine, TargetConfig, resolve_traffic_light, stop_line_fields
+from redlight.kinematics import DT
+
+# Dataset light states -> (contract state, is an arrow). Arrows apply only when the ego turns (see below).
+TL_STATE_TABLE: dict[str, tuple[int, bool]] = {
+    "LANE_STATE_UNKNOWN": (TL_NONE, False),
+    "LANE_STATE_ARROW_STOP": (TL_RED, True),
+    "LANE_STATE_ARROW_CAUTION": (TL_RED, True),
+    "LANE_STATE_ARROW_GO": (TL_GREEN, True),
+    "LANE_STATE_STOP": (TL_RED, False),
+    "LANE_STATE_CAUTION": (TL_RED, False),
+    "LANE_STATE_GO": (TL_GREEN, False),
+    "LANE_STATE_FLASHING_STOP": (TL_RED, False),
+    "LANE_STATE_FLASHING_CAUTION": (TL_NONE, False),  # proceed with caution: no stop required
+}
+WOMD_INT_CODES = ["LANE_STATE_UNKNOWN", "LANE_STATE_ARROW_STOP", "LANE_STATE_ARROW_CAUTION", "LANE_STATE_ARROW_GO",
+                  "LANE_STATE_STOP", "LANE_STATE_CAUTION", "LANE_STATE_GO", "LANE_STATE_FLASHING_STOP",
+                  "LANE_STATE_FLASHING_CAUTION"]
+"""WOMD's TrafficSignalLaneState enum: integer code i means WOMD_INT_CODES[i]."""
+TURN_THRESHOLD_DEG = 30.0
+"""The route turns (so arrow states apply) if its heading changes by more than this within 40 m."""
+LANE_MATCH_M, LANE_MATCH_DEG = 3.0, 45.0
+LIGHT_RANGE_M = 80.0
+DATABASE_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
+"""A ScenarioNet database's index files (not scenarios); skipped when walking ``--src``."""
+STOP_LINE_HALF_M = 2.0
+
+
+class ScenarioError(ValueError):
+    """An unreadable, foreign or inconsistent scenario file; the message names the file."""
+
+
+def load_scenario(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            scenario = pickle.load(fh)
+    except Exception as err:  # noqa: BLE001 (any unpickling failure is the same user error)
+        raise ScenarioError(f"{path}: not a readable pickle ({type(err).__name__}: {err})") from err
+    required = {"tracks", "metadata", "dynamic_map_states", "map_features"}
+    if not isinstance(scenario, dict) or not required <= set(scenario):
+        raise ScenarioError(f"{path}: not a ScenarioNet scenario (expected a dict with tracks, metadata, "
+                            "dynamic_map_states and map_features)")
+    sdc = scenario["metadata"].get("sdc_id")
+    if sdc not in scenario["tracks"]:
+        raise ScenarioError(f"{path}: metadata.sdc_id {sdc!r} is not among the tracks")
+    return scenario
+
+
+def decode_state(value) -> str:
+    """A light state in either encoding (int code or ``LANE_STATE_*`` string) as its string name."""
+    if value is None:
+        return "LANE_STATE_UNKNOWN"
+    if isinstance(value, (int, np.integer)):
+        return WOMD_INT_CODES[int(value)] if 0 <= int(value) < len(WOMD_INT_CODES) else "LANE_STATE_UNKNOWN"
+    text = str(value)
+    if text.isdigit():
+        return decode_state(int(text))
+    return text if text in TL_STATE_TABLE else "LANE_STATE_UNKNOWN"
+
+
+def map_light_state(value, ego_turns: bool) -> int:
+    state, arrow = TL_STATE_TABLE[decode_state(value)]
+    return TL_NONE if arrow and not ego_turns else state
+
+
+def _to_ego(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
+    c, s = math.cos(heading), math.sin(heading)
+    d = np.asarray(points, dtype=np.float64)[..., :2] - origin[:2]
+    return np.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c], axis=-1)
+
+
+def _resample(path: np.ndarray, spacing: float, count: int) -> np.ndarray:
+    """Points every ``spacing`` m along a polyline (N, 2), extended straight past its end."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    path = path[keep]
+    if len(path) < 2:
+        path = np.stack([path[0], path[0] + np.array([1.0, 0.0])])
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    direction = path[-1] - path[-2]
+    direction = direction / max(np.linalg.norm(direction), 1e-9)
+    targets = spacing * np.arange(count)
+    out = np.stack([np.interp(targets, cum, path[:, 0]), np.interp(targets, cum, path[:, 1])], axis=-1)
+    beyond = targets > cum[-1]
+    out[beyond] = path[-1] + (targets[beyond] - cum[-1])[:, None] * direction
+    return out
+
+
+class Lanes:
+    """The scenario's lanes: polylines (world, (N, 2)) and exit lanes."""
+
+    def __init__(self, map_features: dict):
+        self.polylines, self.exits = {}, {}
+        for fid, feat in map_features.items():
+            if str(feat.get("type", "")).startswith("LANE") and "polyline" in feat:
+                poly = np.asarray(feat["polyline"], dtype=np.float64)[:, :2]
+                if len(poly) >= 2:
+                    self.polylines[str(fid)] = poly
+                    self.exits[str(fid)] = [str(e) for e in feat.get("exit_lanes", [])]
+
+    def locate(self, xy: np.ndarray, heading: float) -> tuple[str, int] | None:
+        """(lane id, point index) of the nearest lane point within LANE_MATCH_M whose direction matches."""
+        best, best_d = None, LANE_MATCH_M
+        for fid, poly in self.polylines.items():
+            d = np.linalg.norm(poly - xy, axis=1)
+            i = int(d.argmin())
+            if d[i] >= best_d:
+                continue
+            j = min(i + 1, len(poly) - 1)
+            k = max(j - 1, 0)
+            direction = poly[j] - poly[k]
+            lane_heading = math.atan2(direction[1], direction[0])
+            diff = abs(math.degrees(math.atan2(math.sin(lane_heading - heading), math.cos(lane_heading - heading))))
+            if diff <= LANE_MATCH_DEG:
+                best, best_d = (fid, i), d[i]
+        return best
+
+    def heading_at(self, fid: str, xy: np.ndarray) -> float:
+        poly = self.polylines[fid]
+        i = int(np.linalg.norm(poly - xy, axis=1).argmin())
+        j, k = min(i + 1, len(poly) - 1), max(min(i + 1, len(poly) - 1) - 1, 0)
+        d = poly[j] - poly[k]
+        return math.atan2(d[1], d[0])
+
+    def route(self, start: tuple[str, int], driven: np.ndarray, length: float) -> tuple[np.ndarray, list[str]]:
+        """Lane-graph path from ``start`` (world, (N, 2)) and its lane ids; forks follow ``driven``."""
+        fid, i = start
+        pieces, lanes, total = [self.polylines[fid][i:]], [fid], 0.0
+        total += float(np.linalg.norm(np.diff(pieces[0], axis=0), axis=1).sum())
+        while total < length:
+            exits = [e for e in self.exits.get(fid, []) if e in self.polylines]
+            if not exits:
+                break
+            if len(exits) > 1 and len(driven):
+                fid = min(exits, key=lambda e: float(np.min(np.linalg.norm(
+                    self.polylines[e][:, None] - driven[None], axis=-1))))
+            else:
+                fid = exits[0]
+            if fid in lanes:
+                break
+            lanes.append(fid)
+            pieces.append(self.polylines[fid])
+            total += float(np.linalg.norm(np.diff(self.polylines[fid], axis=0), axis=1).sum())
+        return np.concatenate(pieces), lanes
+
+
+def _light_entries(scenario: dict):
+    """Yield (lane id, states (T,), stop points (T, 3) or (3,)) for each dynamic map state, either layout."""
+    for entry in scenario["dynamic_map_states"].values():
+        state = entry.get("state", {})
+        states = state.get("object_state")
+        if states is None:
+            continue
+        lane = entry.get("lane", state.get("lane"))
+        stop = entry.get("stop_point", state.get("stop_point"))
+        yield lane, np.asarray(states, dtype=object), None if stop is None else np.asarray(stop, dtype=np.float64)
+
+
+def _at(values, t: int):
+    arr = np.asarray(values)
+    if arr.ndim >= 1 and arr.dtype != object and arr.ndim == 2:
+        return arr[min(t, len(arr) - 1)]
+    if arr.ndim == 1 and arr.dtype == object:
+        return arr[min(t, len(arr) - 1)]
+    if arr.ndim == 1 and len(arr) not in (2, 3):
+        return arr[min(t, len(arr) - 1)]
+    return arr
+
+
+def convert_scenario(scenario: dict, source: str, frame_stride: int = 10, targets: TargetConfig = TargetConfig()):
+    """Contract samples (camera-less) of one scenario; [] if it is too short for one frame."""
+    meta = scenario["metadata"]
+    track = scenario["tracks"][meta["sdc_id"]]["state"]
+    pos = np.asarray(track["position"], dtype=np.float64)[:, :2]
+    heading = np.asarray(track["heading"], dtype=np.float64).reshape(-1)
+    vel = np.asarray(track["velocity"], dtype=np.float64)[:, :2]
+    valid = np.asarray(track["valid"], dtype=bool).reshape(-1)
+    ts = np.asarray(meta.get("ts", np.arange(len(valid)) * DT), dtype=np.float64)
+    if len(ts) > 1 and abs(float(np.median(np.diff(ts))) - DT) > 0.01:
+        raise ScenarioError(f"{source}: steps of {float(np.median(np.diff(ts))):.3f} s; redlight needs {DT} s "
+                            "(resample with ScenarioNet first)")
+    lanes = Lanes(scenario["map_features"])
+    lights = list(_light_entries(scenario))
+    scenario_id = str(scenario.get("id", meta.get("scenario_id", Path(source).stem)))
+    dataset = str(meta.get("dataset", "scenarionet"))
+    sequence_id = f"{dataset}-{scenario_id}"
+    samples = []
+    steps = len(valid)
+    for t0 in range(HISTORY_STEPS, steps - 1, frame_stride):
+        hist = np.arange(t0 - HISTORY_STEPS + 1, t0 + 1)
+        if not valid[hist].all() or not valid[t0 + 1] or not valid[t0 - HISTORY_STEPS]:
+            continue
+        origin, h0 = pos[t0], float(heading[t0])
+        rot = lambda v, h0=h0: _to_ego(v, np.zeros(2), h0)  # noqa: E731
+        v_hist = rot(vel[hist])
+        a_hist = (v_hist - rot(vel[hist - 1])) / DT
+        fut = np.arange(t0, min(t0 + FUTURE_STEPS, steps - 1) + 1)
+        ok = np.cumprod(valid[fut]).astype(bool)
+        pts = _to_ego(pos[fut], origin, h0)
+        n_valid = int(ok.sum()) - 1
+        future_delta = np.zeros((FUTURE_STEPS, 2))
+        future_delta[:n_valid] = np.diff(pts[: n_valid + 1], axis=0)
+        future_mask = np.arange(FUTURE_STEPS) < n_valid
+        driven = pos[t0:][valid[t0:]]
+        start = lanes.locate(origin, h0)
+        if start is not None:
+            path, route_lanes = lanes.route(start, driven, ROUTE_SPACING_M * (ROUTE_POINTS + 1))
+        else:
+            path, route_lanes = driven, []
+        route_world = _resample(path, ROUTE_SPACING_M, ROUTE_POINTS + 1)
+        route = _to_ego(route_world, origin, h0)
+        turn = _turn_angle(route)
+        ego_turns = abs(turn) > TURN_THRESHOLD_DEG
+        observations, lines = [], []
+        controlled = set(route_lanes[:3])
+        for lane, states, stop in lights:
+            stop_xy = None if stop is None else np.asarray(_at(stop, t0))[:2]
+            if stop_xy is None or not np.isfinite(stop_xy).all():
+                continue
+            stop_ego = _to_ego(stop_xy, origin, h0)
+            distance = float(np.hypot(*stop_ego))
+            state_value = states[min(t0, len(states) - 1)]
+            lane_id = None if lane is None else str(int(_at(lane, t0)) if not isinstance(lane, str) else lane)
+            relevant = lane_id in controlled
+            if distance <= LIGHT_RANGE_M and (decode_state(state_value) != "LANE_STATE_UNKNOWN" or relevant):
+                observations.append(LightObservation(map_light_state(state_value, ego_turns), relevant,
+                                                     distance=float(stop_ego[0])))
+            if lane_id in lanes.polylines:
+                lane_heading = lanes.heading_at(lane_id, stop_xy) - h0
+                along = np.array([-math.sin(lane_heading), math.cos(lane_heading)])
+                seg = np.stack([stop_ego - along * STOP_LINE_HALF_M, stop_ego + along * STOP_LINE_HALF_M])
+                lines.append(RoadLine(seg, "solid"))
+        tl_state, tl_any, tl_relevant = resolve_traffic_light(
+            [o for o in observations if not o.ego_relevant or o.distance >= -2.0])
+        present, rho, sincos = stop_line_fields(lines, targets)
+        ego_history = np.concatenate([v_hist, a_hist], axis=1).astype(np.float32)
+        samples.append({
+            "sample_id": f"{sequence_id}-t{t0:03d}",
+            "sequence_id": sequence_id,
+            "ego_history": ego_history,
+            "future_delta": future_delta.astype(np.float32),
+            "future_mask": future_mask,
+            "v0": np.float32(np.linalg.norm(ego_history[-1, :2])),
+            "route": route[:ROUTE_POINTS].astype(np.float32),
+            "goal": route[ROUTE_POINTS].astype(np.float32),
+            "tl_state": np.int64(tl_state),
+            "tl_any_raw": np.bool_(tl_any),
+            "tl_ego_relevant_raw": np.bool_(tl_relevant),
+            "stop_line_present": np.bool_(present),
+            "stop_line_rho": np.float32(rho),
+            "stop_line_sincos": sincos.astype(np.float32),
+        })
+    return samples
+
+
+def _turn_angle(route: np.ndarray, within: float = 40.0) -> float:
+    """Heading change (deg) of an ego-frame route over its first ``within`` metres."""
+    n = max(2, int(within / ROUTE_SPACING_M) + 1)
+    d = route[n - 1] - route[n - 2]
+    return math.degrees(math.atan2(d[1], d[0]))
+
+
+def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.2, test_fraction: float = 0.2,
+                      seed: int = 0, frame_stride: int = 10, targets: TargetConfig = TargetConfig()) -> dict:
+    """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out``; returns a summary."""
+    src, out = Path(src), Path(out)
+    if not src.is_dir():
+        raise FileNotFoundError(f"--src {src}: no such directory")
+    files = sorted(p for p in src.rglob("*.pkl") if p.name not in DATABASE_INDEX_FILES)
+    if not files:
+        raise FileNotFoundError(f"--src {src}: no .pkl scenario files")
+    per_file, skipped = [], []
+    for path in files:
+        samples = convert_scenario(load_scenario(path), str(path), frame_stride, targets)
+        (per_file if samples else skipped).append((path, samples))
+    if not per_file:
+        raise ScenarioError(f"{src}: every scenario is too short for one frame")
+    out.mkdir(parents=True, exist_ok=True)
+    clear_incomplete(out)
+    assignment = split_assignment(len(per_file), seed, val_fraction, test_fraction)
+    if len(per_file) >= 3 and not all(assignment.values()):
+        assignment = _at_least_one_each(len(per_file))
+    splits = {}
+    for split, indices in assignment.items():
+        if not indices:
+            continue
+        splits[split] = write_split(out, split, (s for i in indices for s in per_file[i][1]))
+    write_manifest(out, splits, {"name": "redlight.scenarionet", "src": str(src), "frame_stride": frame_stride,
+                                 "files": [p.name for p, _ in per_file], "seed": seed})
+    return {"scenarios": len(files), "converted": len(per_file), "skipped_too_short": len(skipped),
+            "skipped_files": [p.name for p, _ in skipped],
+            "frames": {k: v["frames"] for k, v in splits.items()}, "out": str(out)}
+
+
+def _at_least_one_each(n: int) -> dict[str, list[int]]:
+    return {"val": [n - 2], "test": [n - 1], "train": list(range(n - 2))}

@@ -1,0 +1,133 @@
+"""The sample contract: one documented schema for every frame, its validation, and the collate function.
+
+Frame conventions: the ego frame sits at t0, x forward, y left; metres, seconds, steps of 0.1 s.
+Every data source (the synthetic world, converted real logs) produces samples that pass ``validate_sample``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+SCHEMA_VERSION = 1
+HISTORY_STEPS = 16
+FUTURE_STEPS = 50
+IMAGE_FRAMES = 5
+ROUTE_POINTS = 20
+"""Route polylines are resampled to this many points (5 m apart, so they reach 95 m ahead)."""
+ROUTE_SPACING_M = 5.0
+TL_NONE, TL_GREEN, TL_RED = 0, 1, 2
+V0_TOLERANCE = 0.05
+"""|v0 - ||ego_history[-1, :2]||| above this many m/s is a contract violation."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One contract field: its shape (None = sized per sample, 'H'/'W' = image size), dtype and meaning."""
+
+    name: str
+    shape: tuple
+    dtype: np.dtype
+    unit: str
+    meaning: str
+    optional: bool = False
+
+
+FIELDS: tuple[Field, ...] = (
+    Field("images", (IMAGE_FRAMES, 3, "H", "W"), np.dtype(np.uint8), "pixel",
+          "front camera frames, oldest first; the newest is t0", optional=True),
+    Field("ego_history", (HISTORY_STEPS, 4), np.dtype(np.float32), "m/s, m/s²",
+          "[vx, vy, ax, ay] in the t0 ego frame over the last 1.6 s; the last row is t0"),
+    Field("future_delta", (FUTURE_STEPS, 2), np.dtype(np.float32), "m", "per-step displacement of the expert future"),
+    Field("future_mask", (FUTURE_STEPS,), np.dtype(np.bool_), "-", "valid future steps: a prefix, no holes"),
+    Field("v0", (), np.dtype(np.float32), "m/s", "current speed"),
+    Field("route", (ROUTE_POINTS, 2), np.dtype(np.float32), "m", "SD-map route polyline ahead"),
+    Field("goal", (2,), np.dtype(np.float32), "m", "goal point"),
+    Field("tl_state", (), np.dtype(np.int64), "-", "ego-relevant resolved light: 0 none, 1 green, 2 red"),
+    Field("tl_any_raw", (), np.dtype(np.bool_), "-", "perception saw any traffic light (raw)"),
+    Field("tl_ego_relevant_raw", (), np.dtype(np.bool_), "-", "perception saw an ego-relevant light (raw)"),
+    Field("stop_line_present", (), np.dtype(np.bool_), "-",
+          "nearest solid transverse line in the ego corridor: lateral offset <= 6 m, within 30 deg of perpendicular"),
+    Field("stop_line_rho", (), np.dtype(np.float32), "m", "signed x where the stop line meets y = 0"),
+    Field("stop_line_sincos", (2,), np.dtype(np.float32), "-", "(sin phi, cos phi) of the line's forward normal"),
+)
+FIELDS_BY_NAME = {f.name: f for f in FIELDS}
+ARRAY_FIELDS = tuple(f.name for f in FIELDS)
+ID_FIELDS = ("sample_id", "sequence_id")
+MODEL_INPUT_FIELDS = ("images", "ego_history", "v0", "route", "goal")
+"""The only fields a model may read. Light and stop-line fields are targets, never inputs."""
+
+
+class SampleError(ValueError):
+    """A sample breaks the contract. The message names the sample id and the field."""
+
+
+def _fail(sample_id: str, field: str, why: str) -> None:
+    raise SampleError(f"sample {sample_id!r}, field {field!r}: {why}")
+
+
+def validate_sample(sample: dict) -> dict:
+    """Check one sample (a dict of numpy arrays plus ids) against the contract; return it unchanged.
+
+    Raises:
+        SampleError: naming ``sample_id`` and the field, for a missing field, a wrong shape or dtype, NaN or
+            inf, a mask with holes, ``tl_state`` out of range, a non-unit ``stop_line_sincos``, or ``v0``
+            inconsistent with ``ego_history``.
+    """
+    sid = str(sample.get("sample_id", "<no sample_id>"))
+    for name in ID_FIELDS:
+        if not isinstance(sample.get(name), str) or not sample.get(name):
+            _fail(sid, name, "missing or not a non-empty string")
+    for f in FIELDS:
+        if f.name not in sample:
+            if f.optional:
+                continue
+            _fail(sid, f.name, "missing")
+        value = sample[f.name]
+        if not isinstance(value, np.ndarray):
+            value = np.asarray(value)
+        if value.dtype != f.dtype:
+            _fail(sid, f.name, f"dtype {value.dtype}, expected {f.dtype}")
+        expected = f.shape
+        if len(value.shape) != len(expected) or any(
+            isinstance(e, int) and e != s for e, s in zip(expected, value.shape)
+        ):
+            _fail(sid, f.name, f"shape {tuple(value.shape)}, expected {expected}")
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            _fail(sid, f.name, "contains NaN or inf")
+    mask = np.asarray(sample["future_mask"])
+    if mask.any() and not mask[: int(mask.sum())].all():
+        _fail(sid, "future_mask", "has holes: valid steps must form a prefix")
+    tl = int(sample["tl_state"])
+    if tl not in (TL_NONE, TL_GREEN, TL_RED):
+        _fail(sid, "tl_state", f"value {tl} out of range {{0 none, 1 green, 2 red}}")
+    norm = float(np.linalg.norm(sample["stop_line_sincos"]))
+    if abs(norm - 1.0) > 1e-3:
+        _fail(sid, "stop_line_sincos", f"norm {norm:.4f}, expected a unit vector")
+    hist_speed = float(np.linalg.norm(np.asarray(sample["ego_history"])[-1, :2]))
+    if abs(hist_speed - float(sample["v0"])) > V0_TOLERANCE:
+        _fail(sid, "v0", f"{float(sample['v0']):.3f} m/s but ego_history[-1] gives {hist_speed:.3f} m/s")
+    return sample
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stack samples into a batch: a dict of tensors (leading dim B) plus lists of ids.
+
+    ``images`` is kept only when every sample has it.
+    """
+    if not samples:
+        raise ValueError("collate: empty list of samples")
+    batch: dict = {name: [s[name] for s in samples] for name in ID_FIELDS}
+    for f in FIELDS:
+        if f.optional and not all(f.name in s for s in samples):
+            continue
+        batch[f.name] = torch.from_numpy(np.stack([np.asarray(s[f.name]) for s in samples]))
+    return batch
+
+
+def concat_batches(batches: list[dict]) -> dict:
+    """Concatenate collated batches along the batch dimension (tensors) and id lists."""
+    return {k: torch.cat([b[k] for b in batches]) if isinstance(batches[0][k], torch.Tensor)
+            else [x for b in batches for x in b[k]] for k in batches[0]}

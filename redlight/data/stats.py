@@ -1,0 +1,95 @@
+"""Dataset statistics: the paper's Table 1 columns, the synthetic world's target figures, and trigger
+coverage by split and TL relevance."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from redlight.data.schema import concat_batches
+from redlight.data.shards import SplitData, read_manifest
+from redlight.data.targets import capped_stop_line
+from redlight.metrics.functional.config import MetricConfig
+from redlight.metrics.functional.coverage import coverage
+from redlight.metrics.functional.rules import rule_columns
+from redlight.reweighting import trigger_masks
+
+
+def split_batch(data: SplitData) -> dict:
+    """A whole split as one batch of tensors (no images), for vectorised statistics."""
+    batch = {k: torch.from_numpy(v) for k, v in data.columns.items()}
+    batch["sample_id"] = list(data.sample_ids)
+    batch["sequence_id"] = list(data.sequence_ids)
+    return batch
+
+
+def split_statistics(batch: dict, cfg: MetricConfig = MetricConfig()) -> dict:
+    """Table 1 columns, target figures and coverage for one split (fractions in [0, 1])."""
+    n = len(batch["sample_id"])
+    frac = lambda mask: float(mask.float().mean()) if n else float("nan")  # noqa: E731
+    capped = capped_stop_line(batch["stop_line_present"], batch["stop_line_rho"], cfg.targets)
+    fired = trigger_masks(batch["future_delta"], batch["future_mask"], batch["v0"], cfg.triggers)
+    rules = rule_columns(batch["future_delta"], batch, cfg)  # GT as prediction: eligibility only
+    return {
+        "sequences": len(set(batch["sequence_id"])),
+        "frames": n,
+        "any_tl_raw": frac(batch["tl_any_raw"]),
+        "ego_relevant_tl_raw": frac(batch["tl_ego_relevant_raw"]),
+        "resolved_tl": frac(batch["tl_state"] != 0),
+        "stop_line": frac(capped),
+        "hard_brake": frac(fired["dccl/hard_brake"]),
+        "launch_from_rest": frac(fired["accl/launch_from_rest"]),
+        "red_overshoot_eligible": frac(rules["red_overshoot_eligible"]),
+        "eligible_counts": {
+            "red_overshoot": int(rules["red_overshoot_eligible"].sum()),
+            "green_false_stop": int(rules["green_false_stop_eligible"].sum()),
+            "stopline_vel_err": int(rules["stopline_vel_eligible"].sum()),
+        },
+        "coverage": {k: float(v) for k, v in coverage(batch, cfg).items() if not k.endswith("/n")},
+    }
+
+
+def dataset_statistics(root: str | Path, cfg: MetricConfig = MetricConfig()) -> dict:
+    """Statistics of every split of a dataset directory, plus all splits together."""
+    manifest = read_manifest(root)
+    out, batches = {}, []
+    for split in manifest["splits"]:
+        batch = split_batch(SplitData(root, split))
+        batches.append(batch)
+        out[split] = split_statistics(batch, cfg)
+    out["all"] = split_statistics(concat_batches(batches), cfg)
+    return out
+
+
+TABLE1 = ("sequences", "frames", "any_tl_raw", "ego_relevant_tl_raw", "resolved_tl", "stop_line")
+TARGETS = {
+    "resolved_tl": "ego-relevant resolved light (target 20-30%)",
+    "stop_line": "capped stop line present (target 8-12%)",
+    "hard_brake": "future decel < -3.0 m/s^2 (target 1-3%)",
+    "launch_from_rest": "launch from rest (target 2-4%)",
+    "red_overshoot_eligible": "red-overshoot eligible (target 3-8%)",
+}
+
+
+def format_statistics(stats: dict) -> str:
+    """Plain-text tables: Table 1, target figures, eligible counts and trigger coverage."""
+    splits = list(stats)
+    lines = ["Table 1", "| split | " + " | ".join(TABLE1) + " |", "|---" * (len(TABLE1) + 1) + "|"]
+    for s in splits:
+        row = [str(stats[s][c]) if c in ("sequences", "frames") else f"{100 * stats[s][c]:.1f}%" for c in TABLE1]
+        lines.append(f"| {s} | " + " | ".join(row) + " |")
+    lines += ["", "Target figures", "| figure | " + " | ".join(splits) + " |", "|---" * (len(splits) + 1) + "|"]
+    for key, label in TARGETS.items():
+        lines.append(f"| {label} | " + " | ".join(f"{100 * stats[s][key]:.2f}%" for s in splits) + " |")
+    lines += ["", "Rule-metric eligible frames", "| metric | " + " | ".join(splits) + " |",
+              "|---" * (len(splits) + 1) + "|"]
+    for key in stats[splits[0]]["eligible_counts"]:
+        lines.append(f"| {key} | " + " | ".join(str(stats[s]["eligible_counts"][key]) for s in splits) + " |")
+    lines += ["", "Trigger coverage (fraction of frames)", "| key | " + " | ".join(splits) + " |",
+              "|---" * (len(splits) + 1) + "|"]
+    for key in stats[splits[0]]["coverage"]:
+        vals = [stats[s]["coverage"][key] for s in splits]
+        lines.append(f"| {key.removeprefix('coverage/')} | " + " | ".join(
+            "n/a" if v != v else f"{100 * v:.2f}%" for v in vals) + " |")
+    return "\n".join(lines)

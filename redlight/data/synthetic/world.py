@@ -1,0 +1,455 @@
+"""Procedural 20 s driving sequences at 10 Hz and the contract samples cut from them.
+
+Each sequence is a pure function of (seed, sequence index): its own ``numpy`` generator is seeded with both,
+so the bytes do not depend on worker count or order. A sequence holds a road (straights and arcs, a speed
+limit), signalised intersections with transverse stop lines (some skewed past 30 deg, some decoy lines
+offset past 6 m laterally), green/red cycles with random phase, cross-street lights, unresolved (dark)
+lights, and lead vehicles that brake hard or cut in. The expert is an IDM-like longitudinal controller with
+per-driver parameters; it stops at the line for red, launches on green, follows leads and slows for
+curvature. Perception outputs carry small noise; the trajectories carry none.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from redlight.data.schema import (
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    IMAGE_FRAMES,
+    ROUTE_POINTS,
+    ROUTE_SPACING_M,
+    TL_GREEN,
+    TL_NONE,
+    TL_RED,
+)
+from redlight.data.targets import LightObservation, RoadLine, TargetConfig, resolve_traffic_light, stop_line_fields
+from redlight.kinematics import DT
+
+IMAGE_STRIDE = 4
+"""Camera frames are 4 steps (0.4 s) apart, so the 5 frames span the 1.6 s history."""
+
+
+@dataclass
+class WorldConfig:
+    """Knobs of the synthetic world. Defaults were tuned so that 2,000 sequences hit the target statistics.
+
+    Attributes:
+        duration_s: sequence length (s).
+        frames_per_sequence: contract frames cut from each sequence.
+        image_height: rendered frame height (px).
+        image_width: rendered frame width (px).
+        render_images: False gives a camera-less dataset.
+        speed_limit_range: speed limit drawn per sequence (m/s).
+        first_intersection_range: distance from the start to the first intersection (m).
+        intersection_spacing_range: distance between intersections (m).
+        skewed_fraction: intersections whose stop line is skewed 32-50 deg (outside the 30 deg rule).
+        offset_decoy_fraction: intersections with an extra transverse line 6.5-12 m to the side.
+        dark_light_fraction: ego lights that are unresolved (dark); the expert proceeds through them.
+        cross_light_fraction: intersections with a visible cross-street light (not ego-relevant).
+        light_range_m: lights are perceived up to this far ahead of their stop line (m).
+        line_range_m: road lines are perceived up to this far (m).
+        green_range_s: green phase length (s).
+        red_range_s: red phase length (s).
+        start_at_red_fraction: sequences that start stopped at a red light.
+        lead_fraction: sequences with a lead vehicle.
+        lead_hard_brake_prob: chance that the lead brakes hard once.
+        cut_in_prob: chance of a cut-in.
+        sporty_driver_fraction: drivers with a maximum acceleration of 2.6-3.4 m/s² (others 1.0-2.0), so the
+            hard-acceleration trigger (> 2.5 m/s²) has examples.
+        color_flip_prob: perception noise: chance the perceived colour is flipped.
+        distance_noise_m: perception noise: std of the stop line's along-road position (m).
+    """
+
+    duration_s: float = 20.0
+    frames_per_sequence: int = 7
+    image_height: int = 64
+    image_width: int = 128
+    render_images: bool = True
+    speed_limit_range: tuple[float, float] = (8.0, 16.0)
+    first_intersection_range: tuple[float, float] = (20.0, 580.0)
+    intersection_spacing_range: tuple[float, float] = (300.0, 600.0)
+    skewed_fraction: float = 0.3
+    offset_decoy_fraction: float = 0.3
+    dark_light_fraction: float = 0.1
+    cross_light_fraction: float = 0.5
+    light_range_m: float = 110.0
+    line_range_m: float = 60.0
+    green_range_s: tuple[float, float] = (4.0, 9.0)
+    red_range_s: tuple[float, float] = (10.0, 20.0)
+    start_at_red_fraction: float = 0.08
+    lead_fraction: float = 0.4
+    lead_hard_brake_prob: float = 0.1
+    cut_in_prob: float = 0.05
+    sporty_driver_fraction: float = 0.1
+    color_flip_prob: float = 0.01
+    distance_noise_m: float = 0.2
+    targets: TargetConfig = field(default_factory=TargetConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Road:
+    """A centreline sampled every ``ds`` metres: positions (N, 2), headings (N,), curvature (N,)."""
+
+    xy: np.ndarray
+    heading: np.ndarray
+    kappa: np.ndarray
+    speed_limit: float
+    ds: float = 0.5
+
+    def at(self, s: np.ndarray | float):
+        """Position (…, 2), heading and curvature at arc length s (m), linearly interpolated."""
+        grid = np.arange(len(self.kappa)) * self.ds
+        s = np.clip(s, 0.0, grid[-1])
+        x = np.interp(s, grid, self.xy[:, 0])
+        y = np.interp(s, grid, self.xy[:, 1])
+        return np.stack([x, y], axis=-1), np.interp(s, grid, self.heading), np.interp(s, grid, self.kappa)
+
+    def curve_speed(self, s: float, a_lat: float, b_comf: float, lookahead: float = 80.0) -> float:
+        """The highest speed (m/s) at s from which every curve within ``lookahead`` metres can be reached at
+        lateral acceleration ``a_lat`` while braking at most ``b_comf``: min_d sqrt(a_lat/|κ(d)| + 2 b d)."""
+        i0 = int(max(s, 0.0) / self.ds)
+        window = np.abs(self.kappa[i0 : i0 + int(lookahead / self.ds)])
+        if not len(window) or window.max() < 1e-6:
+            return float("inf")
+        d = np.arange(len(window)) * self.ds
+        v2 = np.where(window > 1e-6, a_lat / np.maximum(window, 1e-6), np.inf) + 2.0 * b_comf * d
+        return float(math.sqrt(v2.min()))
+
+
+@dataclass
+class Intersection:
+    s_line: float
+    skew: float
+    dark: bool
+    green_s: float
+    red_s: float
+    phase_s: float
+    cross_light: bool
+    offset_decoy: float | None
+
+    def state(self, t: float) -> int:
+        if self.dark:
+            return TL_NONE
+        cycle = self.green_s + self.red_s
+        return TL_GREEN if (t + self.phase_s) % cycle < self.green_s else TL_RED
+
+    def cross_state(self, t: float) -> int:
+        return TL_RED if self.state(t) == TL_GREEN else TL_GREEN
+
+
+@dataclass
+class Driver:
+    a_max: float
+    b_comf: float
+    headway: float
+    min_gap: float
+    speed_factor: float
+    a_lat: float
+
+
+@dataclass
+class Sequence:
+    """A simulated sequence: the road, its intersections, and arc length/speed/accel of ego and others."""
+
+    road: Road
+    intersections: list[Intersection]
+    ego_s: np.ndarray
+    ego_v: np.ndarray
+    ego_a: np.ndarray
+    others_s: list[np.ndarray]
+    others_valid: list[np.ndarray]
+
+
+def _build_road(rng: np.random.Generator, length: float, speed_limit: float, ds: float = 0.5) -> Road:
+    n = int(length / ds) + 1
+    kappa = np.zeros(n)
+    s = 0.0
+    while s < length:
+        seg = rng.uniform(40.0, 140.0)
+        if rng.random() < 0.45:
+            radius = rng.uniform(20.0, 150.0)
+            kappa[int(s / ds) : int(min(s + seg, length) / ds)] = rng.choice([-1.0, 1.0]) / radius
+        s += seg
+    heading = np.concatenate([[0.0], np.cumsum(kappa[:-1] * ds)])
+    xy = np.zeros((n, 2))
+    xy[1:, 0] = np.cumsum(np.cos(heading[:-1]) * ds)
+    xy[1:, 1] = np.cumsum(np.sin(heading[:-1]) * ds)
+    return Road(xy=xy, heading=heading, kappa=kappa, speed_limit=speed_limit, ds=ds)
+
+
+def _idm(v: float, v_des: float, gap: float, dv: float, d: Driver) -> float:
+    s_star = d.min_gap + max(0.0, v * d.headway + v * dv / (2.0 * math.sqrt(d.a_max * d.b_comf)))
+    return d.a_max * (1.0 - (v / max(v_des, 0.1)) ** 4 - (s_star / max(gap, 0.1)) ** 2)
+
+
+def _simulate_agent(
+    road: Road,
+    lights: list[Intersection],
+    s_init: float,
+    v_init: float,
+    driver: Driver,
+    steps: int,
+    leaders: list[tuple[np.ndarray, np.ndarray]],
+    hard_brake: tuple[int, int, float] | None = None,
+):
+    """Integrate one vehicle along the road. Returns arc length, speed and accel per step, shape (steps,)."""
+    s_arr, v_arr, a_arr = np.zeros(steps), np.zeros(steps), np.zeros(steps)
+    s, v = s_init, v_init
+    going: set[int] = set()  # red lights the agent was too close to stop for: it crosses
+    stopping: set[int] = set()  # red lights the agent decided to stop at: it keeps stopping
+    for t in range(steps):
+        time = t * DT
+        v_des = min(road.speed_limit * driver.speed_factor, road.curve_speed(s, driver.a_lat, driver.b_comf))
+        gap, lead_v = 1e9, v_des
+        for idx, inter in enumerate(lights):
+            to_line = inter.s_line - s
+            if to_line < -0.5 or to_line > 150.0:
+                continue
+            if inter.state(time) == TL_RED:
+                if idx not in going and idx not in stopping:
+                    required = v * v / (2.0 * max(to_line - 1.0, 0.1))
+                    too_late = (to_line < 0.5 and v > 1.0) or (required > 3.2 and v > 3.0)
+                    (going if too_late else stopping).add(idx)
+                if idx in stopping and to_line < gap:
+                    gap, lead_v = to_line, 0.0
+            else:
+                going.discard(idx)
+                stopping.discard(idx)
+            break
+        for lead_s, lead_valid in leaders:
+            if lead_valid[t] and 0.0 < lead_s[t] - s - 4.5 < gap:
+                gap = lead_s[t] - s - 4.5
+                nxt = min(t + 1, steps - 1)
+                lead_v = (lead_s[nxt] - lead_s[t]) / DT if nxt > t else lead_v
+        a = _idm(v, v_des, gap, v - lead_v, driver)
+        if hard_brake is not None and hard_brake[0] <= t < hard_brake[1]:
+            a = hard_brake[2]
+        a = float(np.clip(a, -8.0, driver.a_max))
+        if v + a * DT < 0.0:
+            a = -v / DT
+        s_arr[t], v_arr[t], a_arr[t] = s, v, a
+        v_next = v + a * DT
+        s += 0.5 * (v + v_next) * DT
+        v = v_next
+    return s_arr, v_arr, a_arr
+
+
+WORLD_VERSION = 2
+"""Bumped whenever the world's logic changes, so cached datasets keyed by config hash are regenerated."""
+
+
+def _driver(rng: np.random.Generator, sporty_fraction: float) -> Driver:
+    sporty = rng.random() < sporty_fraction
+    return Driver(
+        a_max=rng.uniform(2.6, 3.4) if sporty else rng.uniform(1.0, 2.0),
+        b_comf=rng.uniform(1.5, 2.5),
+        headway=rng.uniform(1.0, 1.8),
+        min_gap=rng.uniform(1.5, 3.0),
+        speed_factor=rng.uniform(0.9, 1.1),
+        a_lat=rng.uniform(1.5, 2.5),
+    )
+
+
+def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
+    """Simulate sequence ``index`` of the world seeded by ``seed``; deterministic in (seed, index)."""
+    rng = np.random.default_rng([seed, index])
+    steps = int(round(config.duration_s / DT))
+    speed_limit = rng.uniform(*config.speed_limit_range)
+    road = _build_road(rng, length=speed_limit * 1.2 * config.duration_s + 250.0, speed_limit=speed_limit)
+    start_at_red = rng.random() < config.start_at_red_fraction
+    s_ego0 = 10.0
+    first = rng.uniform(12.0, 40.0) if start_at_red else rng.uniform(*config.first_intersection_range)
+    intersections, s_line = [], s_ego0 + first
+    road_len = (len(road.kappa) - 1) * road.ds
+    while s_line < road_len - 30.0:
+        green, red = rng.uniform(*config.green_range_s), rng.uniform(*config.red_range_s)
+        intersections.append(
+            Intersection(
+                s_line=s_line,
+                skew=(rng.choice([-1, 1]) * rng.uniform(32.0, 50.0) if rng.random() < config.skewed_fraction
+                      else rng.uniform(-12.0, 12.0)),
+                dark=rng.random() < config.dark_light_fraction,
+                green_s=green,
+                red_s=red,
+                phase_s=rng.uniform(0.0, green + red),
+                cross_light=rng.random() < config.cross_light_fraction,
+                offset_decoy=(rng.uniform(6.5, 12.0) * rng.choice([-1, 1])
+                              if rng.random() < config.offset_decoy_fraction else None),
+            )
+        )
+        s_line += rng.uniform(*config.intersection_spacing_range)
+    if start_at_red:
+        # Stopped at the first line with the light red for a few more seconds.
+        inter = intersections[0]
+        inter.dark = False
+        inter.phase_s = inter.green_s + rng.uniform(0.0, inter.red_s * 0.8)
+        s_ego0 = inter.s_line - rng.uniform(1.0, 1.6)
+    ego_driver = _driver(rng, config.sporty_driver_fraction)
+    v_init = 0.0 if start_at_red else speed_limit * rng.uniform(0.5, 1.0)
+
+    leaders: list[tuple[np.ndarray, np.ndarray]] = []
+    if rng.random() < config.lead_fraction and not start_at_red:
+        brake = None
+        if rng.random() < config.lead_hard_brake_prob:
+            t_b = int(rng.integers(20, steps - 40))
+            brake = (t_b, t_b + int(rng.integers(8, 20)), -rng.uniform(5.0, 7.0))
+        lead_driver = _driver(rng, config.sporty_driver_fraction)
+        lead_s, _, _ = _simulate_agent(road, intersections, s_ego0 + rng.uniform(18.0, 45.0), v_init, lead_driver,
+                                       steps, [], brake)
+        leaders.append((lead_s, np.ones(steps, dtype=bool)))
+    cut_in = None
+    if rng.random() < config.cut_in_prob and not start_at_red:
+        cut_in = (int(rng.integers(25, steps - 50)), rng.uniform(6.0, 12.0), rng.uniform(1.5, 4.0))
+
+    if cut_in is None:
+        ego_s, ego_v, ego_a = _simulate_agent(road, intersections, s_ego0, v_init, ego_driver, steps, leaders)
+    else:
+        # The cut-in car appears at a fixed gap ahead of wherever the ego is at that time, slower by dv.
+        pre_s, pre_v, _ = _simulate_agent(road, intersections, s_ego0, v_init, ego_driver, steps, leaders)
+        t_c, gap, dv = cut_in
+        cut_s = np.zeros(steps)
+        cut_valid = np.zeros(steps, dtype=bool)
+        v_c = max(pre_v[t_c] - dv, 2.0)
+        cut_s[t_c:] = pre_s[t_c] + gap + 4.5 + v_c * DT * np.arange(steps - t_c)
+        cut_valid[t_c:] = True
+        leaders.append((cut_s, cut_valid))
+        ego_s, ego_v, ego_a = _simulate_agent(road, intersections, s_ego0, v_init, ego_driver, steps, leaders)
+    return Sequence(
+        road=road,
+        intersections=intersections,
+        ego_s=ego_s,
+        ego_v=ego_v,
+        ego_a=ego_a,
+        others_s=[s for s, _ in leaders],
+        others_valid=[v for _, v in leaders],
+    )
+
+
+def _to_ego(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
+    c, s = math.cos(heading), math.sin(heading)
+    d = points - origin
+    return np.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c], axis=-1)
+
+
+def _rotate_to_ego(vectors: np.ndarray, heading: float) -> np.ndarray:
+    return _to_ego(vectors, np.zeros(2), heading)
+
+
+def stop_line_segments(seq: Sequence, inter: Intersection, rng: np.random.Generator | None, config: WorldConfig):
+    """World-frame road lines of one intersection: its stop line (possibly skewed) and any offset decoy.
+
+    ``rng`` adds perception's along-road distance noise; None gives the true geometry (for rendering).
+    """
+    noise = rng.normal(0.0, config.distance_noise_m) if rng is not None else 0.0
+    center, heading, _ = seq.road.at(inter.s_line + noise)
+    tangent = np.array([math.cos(heading), math.sin(heading)])
+    normal = np.array([-tangent[1], tangent[0]])
+    skew = math.radians(inter.skew)
+    along = normal * math.cos(skew) + tangent * math.sin(skew)  # the line's direction
+    half = 5.25 / max(math.cos(skew), 0.5)
+    lines = [RoadLine(np.stack([center - along * half, center + along * half]), "solid")]
+    if inter.offset_decoy is not None:
+        c2 = center + normal * (inter.offset_decoy + math.copysign(2.5, inter.offset_decoy)) + tangent * 4.0
+        lines.append(RoadLine(np.stack([c2 - normal * 2.5, c2 + normal * 2.5]), "solid"))
+    return lines
+
+
+def perceive(seq: Sequence, t: int, rng: np.random.Generator, config: WorldConfig):
+    """Perception outputs at step t: lights (state, relevance) and road lines in the ego frame, with noise."""
+    s_ego = seq.ego_s[t]
+    origin, heading, _ = seq.road.at(s_ego)
+    lights: list[LightObservation] = []
+    lines: list[RoadLine] = []
+    for inter in seq.intersections:
+        to_line = inter.s_line - s_ego
+        if -3.0 <= to_line <= config.light_range_m:
+            state = inter.state(t * DT)
+            if state != TL_NONE and rng.random() < config.color_flip_prob:
+                state = TL_RED if state == TL_GREEN else TL_GREEN
+            lights.append(LightObservation(state=state, ego_relevant=True, distance=to_line))
+            if inter.cross_light:
+                lights.append(LightObservation(state=inter.cross_state(t * DT), ego_relevant=False, distance=to_line))
+        if -10.0 <= to_line <= config.line_range_m:
+            for line in stop_line_segments(seq, inter, rng, config):
+                lines.append(RoadLine(_to_ego(line.points, origin, heading), line.kind))
+    return lights, lines
+
+
+def frame_indices(rng: np.random.Generator, steps: int, count: int) -> list[int]:
+    """t0 indices: evenly spread with jitter, each with its full 16-step history inside the sequence."""
+    first, last = HISTORY_STEPS, steps - 8
+    spacing = (last - first) / count
+    return [int(first + k * spacing + rng.integers(0, max(1, int(spacing) - 4))) for k in range(count)]
+
+
+def ego_state_vectors(seq: Sequence, t: np.ndarray):
+    """World-frame velocity and acceleration vectors of the ego at steps t: (len(t), 2) each."""
+    _, heading, kappa = seq.road.at(seq.ego_s[t])
+    v, a = seq.ego_v[t], seq.ego_a[t]
+    tangent = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+    vel = tangent * v[:, None]
+    acc = tangent * a[:, None] + normal * (v * v * kappa)[:, None]
+    return vel, acc
+
+
+def make_samples(seed: int, index: int, config: WorldConfig) -> list[dict]:
+    """Simulate one sequence and cut its contract samples (a list of dicts of numpy arrays)."""
+    seq = simulate_sequence(seed, index, config)
+    return cut_samples(seq, np.random.default_rng([seed, index, 1]), f"synth-{seed}-{index:06d}", config)
+
+
+def cut_samples(seq: Sequence, rng: np.random.Generator, sequence_id: str, config: WorldConfig) -> list[dict]:
+    """Contract samples of a simulated sequence: inputs from the ego's motion and the road, targets from
+    perception, images from the renderer (the only place the light's colour enters)."""
+    from redlight.data.synthetic.render import render_frame
+
+    steps = len(seq.ego_s)
+    positions, _, _ = seq.road.at(seq.ego_s)
+    samples = []
+    for t0 in frame_indices(rng, steps, config.frames_per_sequence):
+        origin, heading, _ = seq.road.at(seq.ego_s[t0])
+        hist_t = np.arange(t0 - HISTORY_STEPS + 1, t0 + 1)
+        vel, acc = ego_state_vectors(seq, hist_t)
+        ego_history = np.concatenate([_rotate_to_ego(vel, heading), _rotate_to_ego(acc, heading)], axis=1)
+        fut_t = np.arange(t0, t0 + FUTURE_STEPS + 1)
+        valid_steps = min(FUTURE_STEPS, steps - 1 - t0)
+        pts = _to_ego(positions[np.minimum(fut_t, steps - 1)], origin, heading)
+        future_delta = np.diff(pts, axis=0)
+        future_mask = np.arange(FUTURE_STEPS) < valid_steps
+        future_delta[~future_mask] = 0.0
+        route_xy, _, _ = seq.road.at(seq.ego_s[t0] + ROUTE_SPACING_M * np.arange(ROUTE_POINTS))
+        goal_xy, _, _ = seq.road.at(seq.ego_s[t0] + ROUTE_SPACING_M * ROUTE_POINTS)
+        lights, lines = perceive(seq, t0, rng, config)
+        tl_state, tl_any, tl_relevant = resolve_traffic_light(lights)
+        present, rho, sincos = stop_line_fields(lines, config.targets)
+        sample = {
+            "sample_id": f"{sequence_id}-t{t0:03d}",
+            "sequence_id": sequence_id,
+            "ego_history": ego_history.astype(np.float32),
+            "future_delta": future_delta.astype(np.float32),
+            "future_mask": future_mask,
+            "v0": np.float32(seq.ego_v[t0]),
+            "route": _to_ego(route_xy, origin, heading).astype(np.float32),
+            "goal": _to_ego(goal_xy, origin, heading).astype(np.float32),
+            "tl_state": np.int64(tl_state),
+            "tl_any_raw": np.bool_(tl_any),
+            "tl_ego_relevant_raw": np.bool_(tl_relevant),
+            "stop_line_present": np.bool_(present),
+            "stop_line_rho": np.float32(rho),
+            "stop_line_sincos": sincos.astype(np.float32),
+        }
+        # Fix v0 to the exact float32 norm of the last history row so the contract check is tight.
+        sample["v0"] = np.float32(np.linalg.norm(sample["ego_history"][-1, :2]))
+        if config.render_images:
+            frames = [render_frame(seq, t0 - IMAGE_STRIDE * k, config) for k in range(IMAGE_FRAMES - 1, -1, -1)]
+            sample["images"] = np.stack(frames)
+        samples.append(sample)
+    return samples

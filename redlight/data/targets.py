@@ -1,0 +1,144 @@
+"""Perception outputs turned into the aux targets: the resolved ego-relevant light and the stop-line fields.
+
+The synthetic world and every real-log adapter call this one builder, so the target rules (corridor,
+angle, distance cap) are defined once.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from torch import Tensor
+
+from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """Rules that turn perception into targets.
+
+    Attributes:
+        corridor_half_width: a stop line counts only if it comes within this lateral distance of the ego
+            x-axis (m; paper: 6 m).
+        max_angle_deg: ...and its forward normal lies within this angle of the ego x-axis (deg; paper: 30).
+        cap_distance: the capped-presence target needs 0 <= rho <= this (m; paper: 40). Also the scale of the
+            normalised distance target rho / cap_distance.
+    """
+
+    corridor_half_width: float = 6.0
+    max_angle_deg: float = 30.0
+    cap_distance: float = 40.0
+
+
+@dataclass(frozen=True)
+class LightObservation:
+    """One perceived traffic light. ``state`` is TL_NONE when perception could not resolve its colour."""
+
+    state: int
+    ego_relevant: bool
+    distance: float = 0.0
+
+
+@dataclass(frozen=True)
+class RoadLine:
+    """One perceived road line: an (N, 2) polyline in the ego frame (m) and its type ('solid', 'dashed', ...)."""
+
+    points: np.ndarray
+    kind: str
+
+
+def resolve_traffic_light(lights: Sequence[LightObservation]) -> tuple[int, bool, bool]:
+    """``(tl_state, tl_any_raw, tl_ego_relevant_raw)`` from the perceived lights.
+
+    ``tl_state`` is the state of the nearest ego-relevant light whose colour is resolved, else TL_NONE.
+    """
+    any_raw = len(lights) > 0
+    relevant = [light for light in lights if light.ego_relevant]
+    resolved = sorted((light for light in relevant if light.state in (TL_GREEN, TL_RED)), key=lambda x: x.distance)
+    state = resolved[0].state if resolved else TL_NONE
+    return state, any_raw, bool(relevant)
+
+
+def _line_geometry(points: np.ndarray) -> tuple[float, float, float] | None:
+    """(rho, phi, lateral offset) of a straight line through the polyline's end points, or None if degenerate."""
+    p0, p1 = np.asarray(points[0], dtype=np.float64), np.asarray(points[-1], dtype=np.float64)
+    d = p1 - p0
+    length = float(np.hypot(*d))
+    if length < 1e-6 or abs(d[1]) < 1e-9:
+        return None
+    d = d / length
+    normal = np.array([d[1], -d[0]])
+    if normal[0] < 0:
+        normal = -normal
+    phi = math.atan2(normal[1], normal[0])
+    rho = float(p0[0] - p0[1] * d[0] / d[1])
+    ys = np.asarray(points, dtype=np.float64)[:, 1]
+    lateral = 0.0 if ys.min() <= 0.0 <= ys.max() else float(np.abs(ys).min())
+    return rho, phi, lateral
+
+
+def stop_line_fields(lines: Sequence[RoadLine], config: TargetConfig = TargetConfig()):
+    """The contract's stop-line fields from perceived road lines.
+
+    Candidates are solid lines within ``corridor_half_width`` of the ego x-axis whose forward normal is
+    within ``max_angle_deg`` of it. The nearest candidate ahead (smallest rho >= 0) wins; with none ahead,
+    the nearest behind.
+
+    Returns:
+        ``(stop_line_present, stop_line_rho, stop_line_sincos)``: bool, float metres, (2,) float32. With no
+        line: (False, 0.0, (0, 1)).
+    """
+    max_angle = math.radians(config.max_angle_deg)
+    candidates = []
+    for line in lines:
+        if line.kind != "solid":
+            continue
+        geom = _line_geometry(line.points)
+        if geom is None:
+            continue
+        rho, phi, lateral = geom
+        if lateral <= config.corridor_half_width and abs(phi) <= max_angle:
+            candidates.append((rho, phi))
+    if not candidates:
+        return False, 0.0, np.array([0.0, 1.0], dtype=np.float32)
+    ahead = [c for c in candidates if c[0] >= 0.0]
+    rho, phi = min(ahead) if ahead else max(candidates)
+    return True, float(rho), np.array([math.sin(phi), math.cos(phi)], dtype=np.float32)
+
+
+def capped_stop_line(present: Tensor, rho: Tensor, config: TargetConfig = TargetConfig()) -> Tensor:
+    """The capped-presence target: present and 0 <= rho <= cap_distance. (B,) bool."""
+    return present.bool() & (rho >= 0.0) & (rho <= config.cap_distance)
+
+
+def crosses_stop_line(points: Tensor, rho: Tensor, sincos: Tensor) -> Tensor:
+    """Whether each point has crossed the stop line: (p - (rho, 0)) · (cos phi, sin phi) > 0.
+
+    Args:
+        points: (B, T, 2) positions in metres.
+        rho: (B,) metres. sincos: (B, 2) (sin phi, cos phi).
+
+    Returns:
+        (B, T) bool.
+    """
+    return signed_distance_past_line(points, rho, sincos) > 0.0
+
+
+def signed_distance_past_line(points: Tensor, rho: Tensor, sincos: Tensor) -> Tensor:
+    """(p - (rho, 0)) · (cos phi, sin phi): metres past the line (negative before it). (B, T)."""
+    cos, sin = sincos[:, 1:2], sincos[:, 0:1]
+    return (points[..., 0] - rho[:, None]) * cos + points[..., 1] * sin
+
+
+def tl_presence(tl_state: Tensor) -> Tensor:
+    """A resolved light is present: (B,) bool."""
+    return tl_state != TL_NONE
+
+
+def tl_is_red(tl_state: Tensor) -> Tensor:
+    """Colour target (1 = red, 0 = green); meaningful only where a light is present. (B,) float."""
+    return (tl_state == TL_RED).float()
+

@@ -1,0 +1,208 @@
+"""``redlight report runs/<sweep>``: ``report/report.md`` and one self-contained ``report/report.html``.
+
+Everything comes from the run folders: ``metrics.json`` (test on the best checkpoint, with CIs),
+``config.yaml`` (the resolved LightningCLI config) and ``qualitative.npz`` (overlay frames).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from redlight.data.shards import atomic_write_bytes
+from redlight.metrics.functional.coverage import FRACTIONS, GROUPS
+from redlight.metrics.functional.displacement import BUCKETS
+from redlight.report import figures
+from redlight.report.tables import AUX_ROWS, DISPLACEMENT_ROWS, RULE_ROWS, comparison_table
+
+PREFIX = "test/"
+SCALING_KEYS = ["tl/ade@3s", "nontl/ade@3s", "rule/red_overshoot", "rule/stopline_vel_err"]
+
+
+@dataclass
+class RunRecord:
+    name: str
+    folder: Path
+    metrics: dict
+    config: dict
+    status: str
+
+    def get(self, dotted: str, default=None):
+        node = self.config
+        for part in dotted.split("."):
+            if not isinstance(node, dict) or part not in node:
+                return default
+            node = node[part]
+        return node
+
+    @property
+    def weighters(self) -> list:
+        return list(self.get("model.loss.reweighting.weighters", []) or [])
+
+    @property
+    def aux(self) -> tuple[bool, bool]:
+        return bool(self.get("model.vla.aux.tl", False)), bool(self.get("model.vla.aux.sl", False))
+
+    @property
+    def is_baseline(self) -> bool:
+        return not self.weighters and not any(self.aux)
+
+    @property
+    def is_full(self) -> bool:
+        return bool(self.weighters) and all(self.aux)
+
+    @property
+    def train_fraction(self) -> float:
+        return float(self.get("data.init_args.train_fraction", 1.0) or 1.0)
+
+    @property
+    def w_max(self) -> float:
+        return float(self.get("model.loss.reweighting.w_max", 15.0))
+
+
+def collect_runs(sweep_dir: str | Path) -> list[RunRecord]:
+    sweep_dir = Path(sweep_dir)
+    if not sweep_dir.is_dir():
+        raise FileNotFoundError(f"{sweep_dir}: no such sweep folder")
+    runs = []
+    for folder in sorted(p for p in sweep_dir.iterdir() if p.is_dir()):
+        status_file, metrics_file = folder / "run.json", folder / "metrics.json"
+        if not metrics_file.is_file() and not status_file.is_file():
+            continue
+        status = json.loads(status_file.read_text()).get("status", "?") if status_file.is_file() else "?"
+        metrics = json.loads(metrics_file.read_text()) if metrics_file.is_file() else {}
+        config = yaml.safe_load((folder / "config.yaml").read_text()) if (folder / "config.yaml").is_file() else {}
+        runs.append(RunRecord(folder.name, folder, metrics, config or {}, status))
+    if not runs:
+        raise FileNotFoundError(f"{sweep_dir}: no runs (folders with run.json or metrics.json)")
+    return runs
+
+
+def _order(runs: list[RunRecord]) -> list[RunRecord]:
+    rank = {"baseline": 0, "br": 1, "aux": 2, "full": 3}
+    return sorted(runs, key=lambda r: (rank.get(r.name.split("-")[0], 9), r.name))
+
+
+def _baseline(runs: list[RunRecord]) -> RunRecord | None:
+    candidates = [r for r in runs if r.is_baseline and r.metrics]
+    return max(candidates, key=lambda r: r.train_fraction) if candidates else None
+
+
+def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tuple[Path, Path, str]:
+    """Write report.md, report.html and the PNGs; returns their paths and the Markdown text."""
+    sweep_dir = Path(sweep_dir)
+    out = Path(out_dir) if out_dir else sweep_dir / "report"
+    runs = _order(collect_runs(sweep_dir))
+    done = [r for r in runs if r.metrics]
+    table = {r.name: r.metrics for r in done}
+    base = _baseline(done)
+    md = [f"# redlight report: {sweep_dir.name}", "",
+          f"{len(done)} of {len(runs)} runs have test metrics (best checkpoint, test split); values are "
+          "`value [95% CI] (n)`, CIs from a sequence-level bootstrap."
+          + (f" Δ is against `{base.name}`." if base else ""), ""]
+    md += ["| run | status | BR weighters | aux TL/SL | train fraction | w_max |", "|---|---|---|---|---|---|"]
+    md += [f"| {r.name} | {r.status} | {'+'.join(r.weighters) or 'off'} | {int(r.aux[0])}/{int(r.aux[1])} | "
+           f"{r.train_fraction:g} | {r.w_max:g} |" for r in runs]
+    md.append("")
+    if done:
+        disp_rows = [(f"{label} ADE@3s (m)", f"{s}/ade@3s") for label, s in DISPLACEMENT_ROWS]
+        disp_rows += [(f"{label} FDE@3s (m)", f"{s}/fde@3s") for label, s in DISPLACEMENT_ROWS]
+        md.append(comparison_table("TL / non-TL ADE and FDE @3s", table, PREFIX, disp_rows, base and base.name))
+        md.append(comparison_table("Rule compliance (TL slice; lower is better)", table, PREFIX, RULE_ROWS,
+                                   base and base.name))
+        md.append(comparison_table("Aux agreement", table, PREFIX, AUX_ROWS, base and base.name))
+        for sl, label in (("tl", "TL"), ("nontl", "non-TL")):
+            rows = [(b, f"bucket/{sl}/{b}/ade@5s") for b in (*BUCKETS, "overall")]
+            md.append(comparison_table(f"Scenario-bucketed ADE@5s (m), {label} slice, Δ vs Baseline", table,
+                                       PREFIX, rows, base and base.name))
+        md += _figures(done, base, out)
+    text = "\n".join(md) + "\n"
+    md_path = out / "report.md"
+    atomic_write_bytes(md_path, text.encode())
+    html_path = out / "report.html"
+    atomic_write_bytes(html_path, markdown_to_html(text, out, title=f"redlight report: {sweep_dir.name}").encode())
+    return md_path, html_path, text
+
+
+def _figures(runs: list[RunRecord], base: RunRecord | None, out: Path) -> list[str]:
+    md: list[str] = []
+    first = runs[0].metrics
+    coverage = {g: {f: (first.get(f"{PREFIX}coverage/{g}/{f}") or {}).get("value") for f in FRACTIONS}
+                for g in GROUPS}
+    if any(v is not None for g in coverage.values() for v in g.values()):
+        figures.coverage_figure(coverage, out / "coverage.png")
+        md += ["### Kinematic coverage", "", "![coverage](coverage.png)", ""]
+    full = sorted((r for r in runs if r.is_full), key=lambda r: r.train_fraction)
+    if len({r.train_fraction for r in full}) > 1:
+        xs = [r.train_fraction for r in full]
+        series = {k: [r.metrics.get(PREFIX + k) for r in full] for k in SCALING_KEYS}
+        ref = {k: base.metrics.get(PREFIX + k) for k in SCALING_KEYS} if base else None
+        figures.curve_figure(xs, series, out / "data_scaling.png", "train fraction",
+                             "Data scaling: Full vs full-data Baseline", ref, "Baseline (1.0)")
+        md += ["### Data scaling", "", "![data scaling](data_scaling.png)", ""]
+    by_wmax = sorted((r for r in runs if r.is_full), key=lambda r: r.w_max)
+    if len({r.w_max for r in by_wmax}) > 1:
+        xs = [r.w_max for r in by_wmax]
+        series = {k: [r.metrics.get(PREFIX + k) for r in by_wmax] for k in SCALING_KEYS}
+        figures.curve_figure(xs, series, out / "w_max.png", "w_max", "The w_max curve (Full)")
+        md += ["### The w_max curve", "", "![w_max](w_max.png)", ""]
+    for r in runs:
+        qual = r.folder / "qualitative.npz"
+        if qual.is_file():
+            with np.load(qual, allow_pickle=False) as data:
+                frames = {k: data[k] for k in data.files}
+            fig = figures.overlay_figure(frames)
+            figures.save(fig, out / f"overlay_{r.name}.png")
+            md += [f"### Qualitative TL overlays: {r.name}", "", f"![overlay {r.name}](overlay_{r.name}.png)", ""]
+    return md
+
+
+def _inline_image(match_path: Path) -> str:
+    data = base64.b64encode(match_path.read_bytes()).decode()
+    return f'<img alt="{html.escape(match_path.stem)}" src="data:image/png;base64,{data}" style="max-width:100%">'
+
+
+def markdown_to_html(text: str, folder: Path, title: str) -> str:
+    """The report's own Markdown (headings, pipe tables, images, paragraphs) as one self-contained page."""
+    body, table = [], []
+
+    def flush_table():
+        if not table:
+            return
+        rows = [[c.strip() for c in line.strip().strip("|").split("|")]
+                for line in table if not set(line) <= set("|-: ")]
+        head, *rest = rows
+        body.append("<table><thead><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr></thead><tbody>"
+                    + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rest)
+                    + "</tbody></table>")
+        table.clear()
+
+    for line in text.splitlines():
+        if line.startswith("|"):
+            table.append(line)
+            continue
+        flush_table()
+        if line.startswith("# "):
+            body.append(f"<h1>{html.escape(line[2:])}</h1>")
+        elif line.startswith("### "):
+            body.append(f"<h3>{html.escape(line[4:])}</h3>")
+        elif line.startswith("![") and "](" in line:
+            name = line[line.index("](") + 2 : -1]
+            path = folder / name
+            body.append(_inline_image(path) if path.is_file() else f"<p>missing figure {html.escape(name)}</p>")
+        elif line.strip():
+            body.append(f"<p>{html.escape(line)}</p>")
+    flush_table()
+    style = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;}table{border-collapse:collapse;"
+             "margin:1em 0;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px;text-align:left}"
+             "th{background:#f0f0f0}")
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{style}</style></head><body>{''.join(body)}</body></html>")
+
+

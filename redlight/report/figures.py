@@ -1,0 +1,118 @@
+"""Report figures (matplotlib, PNG): coverage, data scaling, the w_max curve, qualitative BEV overlays."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+TL_COLORS = {0: "0.5", 1: "tab:green", 2: "tab:red"}
+TL_NAMES = {0: "none", 1: "green", 2: "red"}
+
+
+def save(fig, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def coverage_figure(coverage: dict[str, dict[str, float]], path: Path) -> Path:
+    """Grouped bars: firing fraction of each trigger (and red / near-stop-line) per TL-relevance group."""
+    groups = list(coverage)
+    names = list(next(iter(coverage.values())))
+    x = np.arange(len(names))
+    width = 0.8 / max(1, len(groups))
+    fig, ax = plt.subplots(figsize=(10, 3.6))
+    for i, g in enumerate(groups):
+        vals = [100 * (coverage[g].get(n) or 0.0) for n in names]
+        ax.bar(x + i * width, vals, width, label=g)
+    ax.set_xticks(x + width * (len(groups) - 1) / 2, names, rotation=30, ha="right")
+    ax.set_ylabel("% of frames")
+    ax.set_title("Kinematic coverage (test split)")
+    ax.legend()
+    return save(fig, path)
+
+
+def _errorbar(ax, xs, entries, label, **kw):
+    ys = [e["value"] if e and e.get("value") is not None else np.nan for e in entries]
+    lo = [e["ci95"][0] if e and e.get("ci95") and e["ci95"][0] is not None else np.nan for e in entries]
+    hi = [e["ci95"][1] if e and e.get("ci95") and e["ci95"][1] is not None else np.nan for e in entries]
+    ys, lo, hi = map(np.asarray, (ys, lo, hi))
+    ax.errorbar(xs, ys, yerr=[np.nan_to_num(ys - lo), np.nan_to_num(hi - ys)], marker="o", capsize=3,
+                label=label, **kw)
+
+
+def curve_figure(xs: list[float], series: dict[str, list[dict]], path: Path, xlabel: str, title: str,
+                 reference: dict[str, dict] | None = None, reference_label: str = "Baseline") -> Path:
+    """One panel per metric: value with its 95% CI against x; an optional horizontal reference line."""
+    keys = list(series)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
+    for ax, key in zip(axes[0], keys):
+        _errorbar(ax, xs, series[key], "Full")
+        if reference and reference.get(key) and reference[key].get("value") is not None:
+            ax.axhline(reference[key]["value"], color="k", ls="--", lw=1, label=reference_label)
+        ax.set_xlabel(xlabel)
+        ax.set_title(key, fontsize=9)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    return save(fig, path)
+
+
+def overlay_figure(frames: dict[str, np.ndarray], max_frames: int = 6):
+    """BEV overlays of predicted vs reference futures with the stop line and light colour, a speed-profile
+    inset and the TL state (GT and predicted). ``frames`` holds stacked arrays: ``sample_id``,
+    ``gt_delta``/``pred_delta`` (K, 50, 2), ``future_mask`` (K, 50), ``v0``, ``tl_state``, ``stop_line_rho``,
+    ``stop_line_sincos``, ``stop_line_capped`` and optionally ``pred_tl_present``/``pred_tl_red`` (probs)."""
+    k = min(max_frames, len(frames["sample_id"]))
+    cols = min(3, max(k, 1))
+    rows = max(1, math.ceil(k / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 4.0 * rows), squeeze=False)
+    for i in range(rows * cols):
+        ax = axes[i // cols][i % cols]
+        if i >= k:
+            ax.axis("off")
+            continue
+        mask = frames["future_mask"][i].astype(bool)
+        gt = np.cumsum(frames["gt_delta"][i], axis=0)[mask]
+        pred = np.cumsum(frames["pred_delta"][i], axis=0)
+        ax.plot(-gt[:, 1], gt[:, 0], "k-", lw=2, label="reference")
+        ax.plot(-pred[:, 1], pred[:, 0], "-", color="tab:blue", lw=1.5, label="predicted")
+        ax.plot([0], [0], "k^", ms=8)
+        state = int(frames["tl_state"][i])
+        if frames["stop_line_capped"][i]:
+            rho = float(frames["stop_line_rho"][i])
+            s, c = frames["stop_line_sincos"][i]
+            along = np.array([-s, c])  # direction of the line
+            p0, p1 = np.array([rho, 0.0]) - 6 * along, np.array([rho, 0.0]) + 6 * along
+            ax.plot([-p0[1], -p1[1]], [p0[0], p1[0]], color=TL_COLORS[state], lw=4, alpha=0.8, label="stop line")
+        top = max(10.0, float(np.abs(gt[:, 0]).max()) if len(gt) else 10.0, float(pred[:, 0].max()))
+        ax.set_xlim(-top / 3, top / 3)
+        ax.set_ylim(-2, top * 1.05)
+        title = f"{frames['sample_id'][i]}\nTL GT: {TL_NAMES[state]}"
+        if "pred_tl_present" in frames:
+            p, r = float(frames["pred_tl_present"][i]), float(frames["pred_tl_red"][i])
+            guess = "none" if p < 0.5 else ("red" if r >= 0.5 else "green")
+            title += f" | PRED: {guess} (p={p:.2f}, red={r:.2f})"
+        ax.set_title(title, fontsize=8)
+        ax.set_xlabel("lateral (m, right +)")
+        ax.set_ylabel("forward (m)")
+        inset = ax.inset_axes([0.62, 0.05, 0.36, 0.3])
+        t = np.arange(1, 51) * 0.1
+        gs = np.linalg.norm(frames["gt_delta"][i], axis=1) / 0.1
+        ps = np.linalg.norm(frames["pred_delta"][i], axis=1) / 0.1
+        inset.plot(t[mask], gs[mask], "k-", lw=1)
+        inset.plot(t, ps, "-", color="tab:blue", lw=1)
+        inset.set_title("speed (m/s)", fontsize=6)
+        inset.tick_params(labelsize=5)
+        if i == 0:
+            ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,77 @@
+"""The paper's tables as Markdown, from stored results (``{key: {"value", "n", "ci95"}}``).
+
+One place defines which keys make up which table, used by ``redlight evaluate`` and ``redlight report``.
+"""
+
+from __future__ import annotations
+
+import math
+
+from redlight.metrics.functional.displacement import BUCKETS
+
+DISPLACEMENT_ROWS = [("TL", "tl"), ("non-TL", "nontl")]
+RULE_ROWS = [("red-light overshoot rate", "rule/red_overshoot"),
+             ("green-light false-stop rate", "rule/green_false_stop"),
+             ("stop-line velocity error (m/s)", "rule/stopline_vel_err")]
+AUX_ROWS = [("TL presence acc", "aux/tl_presence_acc"), ("TL colour acc", "aux/tl_color_acc"),
+            ("SL presence acc", "aux/sl_presence_acc"), ("SL rho MAE (m)", "aux/sl_rho_mae"),
+            ("SL orientation MAE (deg)", "aux/sl_orient_mae_deg")]
+COMFORT_ROWS = [(f"{sl} {who} {what}", f"comfort/{sl}/{who}_{what}") for sl in ("tl", "nontl")
+                for what in ("jerk_rms", "max_decel") for who in ("pred", "gt")]
+
+
+def fmt(entry: dict | None, digits: int = 3, ci: bool = True) -> str:
+    """``value [low, high] (n)``; ``n/a (n=0)`` for a metric with no eligible frame."""
+    if entry is None:
+        return "-"
+    value = entry.get("value")
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return f"n/a (n={entry.get('n', 0)})"
+    text = f"{value:.{digits}f}"
+    low, high = (entry.get("ci95") or [None, None])[:2]
+    if ci and low is not None and high is not None and not (math.isnan(low) or math.isnan(high)):
+        text += f" [{low:.{digits}f}, {high:.{digits}f}]"
+    return text + f" (n={entry.get('n', 0)})"
+
+
+def _table(title: str, header: list[str], rows: list[list[str]]) -> str:
+    lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def run_tables(results: dict, prefix: str) -> str:
+    """All tables for one run's results with keys under ``prefix`` (e.g. ``test/``)."""
+    g = lambda key: results.get(prefix + key)  # noqa: E731
+    out = [_table("TL / non-TL ADE and FDE @3s (m)", ["slice", "ADE@3s", "FDE@3s"],
+                  [[label, fmt(g(f"{s}/ade@3s")), fmt(g(f"{s}/fde@3s"))] for label, s in DISPLACEMENT_ROWS])]
+    out.append(_table("Rule compliance (TL slice)", ["metric", "value"], [[lbl, fmt(g(k))] for lbl, k in RULE_ROWS]))
+    out.append(_table("Aux agreement", ["metric", "value"], [[lbl, fmt(g(k))] for lbl, k in AUX_ROWS]))
+    bucket_rows = [[b, fmt(g(f"bucket/tl/{b}/ade@5s")), fmt(g(f"bucket/nontl/{b}/ade@5s"))]
+                   for b in (*BUCKETS, "overall")]
+    out.append(_table("Scenario-bucketed ADE@5s (m)", ["bucket", "TL", "non-TL"], bucket_rows))
+    out.append(_table("Comfort", ["metric", "value"], [[lbl, fmt(g(k))] for lbl, k in COMFORT_ROWS]))
+    return "\n".join(out)
+
+
+def comparison_table(title: str, runs: dict[str, dict], prefix: str, rows: list[tuple[str, str]],
+                     baseline: str | None = None, digits: int = 3) -> str:
+    """One row per metric, one column per run; with ``baseline``, each cell also shows Δ vs it."""
+    names = list(runs)
+    body = []
+    for label, key in rows:
+        cells = [label]
+        base = runs.get(baseline, {}).get(prefix + key) if baseline else None
+        for name in names:
+            entry = runs[name].get(prefix + key)
+            cell = fmt(entry, digits)
+            if base and entry and name != baseline and _finite(entry) and _finite(base):
+                cell += f" Δ {entry['value'] - base['value']:+.{digits}f}"
+            cells.append(cell)
+        body.append(cells)
+    return _table(title, ["metric", *names], body)
+
+
+def _finite(entry: dict) -> bool:
+    v = entry.get("value")
+    return v is not None and not (isinstance(v, float) and math.isnan(v))
