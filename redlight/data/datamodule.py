@@ -12,6 +12,7 @@ without padding, so metrics gathered across ranks see each frame once. The train
 from __future__ import annotations
 
 import copy
+import fcntl
 import math
 from dataclasses import asdict
 from pathlib import Path
@@ -260,10 +261,20 @@ class SyntheticDataModule(DrivingDataModule):
         return Path(self.cache_dir) / key
 
     def prepare_data(self) -> None:
+        """Generate the cached dataset if missing. A file lock serialises concurrent runs (``--parallel``
+        sweeps): the first generates, the others wait and then find the manifest."""
         path = self.dataset_path()
-        if not (path / "manifest.json").is_file():
-            generate_dataset(path, self.sequences, self.seed, self.world, self.val_fraction, self.test_fraction,
-                             workers=self.generate_workers)
+        if (path / "manifest.json").is_file():
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path.parent / f".{path.name}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                if not (path / "manifest.json").is_file():
+                    generate_dataset(path, self.sequences, self.seed, self.world, self.val_fraction,
+                                     self.test_fraction, workers=self.generate_workers)
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
 
     def setup(self, stage: str) -> None:
         self.prepare_data()  # a no-op when cached; covers direct use without a Trainer
