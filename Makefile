@@ -7,7 +7,6 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 RUNS ?= runs
-DATA ?= data/synthetic/default
 PARALLEL ?= 1
 SWEEP_ARGS ?=
 
@@ -38,9 +37,9 @@ lint: install ## ruff
 bench: install ## ratio benchmarks (numbers go to benchmarks/results/)
 	$(BIN)/python benchmarks/run_all.py
 
-data: install ## generate (or reuse) the default synthetic dataset and print its statistics
-	@test -f $(DATA)/manifest.json || $(BIN)/redlight data synth --out $(DATA)
-	$(BIN)/redlight data stats $(DATA)
+data: install ## generate (or reuse) the default synthetic dataset that training uses, and print its statistics
+	$(BIN)/redlight data stats $$($(BIN)/python -c "from redlight.data.datamodule import SyntheticDataModule as S; \
+	    d = S(); d.prepare_data(); print(d.dataset_path())")
 
 sweep-2x2: install ## the main job: Baseline, BR, AUX, Full on the tiny CPU model, then the report
 	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
