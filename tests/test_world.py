@@ -131,3 +131,9 @@ def test_model_inputs_ignore_targets(tiny_dataset):
     a, b = model.rollout(batch), model.rollout(flipped)
     for k in a:
         assert torch.equal(a[k], b[k])
+
+
+def test_every_trigger_has_examples_in_the_world(statistics_sample):
+    for trigger in ("dccl/sustained_decel", "dccl/hard_brake", "dccl/general_slowing", "accl/launch_from_rest",
+                    "accl/hard_accel", "accl/speed_up"):
+        assert statistics_sample["coverage"][f"coverage/all/{trigger}"] > 0.0, trigger
