@@ -47,3 +47,17 @@ def test_collate_keeps_ids_and_drops_images_unless_all_have_them(sample):
     assert batch["sample_id"] == [sample["sample_id"], "x"]
     assert "images" not in batch and batch["future_delta"].shape == (2, 50, 2)
     assert collate([sample, sample])["images"].shape == (2, 5, 3, 32, 64)
+
+
+def test_make_sample_casts_to_the_contract_and_derives_v0():
+    from redlight.data.schema import make_sample
+
+    hist = np.zeros((16, 4))
+    hist[-1, :2] = [3.0, 4.0]
+    s = make_sample("a", "seq", ego_history=hist, future_delta=np.zeros((50, 2)), future_mask=np.ones(50, int),
+                    route=np.zeros((20, 2)), goal=[1, 2], tl_state=2, tl_any_raw=1, tl_ego_relevant_raw=0,
+                    stop_line_present=False, stop_line_rho=3, stop_line_sincos=[0, 1])
+    assert s["v0"] == np.float32(5.0) and s["ego_history"].dtype == np.float32 and s["future_mask"].dtype == bool
+    validate_sample(s)
+    with pytest.raises(KeyError, match="speed"):
+        make_sample("a", "seq", ego_history=hist, speed=1.0)

@@ -30,10 +30,19 @@ from pathlib import Path
 
 import numpy as np
 
-from redlight.data.schema import FUTURE_STEPS, HISTORY_STEPS, ROUTE_POINTS, ROUTE_SPACING_M, TL_GREEN, TL_NONE, TL_RED
+from redlight.data.schema import (
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    ROUTE_POINTS,
+    ROUTE_SPACING_M,
+    TL_GREEN,
+    TL_NONE,
+    TL_RED,
+    make_sample,
+)
 from redlight.data.shards import clear_incomplete, write_manifest, write_split
 from redlight.data.synthetic.generate import split_assignment
-from redlight.data.targets import LightObservation, RoadLine, TargetConfig, resolve_traffic_light, stop_line_fields
+from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
 from redlight.kinematics import DT
 
 # Dataset light states -> (contract state, is an arrow). Arrows apply only when the ego turns (see below).
@@ -266,26 +275,12 @@ def convert_scenario(scenario: dict, source: str, frame_stride: int = 10, target
                 along = np.array([-math.sin(lane_heading), math.cos(lane_heading)])
                 seg = np.stack([stop_ego - along * STOP_LINE_HALF_M, stop_ego + along * STOP_LINE_HALF_M])
                 lines.append(RoadLine(seg, "solid"))
-        tl_state, tl_any, tl_relevant = resolve_traffic_light(
-            [o for o in observations if not o.ego_relevant or o.distance >= -2.0])
-        present, rho, sincos = stop_line_fields(lines, targets)
-        ego_history = np.concatenate([v_hist, a_hist], axis=1).astype(np.float32)
-        samples.append({
-            "sample_id": f"{sequence_id}-t{t0:03d}",
-            "sequence_id": sequence_id,
-            "ego_history": ego_history,
-            "future_delta": future_delta.astype(np.float32),
-            "future_mask": future_mask,
-            "v0": np.float32(np.linalg.norm(ego_history[-1, :2])),
-            "route": route[:ROUTE_POINTS].astype(np.float32),
-            "goal": route[ROUTE_POINTS].astype(np.float32),
-            "tl_state": np.int64(tl_state),
-            "tl_any_raw": np.bool_(tl_any),
-            "tl_ego_relevant_raw": np.bool_(tl_relevant),
-            "stop_line_present": np.bool_(present),
-            "stop_line_rho": np.float32(rho),
-            "stop_line_sincos": sincos.astype(np.float32),
-        })
+        visible = [o for o in observations if not o.ego_relevant or o.distance >= -2.0]
+        samples.append(make_sample(
+            f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=np.concatenate([v_hist, a_hist], axis=1),
+            future_delta=future_delta, future_mask=future_mask, route=route[:ROUTE_POINTS], goal=route[ROUTE_POINTS],
+            **perception_targets(visible, lines, targets),
+        ))
     return samples
 
 

@@ -112,6 +112,20 @@ def validate_sample(sample: dict) -> dict:
     return sample
 
 
+def make_sample(sample_id: str, sequence_id: str, **fields) -> dict:
+    """A contract sample from arrays of any float/int/bool type: each field is cast to its contract dtype,
+    and ``v0`` is set to the exact float32 norm of the last ``ego_history`` velocity. Every data source (the
+    synthetic world, the ScenarioNet adapter) builds its samples here."""
+    unknown = set(fields) - set(FIELDS_BY_NAME)
+    if unknown:
+        raise KeyError(f"sample {sample_id!r}: fields {sorted(unknown)} are not in the contract")
+    sample = {"sample_id": sample_id, "sequence_id": sequence_id}
+    for name, value in fields.items():
+        sample[name] = np.asarray(value, dtype=FIELDS_BY_NAME[name].dtype)
+    sample["v0"] = np.float32(np.linalg.norm(sample["ego_history"][-1, :2]))
+    return sample
+
+
 def collate(samples: list[dict]) -> dict:
     """Stack samples into a batch: a dict of tensors (leading dim B) plus lists of ids.
 

@@ -142,3 +142,12 @@ def tl_is_red(tl_state: Tensor) -> Tensor:
     """Colour target (1 = red, 0 = green); meaningful only where a light is present. (B,) float."""
     return (tl_state == TL_RED).float()
 
+
+
+def perception_targets(lights: Sequence[LightObservation], lines: Sequence[RoadLine],
+                       config: TargetConfig = TargetConfig()) -> dict:
+    """All target fields of the contract from perception: the resolved light, the raw flags and the stop line."""
+    tl_state, tl_any, tl_relevant = resolve_traffic_light(lights)
+    present, rho, sincos = stop_line_fields(lines, config)
+    return {"tl_state": tl_state, "tl_any_raw": tl_any, "tl_ego_relevant_raw": tl_relevant,
+            "stop_line_present": present, "stop_line_rho": rho, "stop_line_sincos": sincos}

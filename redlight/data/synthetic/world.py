@@ -25,8 +25,9 @@ from redlight.data.schema import (
     TL_GREEN,
     TL_NONE,
     TL_RED,
+    make_sample,
 )
-from redlight.data.targets import LightObservation, RoadLine, TargetConfig, resolve_traffic_light, stop_line_fields
+from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
 from redlight.kinematics import DT
 
 IMAGE_STRIDE = 4
@@ -428,26 +429,11 @@ def cut_samples(seq: Sequence, rng: np.random.Generator, sequence_id: str, confi
         route_xy, _, _ = seq.road.at(seq.ego_s[t0] + ROUTE_SPACING_M * np.arange(ROUTE_POINTS))
         goal_xy, _, _ = seq.road.at(seq.ego_s[t0] + ROUTE_SPACING_M * ROUTE_POINTS)
         lights, lines = perceive(seq, t0, rng, config)
-        tl_state, tl_any, tl_relevant = resolve_traffic_light(lights)
-        present, rho, sincos = stop_line_fields(lines, config.targets)
-        sample = {
-            "sample_id": f"{sequence_id}-t{t0:03d}",
-            "sequence_id": sequence_id,
-            "ego_history": ego_history.astype(np.float32),
-            "future_delta": future_delta.astype(np.float32),
-            "future_mask": future_mask,
-            "v0": np.float32(seq.ego_v[t0]),
-            "route": _to_ego(route_xy, origin, heading).astype(np.float32),
-            "goal": _to_ego(goal_xy, origin, heading).astype(np.float32),
-            "tl_state": np.int64(tl_state),
-            "tl_any_raw": np.bool_(tl_any),
-            "tl_ego_relevant_raw": np.bool_(tl_relevant),
-            "stop_line_present": np.bool_(present),
-            "stop_line_rho": np.float32(rho),
-            "stop_line_sincos": sincos.astype(np.float32),
-        }
-        # Fix v0 to the exact float32 norm of the last history row so the contract check is tight.
-        sample["v0"] = np.float32(np.linalg.norm(sample["ego_history"][-1, :2]))
+        sample = make_sample(
+            f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=ego_history, future_delta=future_delta,
+            future_mask=future_mask, route=_to_ego(route_xy, origin, heading), goal=_to_ego(goal_xy, origin, heading),
+            **perception_targets(lights, lines, config.targets),
+        )
         if config.render_images:
             frames = [render_frame(seq, t0 - IMAGE_STRIDE * k, config) for k in range(IMAGE_FRAMES - 1, -1, -1)]
             sample["images"] = np.stack(frames)
