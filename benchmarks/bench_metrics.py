@@ -53,7 +53,9 @@ def main(samples: int = 100_000) -> dict:
 
     torch.manual_seed(0)
     model = VLA(tiny_config(True)).eval()
-    loader = DrivingDataModule(str(bench_dataset()), batch_size=64).val_dataloader()
+    # A realistic evaluation epoch (1,400 frames): with a handful of batches the fixed cost of compute()
+    # would dominate the ratio.
+    loader = DrivingDataModule(str(bench_dataset(sequences=800)), batch_size=64).val_dataloader()
     eval_batches = list(loader)
 
     def epoch(with_metrics: bool):

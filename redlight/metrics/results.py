@@ -11,6 +11,7 @@ from torch import Tensor
 from torchmetrics import MetricCollection
 
 from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals
+from redlight.metrics.functional.summary import Spec
 
 
 def collection_results(collection: MetricCollection, bootstrap: BootstrapConfig | None = BootstrapConfig()):
@@ -21,13 +22,19 @@ def collection_results(collection: MetricCollection, bootstrap: BootstrapConfig 
     values: dict[str, Tensor] = collection.compute()
     prefix = collection.prefix or ""
     intervals: dict[str, tuple[float, float]] = {}
-    columns_by_metric = {}
-    for name, metric in collection.items(keep_base=True):
-        with metric.sync_context():
-            columns_by_metric[name] = metric.gathered()
-        if bootstrap is not None:
-            for key, ci in bootstrap_intervals(columns_by_metric[name], metric.spec_list, bootstrap).items():
-                intervals[prefix + key] = ci
+    if bootstrap is not None:
+        # All metrics share the frames, hence the sequences: one bootstrap over every spec draws the
+        # resamples once (and makes the CIs of different metrics use the same resamples).
+        columns, specs = {}, []
+        for name, metric in collection.items(keep_base=True):
+            with metric.sync_context():
+                gathered = metric.gathered()
+            columns["groups"] = gathered.pop("groups")
+            columns.update({f"{name}:{k}": v for k, v in gathered.items()})
+            specs += [Spec(s.key, f"{name}:{s.value}", tuple(f"{name}:{m}" for m in s.masks), s.higher_is_better)
+                      for s in metric.spec_list]
+        for key, ci in bootstrap_intervals(columns, specs, bootstrap).items():
+            intervals[prefix + key] = ci
     out = {}
     for key, value in values.items():
         if key.endswith("/n"):
