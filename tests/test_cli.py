@@ -195,3 +195,18 @@ def test_offline_wandb_run_holds_the_metric_keys(tiny_dataset, tmp_path):
         assert key in keys, key
     assert run_config(run_dir)["group"] == "g1" and run_config(run_dir)["job_type"] == "full"
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+
+
+@pytest.mark.parametrize("logger, pattern", [("csv", "csv/version_0/metrics.csv"),
+                                             ("tensorboard", "tensorboard/version_0/events.out.tfevents.*")])
+def test_csv_and_tensorboard_loggers_are_one_config_away(logger, pattern, tiny_dataset, tmp_path):
+    lightning_cli(["fit", *config_args("full"), "--config", str(EXPERIMENTS / "loggers" / f"{logger}.yaml"),
+                   *data_args(tiny_dataset), "--trainer.max_steps", "2", "--trainer.limit_val_batches", "1",
+                   "--trainer.val_check_interval", "2", "--trainer.log_every_n_steps", "1",
+                   "--trainer.default_root_dir", str(tmp_path), "--trainer.logger.init_args.save_dir", str(tmp_path),
+                   "--trainer.enable_progress_bar", "false"])
+    files = list(tmp_path.glob(pattern))
+    assert files, list(tmp_path.rglob("*"))
+    if logger == "csv":
+        header = files[0].read_text().splitlines()[0]
+        assert "train/loss" in header and "val/tl/ade@3s" in header
