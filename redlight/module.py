@@ -4,7 +4,9 @@ rollout -> metric collections; the model, the losses and the metrics live in the
 from __future__ import annotations
 
 import copy
+import dataclasses
 import random
+import typing
 from dataclasses import asdict
 from pathlib import Path
 from typing import Literal
@@ -24,6 +26,25 @@ from redlight.metrics.results import collection_results, json_safe
 from redlight.model.vla import VLA, VLAConfig
 from redlight.optim import OptimConfig, build_optimizer
 from redlight.reweighting import weighted_masked_mean
+
+def as_config(cls, value):
+    """``value`` as dataclass ``cls``: instances pass through, dicts (as stored in a checkpoint's hparams) are
+    rebuilt recursively, so ``RedLightModule.load_from_checkpoint`` works."""
+    if not isinstance(value, dict) or not dataclasses.is_dataclass(cls):
+        return value
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in value:
+            continue
+        item, hint = value[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            item = as_config(hint, item)
+        elif typing.get_origin(hint) is tuple and isinstance(item, list):
+            item = tuple(item)
+        kwargs[f.name] = item
+    return cls(**kwargs)
+
 
 QUALITATIVE_FRAMES = 6
 """TL frames kept per evaluation epoch for the BEV overlays (W&B images, the report)."""
@@ -58,9 +79,13 @@ class RedLightModule(L.LightningModule):
         metrics_path: str | None = None,
     ):
         super().__init__()
-        vla, loss, optim = copy.deepcopy(vla), copy.deepcopy(loss), copy.deepcopy(optim)
+        vla, loss, optim = (copy.deepcopy(as_config(cls, v)) for cls, v in
+                            ((VLAConfig, vla), (LossConfig, loss), (OptimConfig, optim)))
+        metrics, bootstrap = as_config(MetricConfig, metrics), as_config(BootstrapConfig, bootstrap)
+        # Plain dicts and numbers only, so checkpoints load with torch.load(weights_only=True).
         self.save_hyperparameters({"vla": asdict(vla), "loss": asdict(loss), "optim": asdict(optim),
-                                   "on_nonfinite": on_nonfinite})
+                                   "metrics": asdict(metrics), "bootstrap": asdict(bootstrap),
+                                   "on_nonfinite": on_nonfinite, "metrics_path": metrics_path})
         self.vla_config, self.loss_config, self.optim_config = vla, loss, optim
         self.metric_config, self.bootstrap_config = metrics, bootstrap
         self.on_nonfinite, self.metrics_path = on_nonfinite, metrics_path

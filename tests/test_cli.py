@@ -210,3 +210,23 @@ def test_csv_and_tensorboard_loggers_are_one_config_away(logger, pattern, tiny_d
     if logger == "csv":
         header = files[0].read_text().splitlines()[0]
         assert "train/loss" in header and "val/tl/ade@3s" in header
+
+
+def test_a_checkpoint_loads_back_into_the_same_model(tiny_dataset, tmp_path):
+    from redlight.data.schema import collate
+    from redlight.data.shards import SplitData
+    from redlight.model.rule_tokens import AuxTaskConfig
+    from redlight.model.vla import VLAConfig
+
+    module = RedLightModule(vla=VLAConfig(aux=AuxTaskConfig(n_tl=2)))
+    trainer = L.Trainer(max_steps=1, limit_val_batches=0, logger=False, enable_progress_bar=False,
+                        use_distributed_sampler=False, default_root_dir=tmp_path, enable_model_summary=False,
+                        callbacks=[L.pytorch.callbacks.ModelCheckpoint(dirpath=tmp_path, save_last=True)])
+    trainer.fit(module, datamodule=DrivingDataModule(str(tiny_dataset), batch_size=4))
+    loaded = RedLightModule.load_from_checkpoint(tmp_path / "last.ckpt", weights_only=True)
+    assert loaded.vla_config == module.vla_config and loaded.vla.rules.n_tl == 2
+    data = SplitData(tiny_dataset, "val")
+    batch = collate([data.sample(i) for i in range(3)])
+    module.eval()
+    loaded.eval()
+    assert torch.equal(module.vla.rollout(batch)["future_delta"], loaded.vla.rollout(batch)["future_delta"])
