@@ -27,6 +27,7 @@ from redlight.model.vla import VLA, VLAConfig
 from redlight.optim import OptimConfig, build_optimizer
 from redlight.reweighting import weighted_masked_mean
 
+
 def as_config(cls, value):
     """``value`` as dataclass ``cls``: instances pass through, dicts (as stored in a checkpoint's hparams) are
     rebuilt recursively, so ``RedLightModule.load_from_checkpoint`` works."""
