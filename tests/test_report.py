@@ -60,3 +60,13 @@ def test_w_max_curve_and_run_selection(tmp_path):
 def test_missing_sweep_folder_is_an_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such sweep folder"):
         build_report(tmp_path / "nope")
+
+
+def test_across_seed_spread(tmp_path):
+    for seed, ade in ((0, 1.0), (1, 1.2), (2, 1.4)):
+        fake_run(tmp_path, f"full-seed{seed}", ["dccl", "accl"], True, ade=ade)
+        fake_run(tmp_path, f"baseline-seed{seed}", [], False, ade=2.0)
+    _, _, text = build_report(tmp_path)
+    assert "Across seeds" in text and "full (k=3)" in text
+    row = next(line for line in text.splitlines() if line.startswith("| TL ADE@3s (m) |") and "±" in line)
+    assert "1.200 ± 0.200" in row and "2.000 ± 0.000" in row

@@ -9,6 +9,9 @@ from __future__ import annotations
 import base64
 import html
 import json
+import math
+import re
+import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,6 +124,7 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
             rows = [(b, f"bucket/{sl}/{b}/ade@5s") for b in (*BUCKETS, "overall")]
             md.append(comparison_table(f"Scenario-bucketed ADE@5s (m), {label} slice, Δ vs Baseline", table,
                                        PREFIX, rows, base and base.name))
+        md += _across_seeds(done)
         md += _figures(done, base, out)
     text = "\n".join(md) + "\n"
     md_path = out / "report.md"
@@ -128,6 +132,38 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
     html_path = out / "report.html"
     atomic_write_bytes(html_path, markdown_to_html(text, out, title=f"redlight report: {sweep_dir.name}").encode())
     return md_path, html_path, text
+
+
+SEED_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),
+             ("TL future-decel ADE@5s (m)", "bucket/tl/future_decel/ade@5s"),
+             ("TL future-accel ADE@5s (m)", "bucket/tl/future_accel/ade@5s"),
+             *RULE_ROWS, ("TL colour acc", "aux/tl_color_acc")]
+
+
+def _across_seeds(runs: list[RunRecord]) -> list[str]:
+    """Mean ± sample std over seeds, per condition, when some condition ran with several seeds."""
+    groups: dict[str, list[RunRecord]] = {}
+    for r in runs:
+        groups.setdefault(re.sub(r"-seed\d+", "", r.name), []).append(r)
+    if not any(len(g) > 1 for g in groups.values()):
+        return []
+    names = list(groups)
+    lines = ["### Across seeds (mean ± std over seeds; k = number of seeds)", "",
+             "| metric | " + " | ".join(f"{n} (k={len(groups[n])})" for n in names) + " |",
+             "|" + "---|" * (len(names) + 1)]
+    for label, key in SEED_KEYS:
+        cells = []
+        for n in names:
+            vals = [r.metrics.get(PREFIX + key, {}).get("value") for r in groups[n]]
+            vals = [v for v in vals if v is not None and not (isinstance(v, float) and math.isnan(v))]
+            if not vals:
+                cells.append("n/a")
+            elif len(vals) == 1:
+                cells.append(f"{vals[0]:.3f}")
+            else:
+                cells.append(f"{statistics.mean(vals):.3f} ± {statistics.stdev(vals):.3f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _figures(runs: list[RunRecord], base: RunRecord | None, out: Path) -> list[str]:
