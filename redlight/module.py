@@ -83,10 +83,11 @@ class RedLightModule(L.LightningModule):
         vla, loss, optim = (copy.deepcopy(as_config(cls, v)) for cls, v in
                             ((VLAConfig, vla), (LossConfig, loss), (OptimConfig, optim)))
         metrics, bootstrap = as_config(MetricConfig, metrics), as_config(BootstrapConfig, bootstrap)
-        # Plain dicts and numbers only, so checkpoints load with torch.load(weights_only=True).
+        # Only what defines the model and its training, as plain dicts (checkpoints load with
+        # torch.load(weights_only=True)). LightningCLI applies a checkpoint's hparams over the parsed config on
+        # `test --ckpt_path`, so run outputs (metrics_path) and evaluation settings must stay out of them.
         self.save_hyperparameters({"vla": asdict(vla), "loss": asdict(loss), "optim": asdict(optim),
-                                   "metrics": asdict(metrics), "bootstrap": asdict(bootstrap),
-                                   "on_nonfinite": on_nonfinite, "metrics_path": metrics_path})
+                                   "on_nonfinite": on_nonfinite})
         self.vla_config, self.loss_config, self.optim_config = vla, loss, optim
         self.metric_config, self.bootstrap_config = metrics, bootstrap
         self.on_nonfinite, self.metrics_path = on_nonfinite, metrics_path
