@@ -66,7 +66,8 @@ class RedLightModule(L.LightningModule):
         bootstrap: CI settings used at test time.
         on_nonfinite: ``raise`` stops the run naming the step and sample ids; ``skip`` skips the step on every
             rank and counts it in ``train/skipped_nonfinite``.
-        metrics_path: where ``test`` writes its metrics JSON (values, n, CIs); None = the logger's folder.
+        metrics_path: where ``test`` writes its metrics JSON (values, n, CIs); None =
+            ``<trainer.default_root_dir>/metrics.json``.
     """
 
     def __init__(
@@ -225,9 +226,7 @@ class RedLightModule(L.LightningModule):
         self.log_dict({f"{k}/n": float(v["n"]) for k, v in self.last_test_results.items()}, sync_dist=False)
         self.test_metrics.reset()
         if self.trainer.is_global_zero:
-            path = self.metrics_path
-            if path is None and self.trainer.log_dir:
-                path = str(Path(self.trainer.log_dir) / "test_metrics.json")
+            path = self.metrics_path or str(Path(self.trainer.default_root_dir) / "metrics.json")
             if path:
                 atomic_write_json(path, json_safe(self.last_test_results))
                 frames = self.qualitative_frames()
