@@ -12,7 +12,7 @@ SWEEP_ARGS ?=
 
 .DEFAULT_GOAL := help
 .PHONY: help install test lint bench data sweep-2x2 sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
-        sweep-rule-tokens sweep-data-scaling report clean
+        sweep-rule-tokens sweep-data-scaling sweep-weighters report clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z0-9_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  %-20s %s\n", $$1, $$2}'
@@ -68,6 +68,10 @@ sweep-rule-tokens: install ## n_tl, n_sl in {1, 2, 4}
 sweep-data-scaling: install ## Full at train_fraction 0.25..1.0 plus Baseline at 1.0
 	$(BIN)/redlight sweep sweeps/data_scaling.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/data_scaling
+
+sweep-weighters: install ## BR weighters {dccl+accl, +rule, +lateral, all four} x aux {off, on}
+	$(BIN)/redlight sweep sweeps/weighters.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/weighters --print
 
 clean: ## remove runs and caches (keeps .venv and data)
 	rm -rf $(RUNS) .pytest_cache .ruff_cache

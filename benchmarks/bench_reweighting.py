@@ -1,4 +1,5 @@
-"""BR overhead: behavior weights + weighted_masked_mean vs the tiny model's forward+backward, batch 64."""
+"""BR overhead: behavior weights + weighted_masked_mean vs the tiny model's forward+backward, batch 64, for the
+paper's DCCL+ACCL and for all four weighters (DCCL, ACCL, rule, lateral)."""
 
 from __future__ import annotations
 
@@ -23,16 +24,32 @@ def main() -> dict:
 
     loss = torch.rand(64, 50)
 
-    def reweight():
-        w = behavior_weights(batch["future_delta"], batch["future_mask"], batch["v0"], ReweightingConfig())
-        for _ in range(3):  # the three trajectory terms
-            weighted_masked_mean(loss, batch["future_mask"], w)
+    # Distinct tensors on every call, as in training: the event memo that `rule` shares with dccl/accl must
+    # only help within one call, never across timing repeats.
+    copies = [{k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in batch.items()} for _ in range(7)]
+    turn = iter(range(10**9))
 
-    t_step, t_br = timeit(step, repeat=7), timeit(reweight, repeat=50)
+    def reweighter(weighters):
+        cfg = ReweightingConfig(weighters=weighters)
+
+        def reweight():
+            b = copies[next(turn) % len(copies)]
+            w = behavior_weights(b["future_delta"], b["future_mask"], b["v0"], cfg, fields=b)
+            for _ in range(3):  # the three trajectory terms
+                weighted_masked_mean(loss, batch["future_mask"], w)
+
+        return reweight
+
+    t_step = timeit(step, repeat=7)
+    t_br = timeit(reweighter(["dccl", "accl"]), repeat=50)
+    t_all = timeit(reweighter(["dccl", "accl", "rule", "lateral"]), repeat=50)
     return write_result("reweighting", {"batch_size": 64, "fwd_bwd_ms": round(1e3 * t_step, 2),
                                         "weights_and_reduction_ms": round(1e3 * t_br, 3),
                                         "overhead_fraction": round(t_br / t_step, 5),
-                                        "under_1_percent": t_br / t_step < 0.01})
+                                        "under_1_percent": t_br / t_step < 0.01,
+                                        "all_four_weighters_ms": round(1e3 * t_all, 3),
+                                        "all_four_overhead_fraction": round(t_all / t_step, 5),
+                                        "all_four_under_1_percent": t_all / t_step < 0.01})
 
 
 if __name__ == "__main__":

@@ -22,7 +22,14 @@ WEIGHT_FIELDS = {
     "accl/launch_from_rest": ("accl", "w_launch"),
     "accl/hard_accel": ("accl", "w_hard_accel"),
     "accl/speed_up": ("accl", "w_speedup"),
+    "rule/green_launch": ("rule", "w_green_launch"),
+    "rule/red_stop": ("rule", "w_red_stop"),
+    "rule/green_go": ("rule", "w_green_go"),
+    "lateral/sustained_curvature": ("lateral", "w_curvature"),
+    "lateral/lane_change": ("lateral", "w_lane_change"),
+    "lateral/heading_change": ("lateral", "w_heading_change"),
 }
+"""Each shipped trigger and the config field (under ``model.loss.reweighting``) that holds its weight."""
 
 
 def calibrated_weight(frequency: float, beta: float, w_max: float) -> float:
@@ -33,10 +40,11 @@ def calibrated_weight(frequency: float, beta: float, w_max: float) -> float:
 
 
 def calibrate(data_dir: str | Path, beta: float = 0.5, config: ReweightingConfig | None = None):
-    """Returns (frequencies by trigger, weights by trigger, coverage rows) on the training split."""
+    """Returns (frequencies by trigger, weights by trigger) on the training split."""
     config = config or ReweightingConfig()
     batch = split_batch(SplitData(data_dir, "train"))
-    fired = trigger_masks(batch["future_delta"], batch["future_mask"], batch["v0"], config)
+    weighters = sorted({name.split("/")[0] for name in WEIGHT_FIELDS})
+    fired = trigger_masks(batch["future_delta"], batch["future_mask"], batch["v0"], config, weighters, fields=batch)
     freqs = {name: float(fired[name].float().mean()) for name in WEIGHT_FIELDS}
     weights = {name: calibrated_weight(f, beta, config.w_max) for name, f in freqs.items()}
     return freqs, weights

@@ -84,14 +84,14 @@ def _run_calibrate(args) -> int:
     for name in freqs:
         print(f"| {name} | {100 * freqs[name]:.3f}% | {weights[name]:.3f} |")
     stats = dataset_statistics(args.data)
-    print("\nCoverage: hard brake and launch from rest, by split and TL relevance")
-    print("| split | group | hard_brake | launch_from_rest |\n|---|---|---|---|")
+    columns = ("dccl/hard_brake", "accl/launch_from_rest", "dccl", "accl", "rule", "lateral")
+    print("\nCoverage: hard brake, launch from rest and each weighter (any trigger), by split and TL relevance")
+    print("| split | group | " + " | ".join(columns) + " |\n|---|---|" + "---|" * len(columns))
+    fmt = lambda v: "n/a" if v != v else f"{100 * v:.2f}%"  # noqa: E731
     for split, s in stats.items():
         for group in ("all", "tl_relevant", "tl_not_relevant"):
-            hb = s["coverage"][f"coverage/{group}/dccl/hard_brake"]
-            lf = s["coverage"][f"coverage/{group}/accl/launch_from_rest"]
-            fmt = lambda v: "n/a" if v != v else f"{100 * v:.2f}%"  # noqa: E731
-            print(f"| {split} | {group} | {fmt(hb)} | {fmt(lf)} |")
+            cells = [fmt(s["coverage"][f"coverage/{group}/{c}"]) for c in columns]
+            print(f"| {split} | {group} | " + " | ".join(cells) + " |")
     write_calibration(args.out, calibration_yaml(weights, freqs, args.data, args.beta))
     print(f"\nwrote {args.out}")
     return 0

@@ -92,6 +92,28 @@ def wrap_angle(angle: Tensor) -> Tensor:
     return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
+def heading_changes(future_delta: Tensor, future_mask: Tensor, min_speed: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-step heading change Δψ_t = wrap(ψ_t - ψ_{t-1}) (rad, left positive) for t = 2..T, where it is
+    defined, and the step lengths.
+
+    Defined where both steps are valid and the vehicle moves at least ``min_speed`` m/s on both.
+
+    Returns:
+        ``(dpsi, valid, length)``: (B, T-1) rad, (B, T-1) bool, (B, T-1) metres (||Δ_t||).
+    """
+    psi = headings(future_delta)
+    dpsi = wrap_angle(psi[:, 1:] - psi[:, :-1])
+    norms = torch.linalg.vector_norm(future_delta, dim=-1)
+    moving = norms / DT >= min_speed
+    valid = future_mask[:, 1:] & future_mask[:, :-1] & moving[:, 1:] & moving[:, :-1]
+    return dpsi, valid, norms[:, 1:]
+
+
+def curvature_from_changes(dpsi: Tensor, valid: Tensor, length: Tensor) -> Tensor:
+    """κ_t = Δψ_t / ||Δ_t|| (1/m) where defined, else 0; inputs as ``heading_changes`` returns them."""
+    return torch.where(valid, dpsi / length.clamp_min(1e-6), torch.zeros_like(dpsi))
+
+
 def step_curvature(future_delta: Tensor, future_mask: Tensor, min_speed: float = 1.0) -> tuple[Tensor, Tensor]:
     """Path curvature κ_t = Δψ_t / ||Δ_t|| (1/m) for t = 2..T, and where it is defined.
 
@@ -100,14 +122,30 @@ def step_curvature(future_delta: Tensor, future_mask: Tensor, min_speed: float =
     Returns:
         ``(kappa, valid)``: (B, T-1) 1/m and (B, T-1) bool.
     """
-    psi = headings(future_delta)
-    dpsi = wrap_angle(psi[:, 1:] - psi[:, :-1])
-    length = torch.linalg.vector_norm(future_delta[:, 1:], dim=-1)
-    speeds = step_speeds(future_delta)
-    moving = (speeds[:, 1:] >= min_speed) & (speeds[:, :-1] >= min_speed)
-    valid = future_mask[:, 1:] & future_mask[:, :-1] & moving
-    kappa = torch.where(valid, dpsi / length.clamp_min(1e-6), torch.zeros_like(dpsi))
-    return kappa, valid
+    dpsi, valid, length = heading_changes(future_delta, future_mask, min_speed)
+    return curvature_from_changes(dpsi, valid, length), valid
+
+
+def turning_from_changes(dpsi: Tensor, valid: Tensor) -> Tensor:
+    """Accumulated heading change (rad) at each of the T steps from ``heading_changes``' outputs: (B, T)."""
+    turned = torch.cumsum(torch.where(valid, dpsi, torch.zeros_like(dpsi)), dim=1)
+    return torch.cat([torch.zeros_like(turned[:, :1]), turned], dim=1)
+
+
+def turning_angle(future_delta: Tensor, future_mask: Tensor, min_speed: float = 1.0) -> Tensor:
+    """Accumulated heading change of the path (rad, left positive) at each step: Σ Δψ over the steps where
+    ``heading_changes`` defines it (valid and moving at >= ``min_speed`` m/s), so a start from rest or a
+    stop adds no turn and the result is rotation-invariant.
+
+    Args:
+        future_delta: (B, T, 2) displacements in metres.
+        future_mask: (B, T) bool valid steps.
+
+    Returns:
+        (B, T) radians; 0 where nothing has turned yet.
+    """
+    dpsi, valid, _ = heading_changes(future_delta, future_mask, min_speed)
+    return turning_from_changes(dpsi, valid)
 
 
 def history_curvature(ego_history: Tensor, min_speed: float = 1.0) -> Tensor:
@@ -125,3 +163,32 @@ def history_curvature(ego_history: Tensor, min_speed: float = 1.0) -> Tensor:
     speed = torch.sqrt(vx * vx + vy * vy)
     kappa = (vx * ay - vy * ax) / speed.clamp_min(1e-6) ** 3
     return torch.where(speed >= min_speed, kappa, torch.zeros_like(kappa))
+
+
+def polyline_signed_offset(points: Tensor, polyline: Tensor) -> Tensor:
+    """Signed lateral offset of points from a polyline (m; left of its direction positive).
+
+    The offset is taken to the nearest segment; the first segment extends backwards and the last one
+    forwards, so points before the start or past the end get their offset from the extended line.
+
+    Args:
+        points: (B, N, 2) metres.
+        polyline: (B, P, 2) metres, P >= 2, in the same frame.
+
+    Returns:
+        (B, N) metres.
+    """
+    # Component-wise on (B, N, S) grids: reductions over a size-2 axis cost more than the arithmetic here.
+    sx, sy = (polyline[:, 1:, 0] - polyline[:, :-1, 0])[:, None], (polyline[:, 1:, 1] - polyline[:, :-1, 1])[:, None]
+    rx = points[..., 0:1] - polyline[:, None, :-1, 0]
+    ry = points[..., 1:2] - polyline[:, None, :-1, 1]
+    along = (rx * sx + ry * sy) / (sx * sx + sy * sy).clamp_min(1e-12)
+    # Clamp to the segment, except before the first segment's start and past the last one's end.
+    if along.shape[-1] > 1:
+        along = torch.cat([along[..., :1].clamp_max(1.0), along[..., 1:-1].clamp(0.0, 1.0),
+                           along[..., -1:].clamp_min(0.0)], dim=-1)
+    gx, gy = rx - along * sx, ry - along * sy
+    dist2, nearest = (gx * gx + gy * gy).min(dim=-1)
+    side = torch.gather(sx * ry - sy * rx, 2, nearest[..., None]).squeeze(-1)
+    dist = dist2.sqrt()
+    return torch.where(side < 0, -dist, dist)

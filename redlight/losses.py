@@ -136,7 +136,7 @@ def aux_losses(out: dict, batch: dict, cfg: AuxLossConfig, targets: TargetConfig
 def total_loss(out: dict, batch: dict, cfg: LossConfig, decoder: DecoderConfig) -> dict[str, Tensor]:
     """L = Σ λ·primary + Σ λ·aux. Returns ``loss``, each unscaled component, and ``weights`` (B,)."""
     weights = behavior_weights(batch["future_delta"].float(), batch["future_mask"], batch["v0"].float(),
-                               cfg.reweighting)
+                               cfg.reweighting, fields=batch)
     parts = primary_losses(out, batch, weights, cfg.primary, decoder)
     loss = (cfg.primary.displacement * parts["displacement"] + cfg.primary.accel_ce * parts["accel_ce"]
             + cfg.primary.heading_ce * parts["heading_ce"])

@@ -1,75 +1,29 @@
-"""Behavioral reweighting (BR): triggers read off the expert future, the DCCL/ACCL weighters, the composite
-per-sample weight, and the scale-preserving masked mean ``weighted_masked_mean`` that applies it.
+"""Behavioral reweighting (BR): the configuration, which triggers fire, the composite per-sample weight,
+and the scale-preserving masked mean ``weighted_masked_mean`` that applies it.
 
-Weighters are pure, stateless functions of (future_delta, future_mask, v0, config). They are looked up in
-``WEIGHTERS`` by the names listed in ``ReweightingConfig.weighters``; a new one plugs in with
-``register_weighter`` and never touches the loss.
+The weighters themselves (DCCL, ACCL, rule, lateral) and their registry live in ``redlight.weighters``.
+They are looked up by the names listed in ``ReweightingConfig.weighters``; a new one plugs in with
+``register_weighter`` (declaring any batch fields it reads) and never touches the loss.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from redlight.kinematics import DT, has_run, masked_max, masked_min, speeds_with_v0, step_accelerations
-
-
-@dataclass
-class DCCLConfig:
-    """Deceleration weighter (DCCL): thresholds in m/s, m/s² and seconds, and the weight of each trigger.
-
-    Attributes:
-        sustained_accel: (i) sustained deceleration fires below this acceleration (m/s²).
-        sustained_duration: (i) ...for at least this long (s); 0.5 s is 5 consecutive valid steps.
-        hard_brake_accel: (ii) hard brake fires on any valid acceleration below this (m/s²).
-        v_stop: (iii) general slowing needs a current speed of at least this (m/s).
-        slowing_gamma: (iii) ...and min_t s_t / max(s_0, slowing_eps) < 1 - slowing_gamma.
-        slowing_eps: (iii) floor of the denominator (m/s).
-        w_sustained: weight when (i) fires.
-        w_hard_brake: weight when (ii) fires.
-        w_slowing: weight when (iii) fires.
-    """
-
-    sustained_accel: float = -1.5
-    sustained_duration: float = 0.5
-    hard_brake_accel: float = -3.0
-    v_stop: float = 1.0
-    slowing_gamma: float = 0.30
-    slowing_eps: float = 1.0
-    w_sustained: float = 3.0
-    w_hard_brake: float = 8.0
-    w_slowing: float = 2.0
-
-
-@dataclass
-class ACCLConfig:
-    """Acceleration weighter (ACCL): thresholds in m/s, m/s² and seconds, and the weight of each trigger.
-
-    Attributes:
-        v_stop: (i) launch from rest needs a current speed below this (m/s).
-        launch_accel: (i) θ_launch: the acceleration that counts as launching (m/s²). Our choice, 0.5 m/s²:
-            above the creep of a vehicle holding at rest, below any deliberate pull-away.
-        launch_duration: (i) τ_launch: for at least this long, consecutively (s). Our choice, 1.0 s: long
-            enough to exclude a single jolt, short enough to catch a launch inside a 5 s horizon.
-        hard_accel: (ii) hard acceleration fires on any valid acceleration above this (m/s²).
-        speedup_delta: (iii) speed-up fires when max_t s_t - s_0 exceeds this (m/s).
-        w_launch: weight when (i) fires.
-        w_hard_accel: weight when (ii) fires.
-        w_speedup: weight when (iii) fires.
-    """
-
-    v_stop: float = 1.0
-    launch_accel: float = 0.5
-    launch_duration: float = 1.0
-    hard_accel: float = 2.5
-    speedup_delta: float = 2.0
-    w_launch: float = 5.0
-    w_hard_accel: float = 4.0
-    w_speedup: float = 2.0
+from redlight.weighters import (  # noqa: F401 (re-exported: the public names of BR live here too)
+    WEIGHTERS,
+    ACCLConfig,
+    DCCLConfig,
+    LateralConfig,
+    RuleConfig,
+    Weighter,
+    register_weighter,
+)
 
 
 @dataclass
@@ -81,6 +35,8 @@ class ReweightingConfig:
         w_max: the product of the weighters' factors is clipped to [1, w_max] (paper: 15).
         dccl: the deceleration weighter's thresholds and weights.
         accl: the acceleration weighter's thresholds and weights.
+        rule: the rule-conditioned weighter's (reads ``tl_state`` and the stop line from the batch).
+        lateral: the lateral weighter's (reads ``route`` from the batch).
         extra: keyword arguments for weighters registered outside this module, by weighter name.
     """
 
@@ -88,72 +44,26 @@ class ReweightingConfig:
     w_max: float = 15.0
     dccl: DCCLConfig = field(default_factory=DCCLConfig)
     accl: ACCLConfig = field(default_factory=ACCLConfig)
+    rule: RuleConfig = field(default_factory=RuleConfig)
+    lateral: LateralConfig = field(default_factory=LateralConfig)
     extra: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
-# A weighter maps the batch to {trigger name: (fired (B,) bool, weight when fired)}.
-Weighter = Callable[[Tensor, Tensor, Tensor, ReweightingConfig], dict[str, tuple[Tensor, float]]]
-WEIGHTERS: dict[str, Weighter] = {}
-
-
-def register_weighter(name: str) -> Callable[[Weighter], Weighter]:
-    """Decorator that makes a weighter available under ``name`` in ``ReweightingConfig.weighters``."""
-
-    def wrap(fn: Weighter) -> Weighter:
-        WEIGHTERS[name] = fn
-        return fn
-
-    return wrap
-
-
-def _steps(seconds: float) -> int:
-    return int(round(seconds / DT))
-
-
-@register_weighter("dccl")
-def dccl_triggers(future_delta: Tensor, future_mask: Tensor, v0: Tensor, config: ReweightingConfig):
-    """The three deceleration triggers. Shapes: (B, T, 2) metres, (B, T) bool, (B,) m/s."""
-    c = config.dccl
-    accel, valid = step_accelerations(future_delta, future_mask)
-    speeds = speeds_with_v0(future_delta, v0)
-    s0 = speeds[:, 0]
-    min_future = masked_min(speeds[:, 1:], future_mask)
-    sustained = has_run(valid & (accel < c.sustained_accel), _steps(c.sustained_duration))
-    hard_brake = (valid & (accel < c.hard_brake_accel)).any(dim=1)
-    has_future = future_mask.any(dim=1)
-    slowing = has_future & (s0 >= c.v_stop) & (min_future / s0.clamp_min(c.slowing_eps) < 1.0 - c.slowing_gamma)
-    return {
-        "sustained_decel": (sustained, c.w_sustained),
-        "hard_brake": (hard_brake, c.w_hard_brake),
-        "general_slowing": (slowing, c.w_slowing),
-    }
-
-
-@register_weighter("accl")
-def accl_triggers(future_delta: Tensor, future_mask: Tensor, v0: Tensor, config: ReweightingConfig):
-    """The three acceleration triggers. Shapes: (B, T, 2) metres, (B, T) bool, (B,) m/s."""
-    c = config.accl
-    accel, valid = step_accelerations(future_delta, future_mask)
-    speeds = speeds_with_v0(future_delta, v0)
-    s0 = speeds[:, 0]
-    launch = (s0 < c.v_stop) & has_run(valid & (accel > c.launch_accel), _steps(c.launch_duration))
-    hard_accel = (valid & (accel > c.hard_accel)).any(dim=1)
-    speedup = masked_max(speeds[:, 1:], future_mask) - s0 > c.speedup_delta
-    return {
-        "launch_from_rest": (launch, c.w_launch),
-        "hard_accel": (hard_accel, c.w_hard_accel),
-        "speed_up": (speedup, c.w_speedup),
-    }
-
-
-def _evaluate(future_delta, future_mask, v0, config, names):
+def _evaluate(future_delta, future_mask, v0, config, names, fields):
     out = {}
     for name in names:
         if name not in WEIGHTERS:
             raise KeyError(
                 f"reweighting.weighters: unknown weighter {name!r}; registered: {sorted(WEIGHTERS)}"
             )
-        out[name] = WEIGHTERS[name](future_delta, future_mask.bool(), v0, config)
+        entry = WEIGHTERS[name]
+        kwargs = {}
+        for key in entry.reads:
+            if fields is None or key not in fields:
+                raise KeyError(f"reweighting.weighters: weighter {name!r} reads the batch field {key!r}, "
+                               "which this batch does not have")
+            kwargs[key] = fields[key]
+        out[name] = entry.fn(future_delta, future_mask.bool(), v0, config, **kwargs)
     return out
 
 
@@ -163,6 +73,7 @@ def trigger_masks(
     v0: Tensor,
     config: ReweightingConfig | None = None,
     weighters: list[str] | None = None,
+    fields: Mapping[str, Tensor] | None = None,
 ) -> dict[str, Tensor]:
     """Which triggers fire on each sample.
 
@@ -171,16 +82,23 @@ def trigger_masks(
         future_mask: (B, T) bool valid steps.
         v0: (B,) current speed in m/s.
         config: thresholds; defaults to the paper's.
-        weighters: which weighters to evaluate; defaults to every registered one, so that coverage
-            statistics do not depend on whether training uses BR.
+        weighters: which weighters to evaluate; a named weighter whose declared fields are missing from
+            ``fields`` raises. None evaluates every registered weighter that ``fields`` can feed (so coverage
+            statistics do not depend on whether training uses BR; a weighter that reads ``tl_state`` is
+            left out of a trajectory-only call).
+        fields: the batch (or any mapping) that weighters with declared reads take their fields from.
 
     Returns:
         ``{"dccl/sustained_decel": BoolTensor[B], ..., "dccl": any DCCL trigger, "accl": ...}``.
     """
     config = config or ReweightingConfig()
-    names = list(WEIGHTERS) if weighters is None else weighters
+    if weighters is None:
+        available = set(fields or ())
+        names = [name for name, entry in WEIGHTERS.items() if set(entry.reads) <= available]
+    else:
+        names = weighters
     out: dict[str, Tensor] = {}
-    for wname, triggers in _evaluate(future_delta, future_mask, v0, config, names).items():
+    for wname, triggers in _evaluate(future_delta, future_mask, v0, config, names, fields).items():
         any_fired = torch.zeros(future_delta.shape[0], dtype=torch.bool, device=future_delta.device)
         for tname, (fired, _) in triggers.items():
             out[f"{wname}/{tname}"] = fired
@@ -190,16 +108,19 @@ def trigger_masks(
 
 
 def behavior_weights(
-    future_delta: Tensor, future_mask: Tensor, v0: Tensor, config: ReweightingConfig | None = None
+    future_delta: Tensor, future_mask: Tensor, v0: Tensor, config: ReweightingConfig | None = None,
+    fields: Mapping[str, Tensor] | None = None,
 ) -> Tensor:
     """Per-sample weights w in [1, w_max]: (B,) float32.
 
     Within a weighter a sample takes the max of its fired triggers' weights (1 if none fires); the weighters'
     factors multiply, and the product is clipped to [1, w_max]. An empty ``config.weighters`` gives ones.
+    ``fields`` supplies the batch fields that weighters such as ``rule`` and ``lateral`` read; a weighter
+    whose field is missing raises a KeyError naming the weighter and the field.
     """
     config = config or ReweightingConfig()
     weights = torch.ones(future_delta.shape[0], dtype=torch.float32, device=future_delta.device)
-    for triggers in _evaluate(future_delta, future_mask, v0, config, config.weighters).values():
+    for triggers in _evaluate(future_delta, future_mask, v0, config, config.weighters, fields).values():
         factor = torch.ones_like(weights)
         for fired, w in triggers.values():
             factor = torch.where(fired, torch.maximum(factor, torch.full_like(factor, float(w))), factor)

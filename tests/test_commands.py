@@ -36,7 +36,21 @@ def test_calibration_rule_and_file(tiny_dataset, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "dccl/hard_brake" in text and "tl_relevant" in text and "launch_from_rest" in text
     cfg = yaml.safe_load(out.read_text())["model"]["loss"]["reweighting"]
-    assert set(cfg) == {"dccl", "accl"} and 1.0 <= cfg["dccl"]["w_hard_brake"] <= 15.0
+    assert set(cfg) == {"dccl", "accl", "rule", "lateral"} and 1.0 <= cfg["dccl"]["w_hard_brake"] <= 15.0
+    assert "rule/green_launch" in text and "lateral/sustained_curvature" in text
+    # The rule weighter's weights come from its own firing frequency on the training split.
+    from redlight.data.shards import SplitData
+    from redlight.data.stats import split_batch
+    from redlight.reweighting import trigger_masks
+
+    batch = split_batch(SplitData(tiny_dataset, "train"))
+    masks = trigger_masks(batch["future_delta"], batch["future_mask"], batch["v0"], weighters=["rule", "lateral"],
+                          fields=batch)
+    for trigger, (weighter, key) in {"rule/green_go": ("rule", "w_green_go"),
+                                     "lateral/sustained_curvature": ("lateral", "w_curvature")}.items():
+        f = float(masks[trigger].float().mean())
+        assert 0 < f < 1, trigger
+        assert cfg[weighter][key] == pytest.approx(min(max(f ** -0.5, 1.0), 15.0), abs=1e-4)
 
 
 def write_preds(path, ids, delta=None, **extra):

@@ -38,7 +38,8 @@ def frame(gt_speeds, tl_state=0, rho=0.0, present=False, valid=50, sid="s", seq=
     hist = torch.zeros(16, 4)
     hist[:, 0] = v0
     return {"future_delta": gt * mask[:, None], "future_mask": mask, "v0": torch.tensor(v0),
-            "ego_history": hist, "tl_state": torch.tensor(tl_state), "stop_line_present": torch.tensor(present),
+            "ego_history": hist, "route": torch.stack([5.0 * torch.arange(20.0), torch.zeros(20)], -1),
+            "tl_state": torch.tensor(tl_state), "stop_line_present": torch.tensor(present),
             "stop_line_rho": torch.tensor(rho), "stop_line_sincos": torch.tensor([0.0, 1.0]),
             "tl_any_raw": torch.tensor(tl_state > 0), "tl_ego_relevant_raw": torch.tensor(tl_state > 0),
             "sample_id": sid, "sequence_id": seq or sid}

@@ -70,3 +70,26 @@ def test_across_seed_spread(tmp_path):
     assert "Across seeds" in text and "full (k=3)" in text
     row = next(line for line in text.splitlines() if line.startswith("| TL ADE@3s (m) |") and "±" in line)
     assert "1.200 ± 0.200" in row and "2.000 ± 0.000" in row
+
+
+def test_weighter_study_table_lists_each_condition_and_the_probe_when_present(tmp_path):
+    fake_run(tmp_path, "br-brdccl+accl-seed0", ["dccl", "accl"], False, overshoot=0.3)
+    fake_run(tmp_path, "full-brdccl+accl+rule-seed0", ["dccl", "accl", "rule"], True, overshoot=0.1)
+    _, _, text = build_report(tmp_path)
+    section = text[text.index("### Weighter study"):]
+    rows = [line for line in section.splitlines()[4:] if line.startswith("| ")]
+    assert rows[0].startswith("| br-brdccl+accl-seed0 | BR dccl+accl, aux off | - | 0.300 [0.250, 0.350] (n=50)")
+    assert rows[1].startswith("| full-brdccl+accl+rule-seed0 | BR dccl+accl+rule, aux on | - | 0.100")
+    assert "probe" not in section.split("\n\n")[1]
+    metrics = json.loads((tmp_path / "br-brdccl+accl-seed0" / "metrics.json").read_text())
+    metrics["test/probe/travel_delta@5s"] = {"value": 4.25, "n": 40, "ci95": [3.0, 5.5]}
+    (tmp_path / "br-brdccl+accl-seed0" / "metrics.json").write_text(json.dumps(metrics))
+    _, _, text = build_report(tmp_path)
+    section = text[text.index("### Weighter study"):].split("\n\n")[1]
+    assert "probe travel Δ@5s (m)" in section and "4.250 [3.000, 5.500] (n=40)" in section
+
+
+def test_paper_only_sweeps_have_no_weighter_table(tmp_path):
+    fake_run(tmp_path, "baseline-seed0", [], False)
+    fake_run(tmp_path, "full-seed0", ["dccl", "accl"], True)
+    assert "Weighter study" not in build_report(tmp_path)[2]

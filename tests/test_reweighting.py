@@ -123,8 +123,8 @@ def test_weights_always_within_one_and_w_max():
 
 def test_unknown_weighter_names_the_config_key():
     delta, mask = trajectory([1.0] * 50)
-    with pytest.raises(KeyError, match="reweighting.weighters.*lateral"):
-        behavior_weights(delta, mask, torch.tensor([1.0]), ReweightingConfig(weighters=["lateral"]))
+    with pytest.raises(KeyError, match="reweighting.weighters.*curvy"):
+        behavior_weights(delta, mask, torch.tensor([1.0]), ReweightingConfig(weighters=["curvy"]))
 
 
 def test_a_new_weighter_plugs_in_through_the_registry():

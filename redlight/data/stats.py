@@ -29,7 +29,7 @@ def split_statistics(batch: dict, cfg: MetricConfig = MetricConfig()) -> dict:
     n = len(batch["sample_id"])
     frac = lambda mask: float(mask.float().mean()) if n else float("nan")  # noqa: E731
     capped = capped_stop_line(batch["stop_line_present"], batch["stop_line_rho"], cfg.targets)
-    fired = trigger_masks(batch["future_delta"], batch["future_mask"], batch["v0"], cfg.triggers)
+    fired = trigger_masks(batch["future_delta"], batch["future_mask"], batch["v0"], cfg.triggers, fields=batch)
     rules = rule_columns(batch["future_delta"], batch, cfg)  # GT as prediction: eligibility only
     return {
         "sequences": len(set(batch["sequence_id"])),

@@ -22,7 +22,15 @@ from redlight.data.shards import atomic_write_bytes
 from redlight.metrics.functional.coverage import FRACTIONS, GROUPS
 from redlight.metrics.functional.displacement import BUCKETS
 from redlight.report import figures
-from redlight.report.tables import AUX_ROWS, DISPLACEMENT_ROWS, RULE_ROWS, comparison_table
+from redlight.report.tables import (
+    AUX_ROWS,
+    DISPLACEMENT_ROWS,
+    PROBE_COLUMNS,
+    RULE_ROWS,
+    WEIGHTER_STUDY_COLUMNS,
+    comparison_table,
+    per_run_table,
+)
 
 PREFIX = "test/"
 SCALING_KEYS = ["tl/ade@3s", "nontl/ade@3s", "rule/red_overshoot", "rule/stopline_vel_err"]
@@ -124,6 +132,13 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
             rows = [(b, f"bucket/{sl}/{b}/ade@5s") for b in (*BUCKETS, "overall")]
             md.append(comparison_table(f"Scenario-bucketed ADE@5s (m), {label} slice, Δ vs Baseline", table,
                                        PREFIX, rows, base and base.name))
+        if any(set(r.weighters) - {"dccl", "accl"} for r in done):
+            columns = WEIGHTER_STUDY_COLUMNS + [c for c in PROBE_COLUMNS
+                                                if any(PREFIX + c[1] in r.metrics for r in done)]
+            labels = {r.name: f"BR {'+'.join(r.weighters) or 'off'}, aux {'on' if any(r.aux) else 'off'}"
+                      for r in done}
+            md.append(per_run_table("Weighter study: what the rule and lateral weighters target", table, PREFIX,
+                                    columns, labels))
         md += _across_seeds(done)
         md += _figures(done, base, out)
     text = "\n".join(md) + "\n"

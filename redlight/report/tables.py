@@ -16,6 +16,15 @@ RULE_ROWS = [("red-light overshoot rate", "rule/red_overshoot"),
 AUX_ROWS = [("TL presence acc", "aux/tl_presence_acc"), ("TL colour acc", "aux/tl_color_acc"),
             ("SL presence acc", "aux/sl_presence_acc"), ("SL rho MAE (m)", "aux/sl_rho_mae"),
             ("SL orientation MAE (deg)", "aux/sl_orient_mae_deg")]
+WEIGHTER_STUDY_COLUMNS = [("green false stop", "rule/green_false_stop"), ("red overshoot", "rule/red_overshoot"),
+                          ("stop-line vel err (m/s)", "rule/stopline_vel_err"),
+                          ("TL high-curv ADE@5s", "bucket/tl/high_curvature/ade@5s"),
+                          ("non-TL high-curv ADE@5s", "bucket/nontl/high_curvature/ade@5s"),
+                          ("TL future-high-curv ADE@5s", "bucket/tl/future_high_curvature/ade@5s"),
+                          ("non-TL future-high-curv ADE@5s", "bucket/nontl/future_high_curvature/ade@5s")]
+"""The weighter study's columns: what the rule and lateral weighters target."""
+PROBE_COLUMNS = [("probe travel Δ@5s (m)", "probe/travel_delta@5s"), ("probe decision flips", "probe/decision_flip")]
+"""Counterfactual-probe columns, shown when some run has them."""
 COMFORT_ROWS = [(f"{sl} {who} {what}", f"comfort/{sl}/{who}_{what}") for sl in ("tl", "nontl")
                 for what in ("jerk_rms", "max_decel") for who in ("pred", "gt")]
 
@@ -70,6 +79,16 @@ def comparison_table(title: str, runs: dict[str, dict], prefix: str, rows: list[
             cells.append(cell)
         body.append(cells)
     return _table(title, ["metric", *names], body)
+
+
+def per_run_table(title: str, runs: dict[str, dict], prefix: str, columns: list[tuple[str, str]],
+                  labels: dict[str, str] | None = None, digits: int = 3) -> str:
+    """One row per run, one column per metric (``value [CI] (n)``); ``labels`` adds a description column."""
+    header = ["run", *(["condition"] if labels else []), *[c for c, _ in columns]]
+    rows = [[name, *([labels.get(name, "")] if labels else []), *[fmt(results.get(prefix + key), digits)
+                                                                   for _, key in columns]]
+            for name, results in runs.items()]
+    return _table(title, header, rows)
 
 
 def _finite(entry: dict) -> bool:

@@ -11,8 +11,11 @@ from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.summary import Spec, summarize
 from redlight.reweighting import trigger_masks
 
+COVERAGE_WEIGHTERS = ("dccl", "accl", "rule", "lateral")
 TRIGGERS = ("dccl/sustained_decel", "dccl/hard_brake", "dccl/general_slowing", "dccl",
-            "accl/launch_from_rest", "accl/hard_accel", "accl/speed_up", "accl")
+            "accl/launch_from_rest", "accl/hard_accel", "accl/speed_up", "accl",
+            "rule/green_launch", "rule/red_stop", "rule/green_go", "rule",
+            "lateral/sustained_curvature", "lateral/lane_change", "lateral/heading_change", "lateral")
 FRACTIONS = (*TRIGGERS, "red_light", "near_stop_line")
 GROUPS = ("all", "tl_relevant", "tl_not_relevant")
 COVERAGE_SPECS = [
@@ -24,7 +27,7 @@ COVERAGE_SPECS = [
 def coverage_columns(batch: dict, cfg: MetricConfig = MetricConfig()) -> dict[str, Tensor]:
     """Per-sample 0/1 columns of every trigger and fraction, plus the TL-relevance groups."""
     fired = trigger_masks(batch["future_delta"].float(), batch["future_mask"].bool(), batch["v0"].float(),
-                          cfg.triggers, weighters=["dccl", "accl"])
+                          cfg.triggers, weighters=list(COVERAGE_WEIGHTERS), fields=batch)
     relevant = batch["tl_ego_relevant_raw"].bool()
     cols = {f"fires/{name}": fired[name].float() for name in TRIGGERS}
     cols["fires/red_light"] = (batch["tl_state"] == TL_RED).float()
