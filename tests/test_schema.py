@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from redlight.data.schema import SampleError, collate, validate_sample
-from redlight.data.synthetic.world import WorldConfig, make_samples
+from redlight.data.synthetic.generate import make_samples
+from redlight.data.synthetic.world import WorldConfig
 
 
 @pytest.fixture(scope="module")

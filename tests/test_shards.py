@@ -5,8 +5,8 @@ import pytest
 
 from redlight.data import shards
 from redlight.data.shards import DatasetError, SplitData, read_manifest, write_manifest, write_split
-from redlight.data.synthetic.generate import generate_dataset
-from redlight.data.synthetic.world import WorldConfig, make_samples
+from redlight.data.synthetic.generate import generate_dataset, make_samples
+from redlight.data.synthetic.world import WorldConfig
 
 
 def small_samples(n_seq=3, images=True):

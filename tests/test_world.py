@@ -9,13 +9,12 @@ import torch
 
 from redlight.data.schema import MODEL_INPUT_FIELDS, TL_GREEN, TL_RED, collate, validate_sample
 from redlight.data.stats import split_statistics
-from redlight.data.synthetic.generate import generate_dataset
+from redlight.data.synthetic.generate import generate_dataset, make_samples, render_history
 from redlight.data.synthetic.render import render_frame
 from redlight.data.synthetic.world import (
     Intersection,
     WorldConfig,
-    cut_samples,
-    make_samples,
+    cut_frames,
     simulate_sequence,
 )
 
@@ -106,8 +105,9 @@ def test_no_non_image_input_carries_the_light_colour():
     flipped = copy.deepcopy(seq)
     for inter in flipped.intersections:
         inter.phase_s += inter.green_s  # shifts the cycle so that colours swap for most of the time
-    a = cut_samples(seq, np.random.default_rng(0), "a", cfg)
-    b = cut_samples(flipped, np.random.default_rng(0), "a", cfg)
+    a = [{**x, "images": render_history(seq, t0, cfg)} for t0, x in cut_frames(seq, np.random.default_rng(0), "a", cfg)]
+    b = [{**x, "images": render_history(flipped, t0, cfg)}
+         for t0, x in cut_frames(flipped, np.random.default_rng(0), "a", cfg)]
     assert any(x["tl_state"] != y["tl_state"] for x, y in zip(a, b)), "the flip must change some targets"
     assert any(not np.array_equal(x["images"], y["images"]) for x, y in zip(a, b))
     for x, y in zip(a, b):
@@ -137,3 +137,127 @@ def test_every_trigger_has_examples_in_the_world(statistics_sample):
     for trigger in ("dccl/sustained_decel", "dccl/hard_brake", "dccl/general_slowing", "accl/launch_from_rest",
                     "accl/hard_accel", "accl/speed_up"):
         assert statistics_sample["coverage"][f"coverage/all/{trigger}"] > 0.0, trigger
+
+
+# ----- world v3: amber, reaction delay, far-side heads, counterfactual frames ---------------------------------
+from redlight.data.schema import TL_NONE  # noqa: E402
+from redlight.data.synthetic.generate import make_samples_with_visibility  # noqa: E402
+from redlight.data.synthetic.render import LAMP, LAMP_OFF  # noqa: E402
+from redlight.data.synthetic.world import (  # noqa: E402
+    PHASE_AMBER,
+    PHASE_GREEN,
+    PHASE_RED,
+    Driver,
+    Road,
+    _simulate_agent,
+)
+
+
+def test_amber_is_red_in_tl_state_and_amber_in_the_pixels():
+    inter = Intersection(s_line=50.0, skew=0.0, dark=False, green_s=5.0, red_s=10.0, phase_s=0.0, cross_light=False,
+                         offset_decoy=None, amber_s=3.0, signal_offset=30.0)
+    # Cycle 18 s: green [0, 5), amber [5, 8), red [8, 18).
+    assert [inter.phase(t) for t in (4.9, 5.0, 7.9, 8.0, 17.9, 18.0)] == [
+        PHASE_GREEN, PHASE_AMBER, PHASE_AMBER, PHASE_RED, PHASE_RED, PHASE_GREEN]
+    assert inter.state(6.0) == TL_RED and inter.state(9.0) == TL_RED and inter.state(1.0) == TL_GREEN
+    seq = simulate_sequence(0, 0, WorldConfig())
+    t = 60  # 6.0 s: amber
+    inter.s_line = seq.ego_s[t] + 20.0
+    seq.intersections, seq.others_s, seq.others_valid = [inter], [], []
+    img = render_frame(seq, t, WorldConfig()).transpose(1, 2, 0)
+    is_colour = lambda c: np.all(img == c, axis=-1)  # noqa: E731
+    assert is_colour(LAMP[PHASE_AMBER]).any()
+    assert not is_colour(LAMP[PHASE_RED]).any() and not is_colour(LAMP[PHASE_GREEN]).any()
+    assert is_colour(LAMP_OFF).sum() >= 2 * is_colour(LAMP[PHASE_AMBER]).sum()  # red and green lamps off
+
+
+def _straight_road(length=600.0):
+    n = int(length / 0.5) + 1
+    xy = np.stack([np.arange(n) * 0.5, np.zeros(n)], -1)
+    return Road(xy=xy, heading=np.zeros(n), kappa=np.zeros(n), speed_limit=12.0)
+
+
+DRIVER = Driver(a_max=1.5, b_comf=2.0, headway=1.4, min_gap=2.0, speed_factor=1.0, a_lat=2.0, reaction_s=1.2)
+
+
+def _amber_at(distance, speed=12.0):
+    # The light turns amber (for 3 s, then red for 10 s) at t = 1.0 s, when the agent is `distance` from the line.
+    s_line = speed * 1.0 + distance
+    inter = Intersection(s_line=s_line, skew=0.0, dark=False, green_s=1.0, red_s=10.0, phase_s=0.0,
+                         cross_light=False, offset_decoy=None, amber_s=3.0, signal_offset=30.0)
+    s, v, _ = _simulate_agent(_straight_road(), [inter], 0.0, speed, DRIVER, 120, [])
+    return s, v, s_line
+
+
+def test_the_expert_stops_for_amber_when_it_can_stop_comfortably_and_proceeds_otherwise():
+    # 12 m/s with 60 m to go needs 144 / (2 x 59) = 1.2 m/s² < b_comf = 2: it stops before the line.
+    s, v, line = _amber_at(60.0)
+    assert s.max() < line and v[-1] < 0.1
+    # With 20 m to go it would need 144 / 38 = 3.8 m/s² > 2: it proceeds, and keeps going into the red.
+    s, v, line = _amber_at(20.0)
+    assert s.max() > line + 20.0 and v.min() > 8.0
+
+
+def test_the_expert_launches_on_green_after_its_reaction_delay():
+    # Standing 1 m before the line at red; the light turns green at 3.0 s; the driver reacts after 1.2 s.
+    inter = Intersection(s_line=21.0, skew=0.0, dark=False, green_s=10.0, red_s=3.0, phase_s=10.0, cross_light=False,
+                         offset_decoy=None, amber_s=0.0, signal_offset=30.0)
+    assert inter.phase(2.9) == PHASE_RED and inter.phase(3.0) == PHASE_GREEN
+    s, v, a = _simulate_agent(_straight_road(), [inter], 20.0, 0.0, DRIVER, 80, [])
+    first_push = int(np.argmax(a > 0.05))
+    assert 3.0 + 1.2 <= first_push * 0.1 <= 3.0 + 1.2 + 0.15, first_push
+
+
+def test_the_signal_head_is_in_view_in_at_least_99_percent_of_frames_with_a_light_within_60_m():
+    cfg = WorldConfig(render_images=False)
+    frames = visible = 0
+    for index in range(400):
+        _, counts = make_samples_with_visibility(3, index, cfg)
+        frames, visible = frames + counts["frames"], visible + counts["visible"]
+    assert frames > 400, frames
+    assert visible / frames >= 0.99, (visible, frames)
+
+
+def test_swapped_frames_differ_from_the_originals_only_in_lamp_pixels():
+    from redlight.data.synthetic.render import lamp_in_view
+    from redlight.data.synthetic.world import ego_light_index
+
+    lamp_colours = [tuple(c) for c in LAMP.values()] + [tuple(LAMP_OFF)]
+    checked = 0
+    for index in range(30):
+        cfg = WorldConfig()
+        plain = make_samples(4, index, cfg)
+        probe = make_samples(4, index, cfg, counterfactual=True)
+        seq = simulate_sequence(4, index, cfg)
+        t0s = [t0 for t0, _ in cut_frames(seq, np.random.default_rng([4, index, 1]), "x", cfg)]
+        for t0, a, b in zip(t0s, plain, probe):
+            assert np.array_equal(a["images"], b["images"])  # the originals do not depend on the probe
+            if "images_swapped" not in b:
+                assert a["tl_state"] == TL_NONE
+                continue
+            assert b["tl_state"] != TL_NONE
+            orig, swap = b["images"].transpose(0, 2, 3, 1), b["images_swapped"].transpose(0, 2, 3, 1)
+            differs = np.any(orig != swap, axis=-1)
+            # A light reported 60-110 m ahead may still be round a bend; where its head is in view, it changes.
+            if lamp_in_view(seq, t0, ego_light_index(seq, t0, cfg), cfg):
+                assert differs[-1].any(), "the newest frame's lamp must change"
+            for pixel in np.concatenate([orig[differs], swap[differs]]):
+                assert tuple(pixel) in lamp_colours
+            checked += 1
+    assert checked >= 20, checked
+
+
+def test_only_validation_and_test_get_counterfactual_frames_and_stats_report_them(tmp_path):
+    from redlight.data.shards import SplitData
+    from redlight.data.stats import dataset_statistics, format_statistics
+
+    root = generate_dataset(tmp_path / "d", sequences=16, seed=5, workers=1, progress=False)
+    assert SplitData(root, "train").swapped_frames == 0
+    val = SplitData(root, "val")
+    resolved = int((val.columns["tl_state"] != TL_NONE).sum())
+    assert resolved > 0 and val.swapped_frames == resolved
+    text = format_statistics(dataset_statistics(root))
+    assert "Signal visibility" in text and "100.00%" in text
+    batch = collate([val.sample(i) for i in range(len(val))])
+    assert torch.equal(batch["has_swapped"], batch["tl_state"] != TL_NONE)
+    assert torch.equal(batch["images_swapped"][~batch["has_swapped"]], batch["images"][~batch["has_swapped"]])

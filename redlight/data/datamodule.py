@@ -49,6 +49,7 @@ class FrameDataset(Dataset):
         sample = self.data.sample(int(self.indices[i]))
         if self.drop_images:
             sample.pop("images", None)
+            sample.pop("images_swapped", None)
         return sample
 
 

@@ -38,6 +38,9 @@ class Field:
 FIELDS: tuple[Field, ...] = (
     Field("images", (IMAGE_FRAMES, 3, "H", "W"), np.dtype(np.uint8), "pixel",
           "front camera frames, oldest first; the newest is t0", optional=True),
+    Field("images_swapped", (IMAGE_FRAMES, 3, "H", "W"), np.dtype(np.uint8), "pixel",
+          "counterfactual probe: the same frames re-rendered with the ego-relevant light's colour swapped "
+          "(red or amber <-> green); synthetic val/test frames with a resolved light only", optional=True),
     Field("ego_history", (HISTORY_STEPS, 4), np.dtype(np.float32), "m/s, m/s²",
           "[vx, vy, ax, ay] in the t0 ego frame over the last 1.6 s; the last row is t0"),
     Field("future_delta", (FUTURE_STEPS, 2), np.dtype(np.float32), "m", "per-step displacement of the expert future"),
@@ -57,7 +60,11 @@ FIELDS_BY_NAME = {f.name: f for f in FIELDS}
 ARRAY_FIELDS = tuple(f.name for f in FIELDS)
 ID_FIELDS = ("sample_id", "sequence_id")
 MODEL_INPUT_FIELDS = ("images", "ego_history", "v0", "route", "goal")
-"""The only fields a model may read. Light and stop-line fields are targets, never inputs."""
+"""The only fields a model may read. Light and stop-line fields are targets, never inputs (the privileged
+oracle bound, ``model.vla.oracle``, is the one documented exception: ``ORACLE_INPUT_FIELDS``)."""
+ORACLE_INPUT_FIELDS = ("tl_state", "stop_line_present", "stop_line_rho", "stop_line_sincos")
+"""What the oracle bound reads as input tokens, besides ``MODEL_INPUT_FIELDS``."""
+IMAGE_FIELDS = ("images", "images_swapped")
 
 
 class SampleError(ValueError):
@@ -129,12 +136,20 @@ def make_sample(sample_id: str, sequence_id: str, **fields) -> dict:
 def collate(samples: list[dict]) -> dict:
     """Stack samples into a batch: a dict of tensors (leading dim B) plus lists of ids.
 
-    ``images`` is kept only when every sample has it.
+    ``images`` is kept only when every sample has it. ``images_swapped`` is kept when any sample has it
+    (and every sample has ``images``): samples without one carry their own ``images`` in its place, and
+    ``has_swapped`` (B,) bool says which rows are real counterfactuals.
     """
     if not samples:
         raise ValueError("collate: empty list of samples")
     batch: dict = {name: [s[name] for s in samples] for name in ID_FIELDS}
+    if any("images_swapped" in s for s in samples) and all("images" in s for s in samples):
+        batch["images_swapped"] = torch.from_numpy(np.stack([np.asarray(s.get("images_swapped", s["images"]))
+                                                             for s in samples]))
+        batch["has_swapped"] = torch.tensor(["images_swapped" in s for s in samples])
     for f in FIELDS:
+        if f.name == "images_swapped":
+            continue
         if f.optional and not all(f.name in s for s in samples):
             continue
         batch[f.name] = torch.from_numpy(np.stack([np.asarray(s[f.name]) for s in samples]))

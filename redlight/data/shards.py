@@ -75,6 +75,16 @@ def samples_to_table(samples: list[dict]) -> pa.Table:
     }
     metadata = {"schema_version": str(SCHEMA_VERSION)}
     for f in FIELDS:
+        if f.name == "images_swapped":
+            if any("images_swapped" in s for s in samples):
+                shape = next(s["images_swapped"].shape for s in samples if "images_swapped" in s)
+                if any(s["images_swapped"].shape != shape for s in samples if "images_swapped" in s):
+                    raise ValueError("all swapped images in a shard must share one shape")
+                columns["images_swapped"] = pa.array(
+                    [zlib.compress(s["images_swapped"].tobytes(), 6) if "images_swapped" in s else None
+                     for s in samples], pa.binary())
+                metadata["images_swapped_shape"] = json.dumps(list(shape))
+            continue
         if f.name == "images":
             if not all("images" in s for s in samples):
                 if any("images" in s for s in samples):
@@ -172,13 +182,14 @@ class SplitData:
                 raise DatasetError(f"{path}: unreadable shard ({err})") from err
         if not tables:
             raise DatasetError(f"{root / MANIFEST}: split {split!r} has no shards")
-        table = pa.concat_tables(tables)
+        # Shards of one split may differ in whether they hold any counterfactual frame: missing -> nulls.
+        table = pa.concat_tables(tables, promote_options="default")
         meta = {k.decode(): v.decode() for k, v in (tables[0].schema.metadata or {}).items()}
         self.sample_ids = np.asarray(table.column("sample_id").to_pylist(), dtype=object)
         self.sequence_ids = np.asarray(table.column("sequence_id").to_pylist(), dtype=object)
         self.columns: dict[str, np.ndarray] = {}
         for f in FIELDS:
-            if f.name == "images" or f.name not in table.column_names:
+            if f.name in ("images", "images_swapped") or f.name not in table.column_names:
                 continue
             col = table.column(f.name).combine_chunks()
             if f.shape:
@@ -190,6 +201,9 @@ class SplitData:
         if "images" in table.column_names:
             self.images = table.column("images").to_pylist()
             self.image_shape = tuple(json.loads(meta["images_shape"]))
+        self.images_swapped: list[bytes | None] | None = None
+        if "images_swapped" in table.column_names:
+            self.images_swapped = table.column("images_swapped").to_pylist()
         self._check_rows(root, split, manifest)
 
     def _check_rows(self, root, split, manifest):
@@ -212,7 +226,15 @@ class SplitData:
         if self.images is not None:
             raw = zlib.decompress(self.images[i])
             out["images"] = np.frombuffer(raw, np.uint8).reshape(self.image_shape)
+            if self.images_swapped is not None and self.images_swapped[i] is not None:
+                raw = zlib.decompress(self.images_swapped[i])
+                out["images_swapped"] = np.frombuffer(raw, np.uint8).reshape(self.image_shape)
         return out
+
+    @property
+    def swapped_frames(self) -> int:
+        """How many frames carry counterfactual (light-swapped) images."""
+        return 0 if self.images_swapped is None else sum(v is not None for v in self.images_swapped)
 
     def sequence_index(self) -> dict[str, list[int]]:
         """Row indices of each sequence."""

@@ -53,13 +53,28 @@ def split_statistics(batch: dict, cfg: MetricConfig = MetricConfig()) -> dict:
 def dataset_statistics(root: str | Path, cfg: MetricConfig = MetricConfig()) -> dict:
     """Statistics of every split of a dataset directory, plus all splits together."""
     manifest = read_manifest(root)
+    visibility = (manifest.get("generator") or {}).get("lamp_visibility") or {}
     out, batches = {}, []
     for split in manifest["splits"]:
-        batch = split_batch(SplitData(root, split))
+        data = SplitData(root, split)
+        batch = split_batch(data)
         batches.append(batch)
         out[split] = split_statistics(batch, cfg)
+        out[split]["swapped_frames"] = data.swapped_frames
+        if split in visibility:
+            out[split]["lamp_visibility"] = dict(visibility[split])
     out["all"] = split_statistics(concat_batches(batches), cfg)
+    out["all"]["swapped_frames"] = sum(out[s]["swapped_frames"] for s in manifest["splits"])
+    if visibility:
+        out["all"]["lamp_visibility"] = {k: sum(v[k] for v in visibility.values()) for k in ("frames", "visible")}
     return out
+
+
+def visibility_fraction(counts: dict | None) -> float:
+    """Visible / eligible frames of a ``lamp_visibility`` entry; NaN without one or with no eligible frame."""
+    if not counts or not counts.get("frames"):
+        return float("nan")
+    return counts["visible"] / counts["frames"]
 
 
 TABLE1 = ("sequences", "frames", "any_tl_raw", "ego_relevant_tl_raw", "resolved_tl", "stop_line")
@@ -82,6 +97,17 @@ def format_statistics(stats: dict) -> str:
     lines += ["", "Target figures", "| figure | " + " | ".join(splits) + " |", "|---" * (len(splits) + 1) + "|"]
     for key, label in TARGETS.items():
         lines.append(f"| {label} | " + " | ".join(f"{100 * stats[s][key]:.2f}%" for s in splits) + " |")
+    if any("lamp_visibility" in stats[s] for s in splits):
+        lines += ["", "Signal visibility: frames with a resolved ego-relevant light within 60 m whose signal head is "
+                  "in the newest camera frame (target >= 99%)", "| split | eligible frames | in view |",
+                  "|---|---|---|"]
+        for s in splits:
+            counts = stats[s].get("lamp_visibility")
+            frac = visibility_fraction(counts)
+            lines.append(f"| {s} | {counts['frames'] if counts else 'n/a'} | "
+                         + ("n/a" if frac != frac else f"{100 * frac:.2f}%") + " |")
+    lines += ["", "Counterfactual (light-swapped) frames for the probe: "
+              + ", ".join(f"{s} {stats[s].get('swapped_frames', 0)}" for s in splits)]
     lines += ["", "Rule-metric eligible frames", "| metric | " + " | ".join(splits) + " |",
               "|---" * (len(splits) + 1) + "|"]
     for key in stats[splits[0]]["eligible_counts"]:

@@ -1,4 +1,9 @@
-"""Generate the synthetic world into the on-disk format: splits by sequence, parallel and deterministic."""
+"""Generate the synthetic world into the on-disk format: splits by sequence, parallel and deterministic.
+
+This is where the world (``world.py``: simulation and targets) meets the renderer (``render.py``): it cuts
+each sequence's frames, renders their camera history, renders the counterfactual (light-swapped) frames of
+val/test frames with a resolved light, and counts how often the ego-relevant lamp is in view.
+"""
 
 from __future__ import annotations
 
@@ -12,15 +17,60 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from redlight.data.schema import SCHEMA_VERSION
+from redlight.data.schema import IMAGE_FRAMES, SCHEMA_VERSION, TL_NONE
 from redlight.data.shards import SPLITS, clear_incomplete, write_manifest, write_split
-from redlight.data.synthetic.world import WORLD_VERSION, WorldConfig, make_samples
+from redlight.data.synthetic.render import lamp_in_view, render_frame
+from redlight.data.synthetic.world import (
+    IMAGE_STRIDE,
+    VISIBILITY_RANGE_M,
+    WORLD_VERSION,
+    Sequence,
+    WorldConfig,
+    cut_frames,
+    ego_light_index,
+    simulate_sequence,
+)
 
 DEFAULT_SEQUENCES = 5000
 """Total sequences of the default dataset: 2,000 train and 1,500 each for val and test, so that every
 rule-compliance metric has at least 300 eligible frames in the validation split."""
 DEFAULT_VAL_FRACTION = 0.3
 DEFAULT_TEST_FRACTION = 0.3
+
+
+def render_history(seq: Sequence, t0: int, config: WorldConfig, swap: int | None = None) -> np.ndarray:
+    """The 5 camera frames ending at t0, oldest first, 0.4 s apart: (5, 3, H, W) uint8."""
+    return np.stack([render_frame(seq, t0 - IMAGE_STRIDE * k, config, swap=swap)
+                     for k in range(IMAGE_FRAMES - 1, -1, -1)])
+
+
+def make_samples_with_visibility(seed: int, index: int, config: WorldConfig,
+                                 counterfactual: bool = False) -> tuple[list[dict], dict[str, int]]:
+    """Simulate sequence ``index``, cut its samples and render their images (and, with ``counterfactual``,
+    ``images_swapped`` for frames with a resolved ego-relevant light).
+
+    Returns the samples and the visibility counts ``{"frames": frames with a resolved ego-relevant light
+    within VISIBILITY_RANGE_M, "visible": those whose head is in the newest camera frame}``.
+    """
+    seq = simulate_sequence(seed, index, config)
+    frames = cut_frames(seq, np.random.default_rng([seed, index, 1]), f"synth-{seed}-{index:06d}", config)
+    counts = {"frames": 0, "visible": 0}
+    for t0, sample in frames:
+        light = ego_light_index(seq, t0, config)
+        resolved = light is not None and int(sample["tl_state"]) != TL_NONE
+        if resolved and seq.intersections[light].s_line - seq.ego_s[t0] <= VISIBILITY_RANGE_M:
+            counts["frames"] += 1
+            counts["visible"] += int(lamp_in_view(seq, t0, light, config))
+        if config.render_images:
+            sample["images"] = render_history(seq, t0, config)
+            if counterfactual and config.counterfactual_frames and resolved:
+                sample["images_swapped"] = render_history(seq, t0, config, swap=light)
+    return [sample for _, sample in frames], counts
+
+
+def make_samples(seed: int, index: int, config: WorldConfig, counterfactual: bool = False) -> list[dict]:
+    """The contract samples of sequence ``index`` (images rendered when ``config.render_images``)."""
+    return make_samples_with_visibility(seed, index, config, counterfactual)[0]
 
 
 def split_assignment(sequences: int, seed: int, val_fraction: float, test_fraction: float) -> dict[str, list[int]]:
@@ -65,17 +115,21 @@ def generate_dataset(
     assignment = split_assignment(sequences, seed, val_fraction, test_fraction)
     workers = workers if workers is not None else min(mp.cpu_count(), 8)
     bar = tqdm(total=sequences, desc=f"synth {out}", unit="seq", disable=not progress)
-    splits = {}
-    job = partial(make_samples, seed, config=config)
+    splits, visibility = {}, {}
     pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
     try:
         for split in SPLITS:
             indices = assignment[split]
+            # Counterfactual frames only where the probe reads them: validation and test.
+            job = partial(make_samples_with_visibility, seed, config=config, counterfactual=split != "train")
             results = pool.imap(job, indices, chunksize=8) if pool else map(job, indices)
+            counts = visibility[split] = {"frames": 0, "visible": 0}
 
-            def frames(results=results):
-                for samples in results:
+            def frames(results=results, counts=counts):
+                for samples, seen in results:
                     bar.update(1)
+                    counts["frames"] += seen["frames"]
+                    counts["visible"] += seen["visible"]
                     yield from samples
 
             splits[split] = write_split(out, split, frames())
@@ -91,6 +145,8 @@ def generate_dataset(
         "val_fraction": val_fraction,
         "test_fraction": test_fraction,
         "config": asdict(config),
+        # Frames with a resolved ego-relevant light within 60 m, and those whose signal head is in view.
+        "lamp_visibility": visibility,
     }
     write_manifest(out, splits, generator)
     return out

@@ -3,7 +3,10 @@ vehicles.
 
 The light's colour exists only here, in the pixels: no non-image input carries it. The camera sits 1.5 m up
 with a level horizon and a 60 deg horizontal field of view; the focal length scales with the width, so a
-480x960 frame shows the same scene as the 64x128 default, only sharper.
+480x960 frame shows the same scene as the 64x128 default, only sharper. Signal heads have three lamps (red,
+amber, green from the top); the primary head stands on the far side of the intersection, over the ego lane.
+``render_frame(..., swap=i)`` draws intersection i's light with its colour swapped (red or amber <-> green),
+the counterfactual frames of the probe; nothing else in the image changes.
 """
 
 from __future__ import annotations
@@ -13,8 +16,15 @@ from functools import lru_cache
 
 import numpy as np
 
-from redlight.data.schema import TL_GREEN, TL_RED
-from redlight.data.synthetic.world import Sequence, WorldConfig, _to_ego, stop_line_segments
+from redlight.data.synthetic.world import (
+    PHASE_AMBER,
+    PHASE_GREEN,
+    PHASE_RED,
+    Sequence,
+    WorldConfig,
+    _to_ego,
+    stop_line_segments,
+)
 from redlight.kinematics import DT
 
 CAMERA_HEIGHT_M = 1.5
@@ -30,8 +40,16 @@ ASPHALT = np.array([60, 60, 64], np.uint8)
 PAINT = np.array([235, 235, 235], np.uint8)
 VEHICLE = np.array([40, 70, 160], np.uint8)
 HOUSING = np.array([20, 20, 20], np.uint8)
-LAMP = {TL_RED: np.array([235, 30, 30], np.uint8), TL_GREEN: np.array([30, 225, 70], np.uint8)}
+LAMP = {PHASE_RED: np.array([235, 30, 30], np.uint8), PHASE_AMBER: np.array([245, 175, 20], np.uint8),
+        PHASE_GREEN: np.array([30, 225, 70], np.uint8)}
+LAMP_ORDER = (PHASE_RED, PHASE_AMBER, PHASE_GREEN)
+"""Lamps from the top of the head down."""
 LAMP_OFF = np.array([70, 70, 70], np.uint8)
+SWAPPED = {PHASE_RED: PHASE_GREEN, PHASE_AMBER: PHASE_GREEN, PHASE_GREEN: PHASE_RED, None: None}
+"""The counterfactual colour: red and amber (both ``tl_state`` red) become green, green becomes red."""
+HEAD_HALF_HEIGHT_M = 0.55
+"""A three-lamp head of 30 cm lenses is about 1.1 m tall and 0.6 m wide; it is drawn at least 3 lamps tall."""
+HEAD_HALF_WIDTH_M = 0.3
 
 
 @lru_cache(maxsize=8)
@@ -49,36 +67,88 @@ def _project(x: float, y: float, z: float, f: float, cx: float, cy: float) -> tu
     return cx - f * y / x, cy - f * (z - CAMERA_HEIGHT_M) / x
 
 
-def _fill(img: np.ndarray, u0: float, u1: float, v0: float, v1: float, color: np.ndarray, min_px: int = 1):
-    h, w = img.shape[:2]
+def _pixel_box(u0: float, u1: float, v0: float, v1: float, min_px: int) -> tuple[float, float, float, float]:
+    """A box widened about its centre to at least ``min_px`` pixels in each direction."""
     if u1 - u0 < min_px:
         mid = 0.5 * (u0 + u1)
         u0, u1 = mid - min_px / 2.0, mid + min_px / 2.0
     if v1 - v0 < min_px:
         mid = 0.5 * (v0 + v1)
         v0, v1 = mid - min_px / 2.0, mid + min_px / 2.0
-    a, b = max(int(round(u0)), 0), min(int(round(u1)), w)
-    c, d = max(int(round(v0)), 0), min(int(round(v1)), h)
+    return u0, u1, v0, v1
+
+
+def _clip(box, h: int, w: int) -> tuple[int, int, int, int]:
+    u0, u1, v0, v1 = box
+    return max(int(round(u0)), 0), min(int(round(u1)), w), max(int(round(v0)), 0), min(int(round(v1)), h)
+
+
+def _fill(img: np.ndarray, u0: float, u1: float, v0: float, v1: float, color: np.ndarray, min_px: int = 1):
+    a, b, c, d = _clip(_pixel_box(u0, u1, v0, v1, min_px), *img.shape[:2])
     if a < b and c < d:
         img[c:d, a:b] = color
 
 
-def _draw_light(img, pos, state: int, f, cx, cy, min_lamp_px: int):
+def _lamp_boxes(pos, f, cx, cy, min_lamp_px: int):
+    """Pixel boxes (u0, u1, v0, v1) of a head's housing and its three lamps (LAMP_ORDER), or None when the
+    head is less than 3 m ahead."""
     x, y = pos
     if x < 3.0:
+        return None
+    u0, v0 = _project(x, y + HEAD_HALF_WIDTH_M, LIGHT_HEIGHT_M + HEAD_HALF_HEIGHT_M, f, cx, cy)
+    u1, v1 = _project(x, y - HEAD_HALF_WIDTH_M, LIGHT_HEIGHT_M - HEAD_HALF_HEIGHT_M, f, cx, cy)
+    housing = _pixel_box(u0, u1, v0, v1, 3 * min_lamp_px)
+    hu0, hu1, hv0, hv1 = housing
+    third = (hv1 - hv0) / 3.0
+    lamps = [_pixel_box(hu0, hu1, hv0 + k * third, hv0 + (k + 1) * third, min_lamp_px) for k in range(3)]
+    return housing, lamps
+
+
+def _draw_light(img, pos, phase: int | None, f, cx, cy, min_lamp_px: int):
+    boxes = _lamp_boxes(pos, f, cx, cy, min_lamp_px)
+    if boxes is None:
         return
-    u0, v0 = _project(x, y + 0.4, LIGHT_HEIGHT_M + 0.8, f, cx, cy)
-    u1, v1 = _project(x, y - 0.4, LIGHT_HEIGHT_M - 0.8, f, cx, cy)
-    _fill(img, u0, u1, v0, v1, HOUSING, min_px=2 * min_lamp_px)
-    vm = 0.5 * (v0 + v1)
-    top = LAMP[TL_RED] if state == TL_RED else LAMP_OFF
-    bottom = LAMP[TL_GREEN] if state == TL_GREEN else LAMP_OFF
-    _fill(img, u0, u1, min(v0, vm - min_lamp_px), vm, top, min_px=min_lamp_px)
-    _fill(img, u0, u1, vm, max(v1, vm + min_lamp_px), bottom, min_px=min_lamp_px)
+    housing, lamps = boxes
+    _fill(img, *housing, HOUSING)
+    for lamp_phase, box in zip(LAMP_ORDER, lamps):
+        _fill(img, *box, LAMP[lamp_phase] if phase == lamp_phase else LAMP_OFF)
 
 
-def render_frame(seq: Sequence, t: int, config: WorldConfig) -> np.ndarray:
-    """Render the ego camera at step t. Returns (3, H, W) uint8."""
+def _camera_pose(seq: Sequence, t: int):
+    origin, heading, _ = seq.road.at(seq.ego_s[t])
+    return origin, heading
+
+
+def signal_head_position(seq: Sequence, index: int) -> np.ndarray:
+    """World-frame (x, y) of intersection ``index``'s primary head: ``signal_offset`` past the line, over
+    the ego lane (the road is straight there, see ``WorldConfig.approach_straight_m``)."""
+    inter = seq.intersections[index]
+    return seq.road.at(inter.s_line + inter.signal_offset)[0]
+
+
+def lamp_in_view(seq: Sequence, t: int, index: int, config: WorldConfig) -> bool:
+    """Whether all three lamps of intersection ``index``'s head (so the lit one, and the one a swapped frame
+    lights) have at least one pixel inside the frame rendered at step t."""
+    height, width = config.image_height, config.image_width
+    f, cx, cy, *_ = _camera(height, width)
+    origin, heading = _camera_pose(seq, t)
+    pos = _to_ego(signal_head_position(seq, index)[None], origin, heading)[0]
+    boxes = _lamp_boxes(pos, f, cx, cy, max(1, width // 64))
+    if boxes is None:
+        return False
+    for box in boxes[1]:
+        a, b, c, d = _clip(box, height, width)
+        if not (a < b and c < d):
+            return False
+    return True
+
+
+def render_frame(seq: Sequence, t: int, config: WorldConfig, swap: int | None = None) -> np.ndarray:
+    """Render the ego camera at step t. Returns (3, H, W) uint8.
+
+    Args:
+        swap: index of an intersection whose light is drawn with its colour swapped (``SWAPPED``).
+    """
     height, width = config.image_height, config.image_width
     f, cx, cy, horizon, forward, lateral = _camera(height, width)
     min_lamp_px = max(1, width // 64)
@@ -102,9 +172,9 @@ def render_frame(seq: Sequence, t: int, config: WorldConfig) -> np.ndarray:
     gx = np.broadcast_to(forward[:, None], lateral.shape)
     time = t * DT
     lights = []
-    for inter in seq.intersections:
+    for index, inter in enumerate(seq.intersections):
         to_line = inter.s_line - s_ego
-        if to_line < -15.0 or to_line > 130.0:
+        if to_line < -15.0 - inter.signal_offset or to_line > 130.0:
             continue
         for line in stop_line_segments(seq, inter, None, config):
             p = _to_ego(line.points, origin, heading)
@@ -115,14 +185,18 @@ def render_frame(seq: Sequence, t: int, config: WorldConfig) -> np.ndarray:
             along = (gx - c[0]) * d[0] + (lateral - c[1]) * d[1]
             across = -(gx - c[0]) * d[1] + (lateral - c[1]) * d[0]
             ground[(np.abs(across) < 0.3) & (np.abs(along) < half)] = PAINT
-        if -3.0 <= to_line <= config.light_range_m:
-            base, head_l, _ = seq.road.at(inter.s_line + 2.0)
-            ego_light = _to_ego(base[None], origin, heading)[0]
-            lights.append((ego_light, inter.state(time)))
-            if inter.cross_light:
+        if to_line <= config.light_range_m:
+            phase = inter.phase(time)
+            if index == swap:
+                phase = SWAPPED[phase]
+            ego_light = _to_ego(signal_head_position(seq, index)[None], origin, heading)[0]
+            lights.append((ego_light, phase))
+            if inter.cross_light and to_line >= -3.0:
+                base, head_l, _ = seq.road.at(inter.s_line + 2.0)
                 normal = np.array([-math.sin(head_l), math.cos(head_l)])
                 cross = _to_ego((base + normal * CROSS_LIGHT_LATERAL_M)[None], origin, heading)[0]
-                lights.append((cross, inter.cross_state(time)))
+                cross_phase = PHASE_GREEN if inter.phase(time) in (PHASE_RED, None) else PHASE_RED
+                lights.append((cross, cross_phase))
     img[horizon:] = ground
 
     for other_s, valid in zip(seq.others_s, seq.others_valid):
@@ -135,6 +209,6 @@ def render_frame(seq: Sequence, t: int, config: WorldConfig) -> np.ndarray:
         u1, v1 = _project(p[0], p[1] - 0.9, 0.0, f, cx, cy)
         _fill(img, u0, u1, v0, v1, VEHICLE)
 
-    for pos, state in sorted(lights, key=lambda item: -item[0][0]):
-        _draw_light(img, pos, state, f, cx, cy, min_lamp_px)
+    for pos, phase in sorted(lights, key=lambda item: -item[0][0]):
+        _draw_light(img, pos, phase, f, cx, cy, min_lamp_px)
     return np.ascontiguousarray(img.transpose(2, 0, 1))

@@ -1,12 +1,15 @@
-"""Procedural 20 s driving sequences at 10 Hz and the contract samples cut from them.
+"""Procedural 20 s driving sequences at 10 Hz and the contract samples cut from them (without images: the
+renderer draws those, and ``generate.py`` calls both; this module never imports the renderer).
 
 Each sequence is a pure function of (seed, sequence index): its own ``numpy`` generator is seeded with both,
 so the bytes do not depend on worker count or order. A sequence holds a road (straights and arcs, a speed
-limit), signalised intersections with transverse stop lines (some skewed past 30 deg, some decoy lines
-offset past 6 m laterally), green/red cycles with random phase, cross-street lights, unresolved (dark)
-lights, and lead vehicles that brake hard or cut in. The expert is an IDM-like longitudinal controller with
-per-driver parameters; it stops at the line for red, launches on green, follows leads and slows for
-curvature. Perception outputs carry small noise; the trajectories carry none.
+limit, straight approaches to intersections), signalised intersections with transverse stop lines (some
+skewed past 30 deg, some decoy lines offset past 6 m laterally), green/amber/red cycles with random phase,
+far-side signal heads 16-55 m past the line, cross-street lights, unresolved (dark) lights, and lead vehicles
+that brake hard or cut in. The expert is an IDM-like longitudinal controller with per-driver parameters; it
+stops at the line for red, stops for amber when it can do so comfortably (else proceeds), launches on green
+after a reaction delay, follows leads and slows for curvature. Amber is ``tl_state`` red (the same mapping
+as the real-log adapter's CAUTION). Perception outputs carry small noise; the trajectories carry none.
 """
 
 from __future__ import annotations
@@ -19,7 +22,6 @@ import numpy as np
 from redlight.data.schema import (
     FUTURE_STEPS,
     HISTORY_STEPS,
-    IMAGE_FRAMES,
     ROUTE_POINTS,
     ROUTE_SPACING_M,
     TL_GREEN,
@@ -32,6 +34,11 @@ from redlight.kinematics import DT
 
 IMAGE_STRIDE = 4
 """Camera frames are 4 steps (0.4 s) apart, so the 5 frames span the 1.6 s history."""
+PHASE_GREEN, PHASE_AMBER, PHASE_RED = 0, 1, 2
+"""A signal's phases. ``tl_state`` maps amber to red (the adapter's CAUTION -> red)."""
+PHASE_TO_TL = {PHASE_GREEN: TL_GREEN, PHASE_AMBER: TL_RED, PHASE_RED: TL_RED}
+VISIBILITY_RANGE_M = 60.0
+"""The lamp-visibility figure counts frames whose resolved ego-relevant light is at most this far (m)."""
 
 
 @dataclass
@@ -45,7 +52,9 @@ class WorldConfig:
         image_width: rendered frame width (px).
         render_images: False gives a camera-less dataset.
         speed_limit_range: speed limit drawn per sequence (m/s).
-        first_intersection_range: distance from the start to the first intersection (m).
+        first_intersection_range: distance from the start to the first intersection (m). World v3 (amber,
+            reaction delay, straight approaches) keeps the ego near lines longer; (20, 700) instead of v2's
+            (20, 580) brings the stop-line and resolved-light shares back inside their targets.
         intersection_spacing_range: distance between intersections (m).
         skewed_fraction: intersections whose stop line is skewed 32-50 deg (outside the 30 deg rule).
         offset_decoy_fraction: intersections with an extra transverse line 6.5-12 m to the side.
@@ -54,7 +63,17 @@ class WorldConfig:
         light_range_m: lights are perceived up to this far ahead of their stop line (m).
         line_range_m: road lines are perceived up to this far (m).
         green_range_s: green phase length (s).
+        amber_range_s: amber phase length (s), between green and red; (0, 0) removes it. Amber renders amber
+            and is ``tl_state`` red.
         red_range_s: red phase length (s).
+        signal_offset_range_m: how far past the stop line the primary signal head stands (m), drawn per
+            intersection. Real primary heads stand on the far side, 12-55 m past the line (US MUTCD: 40-180
+            ft). The lower end here is 16 m: with the 60 deg camera (level, 1.5 m up; a 64x128 frame sees
+            16 deg above the horizon) a head 5 m up is in view from 12.1 m away, and perception still reports
+            the light 3 m past the line, so 16 m keeps the lamp in view wherever the light is reported.
+        approach_straight_m: the road is straight from this far before each stop line to 10 m past its
+            signal head, so the head stays inside the 60 deg field of view on the approach (m).
+        reaction_range_s: the expert's reaction delay when its light turns green (s), drawn per driver.
         start_at_red_fraction: sequences that start stopped at a red light.
         lead_fraction: sequences with a lead vehicle.
         lead_hard_brake_prob: chance that the lead brakes hard once.
@@ -63,6 +82,9 @@ class WorldConfig:
             hard-acceleration trigger (> 2.5 m/s²) has examples.
         color_flip_prob: perception noise: chance the perceived colour is flipped.
         distance_noise_m: perception noise: std of the stop line's along-road position (m).
+        counterfactual_frames: store, for val/test frames with a resolved ego-relevant light, the frames
+            re-rendered with that light's colour swapped (``images_swapped``, the counterfactual probe).
+        targets: the target rules (corridor, angle, cap) that turn perception into targets.
     """
 
     duration_s: float = 20.0
@@ -71,7 +93,7 @@ class WorldConfig:
     image_width: int = 128
     render_images: bool = True
     speed_limit_range: tuple[float, float] = (8.0, 16.0)
-    first_intersection_range: tuple[float, float] = (20.0, 580.0)
+    first_intersection_range: tuple[float, float] = (20.0, 700.0)
     intersection_spacing_range: tuple[float, float] = (300.0, 600.0)
     skewed_fraction: float = 0.3
     offset_decoy_fraction: float = 0.3
@@ -80,7 +102,11 @@ class WorldConfig:
     light_range_m: float = 110.0
     line_range_m: float = 60.0
     green_range_s: tuple[float, float] = (4.0, 9.0)
+    amber_range_s: tuple[float, float] = (3.0, 4.0)
     red_range_s: tuple[float, float] = (10.0, 20.0)
+    signal_offset_range_m: tuple[float, float] = (16.0, 55.0)
+    approach_straight_m: float = 70.0
+    reaction_range_s: tuple[float, float] = (0.5, 1.5)
     start_at_red_fraction: float = 0.08
     lead_fraction: float = 0.4
     lead_hard_brake_prob: float = 0.1
@@ -88,6 +114,7 @@ class WorldConfig:
     sporty_driver_fraction: float = 0.1
     color_flip_prob: float = 0.01
     distance_noise_m: float = 0.2
+    counterfactual_frames: bool = True
     targets: TargetConfig = field(default_factory=TargetConfig)
 
     def to_dict(self) -> dict:
@@ -126,6 +153,12 @@ class Road:
 
 @dataclass
 class Intersection:
+    """One signalised intersection. Arc lengths in metres, durations in seconds.
+
+    The cycle is green, amber, red, starting ``phase_s`` seconds into it at t = 0. The primary signal head
+    stands ``signal_offset`` metres past the stop line, over the ego lane.
+    """
+
     s_line: float
     skew: float
     dark: bool
@@ -134,15 +167,25 @@ class Intersection:
     phase_s: float
     cross_light: bool
     offset_decoy: float | None
+    amber_s: float = 0.0
+    signal_offset: float = 2.0
+
+    def phase(self, t: float) -> int | None:
+        """PHASE_GREEN, PHASE_AMBER or PHASE_RED at time t (s); None for a dark light."""
+        if self.dark:
+            return None
+        into = (t + self.phase_s) % (self.green_s + self.amber_s + self.red_s)
+        if into < self.green_s:
+            return PHASE_GREEN
+        return PHASE_AMBER if into < self.green_s + self.amber_s else PHASE_RED
 
     def state(self, t: float) -> int:
-        if self.dark:
-            return TL_NONE
-        cycle = self.green_s + self.red_s
-        return TL_GREEN if (t + self.phase_s) % cycle < self.green_s else TL_RED
+        """The contract's light state at time t: TL_NONE (dark), TL_GREEN or TL_RED (red and amber)."""
+        phase = self.phase(t)
+        return TL_NONE if phase is None else PHASE_TO_TL[phase]
 
     def cross_state(self, t: float) -> int:
-        return TL_RED if self.state(t) == TL_GREEN else TL_GREEN
+        return TL_GREEN if self.phase(t) in (PHASE_RED, None) else TL_RED
 
 
 @dataclass
@@ -153,6 +196,7 @@ class Driver:
     min_gap: float
     speed_factor: float
     a_lat: float
+    reaction_s: float = 0.0
 
 
 @dataclass
@@ -168,7 +212,8 @@ class Sequence:
     others_valid: list[np.ndarray]
 
 
-def _build_road(rng: np.random.Generator, length: float, speed_limit: float, ds: float = 0.5) -> Road:
+def _road_curvature(rng: np.random.Generator, length: float, ds: float = 0.5) -> np.ndarray:
+    """Piecewise-constant curvature (1/m) every ``ds`` metres: straights and arcs of radius 20-150 m."""
     n = int(length / ds) + 1
     kappa = np.zeros(n)
     s = 0.0
@@ -178,8 +223,12 @@ def _build_road(rng: np.random.Generator, length: float, speed_limit: float, ds:
             radius = rng.uniform(20.0, 150.0)
             kappa[int(s / ds) : int(min(s + seg, length) / ds)] = rng.choice([-1.0, 1.0]) / radius
         s += seg
+    return kappa
+
+
+def _integrate_road(kappa: np.ndarray, speed_limit: float, ds: float = 0.5) -> Road:
     heading = np.concatenate([[0.0], np.cumsum(kappa[:-1] * ds)])
-    xy = np.zeros((n, 2))
+    xy = np.zeros((len(kappa), 2))
     xy[1:, 0] = np.cumsum(np.cos(heading[:-1]) * ds)
     xy[1:, 1] = np.cumsum(np.sin(heading[:-1]) * ds)
     return Road(xy=xy, heading=heading, kappa=kappa, speed_limit=speed_limit, ds=ds)
@@ -213,12 +262,19 @@ def _simulate_agent(
             to_line = inter.s_line - s
             if to_line < -0.5 or to_line > 150.0:
                 continue
-            if inter.state(time) == TL_RED:
+            phase = inter.phase(time)
+            if phase is not None and phase != PHASE_GREEN:
                 if idx not in going and idx not in stopping:
                     required = v * v / (2.0 * max(to_line - 1.0, 0.1))
-                    too_late = (to_line < 0.5 and v > 1.0) or (required > 3.2 and v > 3.0)
+                    # Amber: stop only when it is comfortable; red: stop unless it is physically too late.
+                    limit = driver.b_comf if phase == PHASE_AMBER else 3.2
+                    too_late = (to_line < 0.5 and v > 1.0) or (required > limit and v > 3.0)
                     (going if too_late else stopping).add(idx)
                 if idx in stopping and to_line < gap:
+                    gap, lead_v = to_line, 0.0
+            elif idx in stopping and inter.phase(time - driver.reaction_s) != PHASE_GREEN:
+                # Green, but the driver has not reacted yet: it keeps holding (or stopping) at the line.
+                if to_line < gap:
                     gap, lead_v = to_line, 0.0
             else:
                 going.discard(idx)
@@ -242,11 +298,11 @@ def _simulate_agent(
     return s_arr, v_arr, a_arr
 
 
-WORLD_VERSION = 2
+WORLD_VERSION = 3
 """Bumped whenever the world's logic changes, so cached datasets keyed by config hash are regenerated."""
 
 
-def _driver(rng: np.random.Generator, sporty_fraction: float) -> Driver:
+def _driver(rng: np.random.Generator, sporty_fraction: float, reaction_range: tuple[float, float]) -> Driver:
     sporty = rng.random() < sporty_fraction
     return Driver(
         a_max=rng.uniform(2.6, 3.4) if sporty else rng.uniform(1.0, 2.0),
@@ -255,6 +311,7 @@ def _driver(rng: np.random.Generator, sporty_fraction: float) -> Driver:
         min_gap=rng.uniform(1.5, 3.0),
         speed_factor=rng.uniform(0.9, 1.1),
         a_lat=rng.uniform(1.5, 2.5),
+        reaction_s=rng.uniform(*reaction_range),
     )
 
 
@@ -263,14 +320,16 @@ def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
     rng = np.random.default_rng([seed, index])
     steps = int(round(config.duration_s / DT))
     speed_limit = rng.uniform(*config.speed_limit_range)
-    road = _build_road(rng, length=speed_limit * 1.2 * config.duration_s + 250.0, speed_limit=speed_limit)
+    ds = 0.5
+    kappa = _road_curvature(rng, length=speed_limit * 1.2 * config.duration_s + 250.0, ds=ds)
     start_at_red = rng.random() < config.start_at_red_fraction
     s_ego0 = 10.0
     first = rng.uniform(12.0, 40.0) if start_at_red else rng.uniform(*config.first_intersection_range)
     intersections, s_line = [], s_ego0 + first
-    road_len = (len(road.kappa) - 1) * road.ds
+    road_len = (len(kappa) - 1) * ds
     while s_line < road_len - 30.0:
         green, red = rng.uniform(*config.green_range_s), rng.uniform(*config.red_range_s)
+        amber = rng.uniform(*config.amber_range_s)
         intersections.append(
             Intersection(
                 s_line=s_line,
@@ -283,16 +342,22 @@ def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
                 cross_light=rng.random() < config.cross_light_fraction,
                 offset_decoy=(rng.uniform(6.5, 12.0) * rng.choice([-1, 1])
                               if rng.random() < config.offset_decoy_fraction else None),
+                amber_s=amber,
+                signal_offset=rng.uniform(*config.signal_offset_range_m),
             )
         )
         s_line += rng.uniform(*config.intersection_spacing_range)
+    for inter in intersections:
+        lo = max(int((inter.s_line - config.approach_straight_m) / ds), 0)
+        kappa[lo : int((inter.s_line + inter.signal_offset + 10.0) / ds) + 1] = 0.0
+    road = _integrate_road(kappa, speed_limit, ds)
     if start_at_red:
         # Stopped at the first line with the light red for a few more seconds.
         inter = intersections[0]
         inter.dark = False
-        inter.phase_s = inter.green_s + rng.uniform(0.0, inter.red_s * 0.8)
+        inter.phase_s = inter.green_s + inter.amber_s + rng.uniform(0.0, inter.red_s * 0.8)
         s_ego0 = inter.s_line - rng.uniform(1.0, 1.6)
-    ego_driver = _driver(rng, config.sporty_driver_fraction)
+    ego_driver = _driver(rng, config.sporty_driver_fraction, config.reaction_range_s)
     v_init = 0.0 if start_at_red else speed_limit * rng.uniform(0.5, 1.0)
 
     leaders: list[tuple[np.ndarray, np.ndarray]] = []
@@ -301,7 +366,7 @@ def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
         if rng.random() < config.lead_hard_brake_prob:
             t_b = int(rng.integers(20, steps - 40))
             brake = (t_b, t_b + int(rng.integers(8, 20)), -rng.uniform(5.0, 7.0))
-        lead_driver = _driver(rng, config.sporty_driver_fraction)
+        lead_driver = _driver(rng, config.sporty_driver_fraction, config.reaction_range_s)
         lead_s, _, _ = _simulate_agent(road, intersections, s_ego0 + rng.uniform(18.0, 45.0), v_init, lead_driver,
                                        steps, [], brake)
         leaders.append((lead_s, np.ones(steps, dtype=bool)))
@@ -401,20 +466,26 @@ def ego_state_vectors(seq: Sequence, t: np.ndarray):
     return vel, acc
 
 
-def make_samples(seed: int, index: int, config: WorldConfig) -> list[dict]:
-    """Simulate one sequence and cut its contract samples (a list of dicts of numpy arrays)."""
-    seq = simulate_sequence(seed, index, config)
-    return cut_samples(seq, np.random.default_rng([seed, index, 1]), f"synth-{seed}-{index:06d}", config)
+def ego_light_index(seq: Sequence, t: int, config: WorldConfig) -> int | None:
+    """Index of the intersection whose light is the ego-relevant one perception reports at step t (the
+    nearest non-dark light with its stop line between 3 m behind and ``light_range_m`` ahead), or None."""
+    s_ego = seq.ego_s[t]
+    best, best_d = None, math.inf
+    for i, inter in enumerate(seq.intersections):
+        to_line = inter.s_line - s_ego
+        if not inter.dark and -3.0 <= to_line <= config.light_range_m and to_line < best_d:
+            best, best_d = i, to_line
+    return best
 
 
-def cut_samples(seq: Sequence, rng: np.random.Generator, sequence_id: str, config: WorldConfig) -> list[dict]:
-    """Contract samples of a simulated sequence: inputs from the ego's motion and the road, targets from
-    perception, images from the renderer (the only place the light's colour enters)."""
-    from redlight.data.synthetic.render import render_frame
-
+def cut_frames(seq: Sequence, rng: np.random.Generator, sequence_id: str,
+               config: WorldConfig) -> list[tuple[int, dict]]:
+    """``(t0, sample)`` for each contract frame of a simulated sequence: inputs from the ego's motion and the
+    road, targets from perception. No images: ``generate.py`` renders them (the light's colour enters only
+    there)."""
     steps = len(seq.ego_s)
     positions, _, _ = seq.road.at(seq.ego_s)
-    samples = []
+    frames = []
     for t0 in frame_indices(rng, steps, config.frames_per_sequence):
         origin, heading, _ = seq.road.at(seq.ego_s[t0])
         hist_t = np.arange(t0 - HISTORY_STEPS + 1, t0 + 1)
@@ -429,13 +500,14 @@ def cut_samples(seq: Sequence, rng: np.random.Generator, sequence_id: str, confi
         route_xy, _, _ = seq.road.at(seq.ego_s[t0] + ROUTE_SPACING_M * np.arange(ROUTE_POINTS))
         goal_xy, _, _ = seq.road.at(seq.ego_s[t0] + ROUTE_SPACING_M * ROUTE_POINTS)
         lights, lines = perceive(seq, t0, rng, config)
-        sample = make_sample(
+        frames.append((t0, make_sample(
             f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=ego_history, future_delta=future_delta,
             future_mask=future_mask, route=_to_ego(route_xy, origin, heading), goal=_to_ego(goal_xy, origin, heading),
             **perception_targets(lights, lines, config.targets),
-        )
-        if config.render_images:
-            frames = [render_frame(seq, t0 - IMAGE_STRIDE * k, config) for k in range(IMAGE_FRAMES - 1, -1, -1)]
-            sample["images"] = np.stack(frames)
-        samples.append(sample)
-    return samples
+        )))
+    return frames
+
+
+def cut_samples(seq: Sequence, rng: np.random.Generator, sequence_id: str, config: WorldConfig) -> list[dict]:
+    """The contract samples of ``cut_frames`` without their t0 (and without images)."""
+    return [sample for _, sample in cut_frames(seq, rng, sequence_id, config)]
