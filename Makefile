@@ -12,7 +12,7 @@ SWEEP_ARGS ?=
 
 .DEFAULT_GOAL := help
 .PHONY: help install test lint bench data sweep-2x2 sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
-        sweep-rule-tokens sweep-data-scaling sweep-weighters report clean
+        sweep-rule-tokens sweep-data-scaling sweep-weighters sweep-decoder report clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z0-9_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  %-20s %s\n", $$1, $$2}'
@@ -72,6 +72,10 @@ sweep-data-scaling: install ## Full at train_fraction 0.25..1.0 plus Baseline at
 sweep-weighters: install ## BR weighters {dccl+accl, +rule, +lateral, all four} x aux {off, on}
 	$(BIN)/redlight sweep sweeps/weighters.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/weighters --print
+
+sweep-decoder: install ## decoder training {teacher_forcing, noisy_teacher, rollout, context_only} x output x {Baseline, AUX}
+	$(BIN)/redlight sweep sweeps/decoder.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/decoder --print
 
 clean: ## remove runs and caches (keeps .venv and data)
 	rm -rf $(RUNS) .pytest_cache .ruff_cache

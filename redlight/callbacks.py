@@ -11,7 +11,9 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint
 
 PREDICTION_KEYS = ("future_delta", "tl_presence_logit", "tl_color_logit", "sl_presence_logit", "sl_rho_hat",
-                   "sl_orient_hat")
+                   "sl_orient_hat", "swapped_future_delta", "swapped_tl_color_logit")
+"""What ``redlight predict`` writes; ``swapped_*`` are the counterfactual probe's rollouts (when the data has
+light-swapped frames)."""
 
 
 def save_predictions(path: str | Path, sample_ids: list[str], arrays: dict[str, np.ndarray]) -> None:

@@ -22,7 +22,8 @@ from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.results import collection_results
 
 AUX_KEYS = {"tl_presence_logit": (), "tl_color_logit": (), "sl_presence_logit": (), "sl_rho_hat": (),
-            "sl_orient_hat": (2,)}
+            "sl_orient_hat": (2,), "swapped_future_delta": (FUTURE_STEPS, 2), "swapped_tl_color_logit": ()}
+"""Optional prediction arrays and their per-sample shapes (``swapped_*``: the counterfactual probe's)."""
 
 
 class PredictionsError(ValueError):
@@ -79,6 +80,8 @@ def load_predictions(path: str | Path, data: SplitData) -> dict[str, torch.Tenso
             arr = npz[key]
             if arr.shape != (n, *shape):
                 raise PredictionsError(f"{path}: {key} has shape {arr.shape}, expected {(n, *shape)}")
+            if not np.isfinite(arr).all():
+                raise PredictionsError(f"{path}: non-finite {key}")
             out[key] = torch.from_numpy(arr[order].astype(np.float32))
     return out
 

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from redlight.data.schema import TL_GREEN, TL_RED
 from redlight.data.shards import atomic_write_json
 from redlight.data.targets import capped_stop_line, tl_is_red, tl_presence
 from redlight.losses import LossConfig, total_loss
@@ -165,8 +166,33 @@ class RedLightModule(L.LightningModule):
         return {k: v.detach() for k, v in acc.items()}
 
     # ----- evaluation -------------------------------------------------------------------------------------
-    def _eval_step(self, batch: dict, metrics) -> None:
+    def rollout_with_probe(self, batch: dict) -> dict[str, Tensor]:
+        """``vla.rollout`` plus, where the batch carries counterfactual frames, the rollout on them as
+        ``swapped_<key>`` (rows without a counterfactual repeat their own prediction; only the rows with one
+        are run twice).
+
+        In the counterfactual pass perception's ``tl_state`` is swapped too (red <-> green): only the oracle
+        bound reads it as an input, and its perception would see the swapped light.
+        """
         out = {k: v.float() for k, v in self.vla.rollout(batch).items()}
+        has = batch.get("has_swapped")
+        if "images_swapped" not in batch or has is None or not bool(has.any()):
+            return out
+        rows = has.nonzero().flatten()
+        sub = {k: v[rows] for k, v in batch.items() if isinstance(v, Tensor) and k != "images_swapped"}
+        sub["images"] = batch["images_swapped"][rows]
+        tl = sub["tl_state"]
+        sub["tl_state"] = torch.where(tl == TL_RED, TL_GREEN, torch.where(tl == TL_GREEN, TL_RED, tl))
+        swapped = self.vla.rollout(sub)
+        for key in ("future_delta", "tl_color_logit"):
+            if key in out:
+                full = out[key].clone()
+                full[rows] = swapped[key].float()
+                out[f"swapped_{key}"] = full
+        return out
+
+    def _eval_step(self, batch: dict, metrics) -> None:
+        out = self.rollout_with_probe(batch)
         metrics.update(out, batch)
         self._keep_qualitative(out, batch)
 
@@ -237,7 +263,7 @@ class RedLightModule(L.LightningModule):
                     tmp.replace(qual)
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
-        out = self.vla.rollout(batch)
+        out = self.rollout_with_probe(batch)
         return {"sample_id": list(batch["sample_id"]), **{k: v.float().cpu() for k, v in out.items()}}
 
     # ----- checkpoints -------------------------------------------------------------------------------------

@@ -9,7 +9,9 @@ from typing import Literal
 import torch
 from torch import nn
 
-NO_DECAY_NAME_PARTS = ("embed", "position", "placeholders", "queries", "norm")
+DECAYED_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d)
+"""Only the weight matrices of these layers (LoRA's A and B are Linear too) get weight decay; embedding
+tables, norms, biases and learned tokens or positions get none."""
 
 
 @dataclass
@@ -21,9 +23,13 @@ class OptimConfig:
         reference_batch_size: global batch size at which ``lr`` applies.
         lr_scaling: how the LR follows the global batch B (= per-device batch x devices x nodes x
             accumulation): ``linear`` lr·B/ref, ``sqrt`` lr·sqrt(B/ref), or ``none``.
-        weight_decay: AdamW decay of weight matrices; norms, biases and embeddings get none.
+        weight_decay: AdamW decay of the weights of Linear and convolution layers; embedding tables, norms,
+            biases and learned tokens get none.
         betas: AdamW betas.
-        lr_multipliers: per-module LR factors by parameter-name prefix (e.g. ``vla.vision``: 0.1).
+        lr_multipliers: per-module LR factors by parameter-name prefix on module boundaries (``vla.vision``
+            covers ``vla.vision.tower...``); the longest matching prefix wins. Empty by default: the tiny
+            towers are random and train at the full rate; ``model/paper.yaml`` slows its pretrained vision
+            tower to 0.1.
         warmup_steps: linear warmup from 0.
         hold_steps: then constant.
         min_lr_ratio: cosine decay over the remaining steps down to this fraction of the peak.
@@ -34,7 +40,7 @@ class OptimConfig:
     lr_scaling: Literal["linear", "sqrt", "none"] = "linear"
     weight_decay: float = 0.01
     betas: tuple[float, float] = (0.9, 0.95)
-    lr_multipliers: dict[str, float] = field(default_factory=lambda: {"vla.vision": 0.1})
+    lr_multipliers: dict[str, float] = field(default_factory=dict)
     warmup_steps: int = 20
     hold_steps: int = 0
     min_lr_ratio: float = 0.1
@@ -50,21 +56,27 @@ def scaled_lr(cfg: OptimConfig, global_batch_size: int) -> float:
     return cfg.lr
 
 
-def _no_decay(name: str, param: nn.Parameter) -> bool:
-    return param.ndim < 2 or any(part in name.lower() for part in NO_DECAY_NAME_PARTS)
+def decayed_parameter_ids(module: nn.Module) -> set[int]:
+    """ids of the parameters that get weight decay: the ``weight`` of every ``DECAYED_MODULES`` layer."""
+    return {id(m.weight) for m in module.modules()
+            if isinstance(m, DECAYED_MODULES) and isinstance(getattr(m, "weight", None), nn.Parameter)}
+
+
+def lr_multiplier(name: str, multipliers: dict[str, float]) -> float:
+    """The factor of the longest prefix (on a module boundary) of ``name`` in ``multipliers``; 1 if none."""
+    matches = [p for p in multipliers if name == p or name.startswith(p.rstrip(".") + ".")]
+    return float(multipliers[max(matches, key=len)]) if matches else 1.0
 
 
 def parameter_groups(module: nn.Module, cfg: OptimConfig, peak_lr: float) -> list[dict]:
     """AdamW groups keyed by (LR multiplier, decay). Frozen parameters are left out."""
+    decayed = decayed_parameter_ids(module)
     groups: dict[tuple[float, bool], list] = {}
     for name, param in module.named_parameters():
         if not param.requires_grad:
             continue
-        mult = 1.0
-        for prefix, m in cfg.lr_multipliers.items():
-            if name.startswith(prefix):
-                mult = m
-        groups.setdefault((mult, _no_decay(name, param)), []).append(param)
+        mult = lr_multiplier(name, cfg.lr_multipliers)
+        groups.setdefault((mult, id(param) not in decayed), []).append(param)
     return [
         {"params": params, "lr": peak_lr * mult, "weight_decay": 0.0 if no_decay else cfg.weight_decay,
          "lr_multiplier": mult}

@@ -201,6 +201,9 @@ class _LastCall:
 
     def __call__(self, future_delta: Tensor, future_mask: Tensor, v0: Tensor, c):
         tensors = (future_delta, future_mask, v0)
+        if any(t.is_inference() for t in tensors):  # no version counter to trust: compute afresh
+            self.key = self.value = None
+            return self.fn(future_delta, future_mask, v0, c)
         key = (tensors, tuple(t._version for t in tensors), c)
         if self.key is not None and all(a is b for a, b in zip(self.key[0], tensors)) and self.key[1:] == key[1:]:
             return self.value

@@ -6,7 +6,6 @@ from transformers import AutoConfig, AutoModel
 
 from redlight.data.schema import collate
 from redlight.data.shards import SplitData
-from redlight.model.action_decoder import ActionDecoder, DecoderConfig
 from redlight.model.backbone import LoraSettings, TowerConfig, build_tower
 from redlight.model.encoders import VisionConfig
 from redlight.model.rule_tokens import AuxTaskConfig
@@ -56,15 +55,6 @@ def test_camera_less_mode_never_reads_images(batch):
     assert torch.equal(model.rollout(batch)["future_delta"], model.rollout(without)["future_delta"])
     with pytest.raises(KeyError, match="vision.enabled"):
         VLA().rollout(without)
-
-
-def test_autoregressive_rollout_matches_teacher_forcing_on_its_own_output():
-    torch.manual_seed(0)
-    dec = ActionDecoder(DecoderConfig(), memory_dim=16).eval()
-    memory, v0 = torch.randn(2, 4, 16), torch.tensor([3.0, 8.0])
-    rolled = dec.rollout(memory, v0)
-    forced = dec(memory, rolled, v0)["delta"]
-    assert torch.allclose(forced, rolled, atol=1e-5)
 
 
 def test_tower_loads_from_a_local_save_pretrained_directory(tmp_path):

@@ -15,8 +15,8 @@ from redlight.sweep import SweepError, format_arg, load_sweep, run_name, stage_c
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEPS = sorted((ROOT / "sweeps").glob("*.yaml"))
-EXPECTED_RUNS = {"2x2": 4, "toggles_4x4": 16, "w_max": 6, "triggers": 27, "aux_lambda": 9, "rule_tokens": 9,
-                 "data_scaling": 5, "weighters": 8}
+EXPECTED_RUNS = {"2x2": 6, "toggles_4x4": 16, "w_max": 6, "triggers": 27, "aux_lambda": 9, "rule_tokens": 9,
+                 "data_scaling": 5, "weighters": 8, "decoder": 16}
 
 
 @pytest.mark.parametrize("path", SWEEPS, ids=[p.stem for p in SWEEPS])
@@ -41,7 +41,7 @@ def test_run_names_say_what_they_are():
     assert run_name({"model.loss.reweighting.weighters": [], "model.vla.aux.tl": True}) == "brnone-tlon"
     assert format_arg("model.loss.reweighting.weighters", ["dccl"]) == '--model.loss.reweighting.weighters=["dccl"]'
     names = [r.name for r in load_sweep(ROOT / "sweeps" / "2x2.yaml", "runs", seeds=[0, 1]).runs]
-    assert names == [f"{c}-seed{s}" for c in ("baseline", "br", "aux", "full") for s in (0, 1)]
+    assert names == [f"{c}-seed{s}" for c in ("blind", "baseline", "br", "aux", "full", "oracle") for s in (0, 1)]
 
 
 def test_bad_sweep_yaml_names_the_problem(tmp_path):

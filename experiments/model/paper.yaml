@@ -46,6 +46,8 @@ model:
   optim:
     lr: 2.0e-4
     reference_batch_size: 64
+    # The pretrained vision tower adapts slower than the rest (LoRA on a pretrained SigLIP).
+    lr_multipliers: {vla.vision: 0.1}
 data:
   init_args:
     batch_size: 8

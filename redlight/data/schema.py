@@ -157,6 +157,11 @@ def collate(samples: list[dict]) -> dict:
 
 
 def concat_batches(batches: list[dict]) -> dict:
-    """Concatenate collated batches along the batch dimension (tensors) and id lists."""
+    """Concatenate collated batches along the batch dimension (tensors) and id lists. ``has_swapped`` may be
+    missing from some batches (no counterfactual frames there): those rows get False."""
+    if any("has_swapped" in b for b in batches):
+        batches = [b if "has_swapped" in b else {**b, "has_swapped": torch.zeros(len(b["sample_id"]), dtype=torch.bool)}
+                   for b in batches]
+    keys = [k for k in batches[0] if all(k in b for b in batches)]
     return {k: torch.cat([b[k] for b in batches]) if isinstance(batches[0][k], torch.Tensor)
-            else [x for b in batches for x in b[k]] for k in batches[0]}
+            else [x for b in batches for x in b[k]] for k in keys}

@@ -19,6 +19,8 @@ from redlight.reweighting import trigger_masks
 def split_batch(data: SplitData) -> dict:
     """A whole split as one batch of tensors (no images), for vectorised statistics."""
     batch = {k: torch.from_numpy(v) for k, v in data.columns.items()}
+    if data.images_swapped is not None:
+        batch["has_swapped"] = torch.tensor([v is not None for v in data.images_swapped])
     batch["sample_id"] = list(data.sample_ids)
     batch["sequence_id"] = list(data.sequence_ids)
     return batch

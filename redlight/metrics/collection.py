@@ -9,6 +9,7 @@ from redlight.metrics.comfort import ComfortMetrics
 from redlight.metrics.coverage import CoverageMetrics
 from redlight.metrics.displacement import DisplacementMetrics
 from redlight.metrics.functional.config import MetricConfig
+from redlight.metrics.probe import CounterfactualProbe
 from redlight.metrics.rules import RuleComplianceMetrics
 
 
@@ -20,6 +21,7 @@ def metric_template(cfg: MetricConfig | None = None, coverage: bool = True) -> M
         "rules": RuleComplianceMetrics(cfg),
         "aux": AuxAgreementMetrics(cfg),
         "comfort": ComfortMetrics(cfg),
+        "probe": CounterfactualProbe(cfg),
     }
     if coverage:
         metrics["coverage"] = CoverageMetrics(cfg)

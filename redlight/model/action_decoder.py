@@ -4,20 +4,47 @@ The 50-step future is cut into chunks of ``chunk_len`` steps (default 5 steps = 
 tokens). Token k is the embedding of chunk k-1's displacements (a start token built from v0 for k = 0).
 A causal transformer decoder runs over the motion tokens and cross-attends to the fused LLM states at the
 action-query slots. Each token predicts, for every step of its chunk, logits over discretised longitudinal
-acceleration bins and heading-change bins, and a continuous displacement. Training uses teacher forcing
-(inputs are the expert's chunks); ``rollout`` feeds back its own predicted displacements.
+acceleration bins and heading-change bins (auxiliary classification terms), and the chunk's motion.
+
+What the motion tokens see in training (``DecoderConfig.training``):
+
+- ``teacher_forcing``: the expert's previous chunks. Every chunk after the first then only continues the
+  expert's own prefix, so the context barely matters and errors compound in the rollout (measured: see the
+  README).
+- ``noisy_teacher``: the expert's chunks with Gaussian speed noise (SMART's perturbation of teacher-forced
+  tokens, for continuous tokens).
+- ``rollout``: the decoder's own autoregressive rollout, without gradient, then one pass on those inputs
+  against the expert's chunks (self-generated inputs, as in closed-loop fine-tuning of tokenised traffic
+  models such as CAT-K, without its top-K token selection since these tokens are continuous). Training and
+  inference see the same kind of input.
+- ``context_only``: no motion inputs at all (every token sees only its position and v0); the rollout is then
+  one parallel pass, so training and inference match exactly.
+
+How a token's output becomes motion (``DecoderConfig.output``):
+
+- ``delta``: a free displacement per step.
+- ``kinematic``: per chunk, the longitudinal acceleration and the path curvature at its end, each moving
+  from the previous chunk's end (chunk 0 starts at the current acceleration and curvature of the ego
+  history) by at most ``jerk_max`` and ``curvature_rate_max`` per second, interpolated linearly within the
+  chunk and integrated: v_t = max(v_{t-1} + a_t·DT, 0), ψ_t = ψ_{t-1} + κ_t·v_t·DT,
+  Δ_t = v_t·DT·(cos ψ_t, sin ψ_t). Acceleration is continuous and jerk bounded by construction, so a
+  controller can follow the plan.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
 
 from redlight.data.schema import FUTURE_STEPS
-from redlight.kinematics import DT, headings, speeds_with_v0, wrap_angle
+from redlight.kinematics import DT, headings, history_curvature, speeds_with_v0, wrap_angle
 from redlight.model.encoders import SPEED_SCALE
+
+DecoderTraining = Literal["teacher_forcing", "noisy_teacher", "rollout", "context_only"]
+DecoderOutput = Literal["delta", "kinematic"]
 
 
 @dataclass
@@ -34,6 +61,14 @@ class DecoderConfig:
         heading_bins: number of heading-change bins.
         heading_range: per-step heading-change range (rad).
         dropout: dropout inside the decoder.
+        training: what the motion tokens receive in training (see the module docstring):
+            ``teacher_forcing``, ``noisy_teacher``, ``rollout`` or ``context_only``. The default was chosen
+            by measurement (README, "Decoder training").
+        output: ``kinematic`` (smooth by construction) or ``delta`` (free per-step displacements).
+        input_noise: ``noisy_teacher``'s noise: std of the per-step speed perturbation (m/s).
+        jerk_max: ``kinematic``: the most the acceleration moves per second (m/s³).
+        curvature_rate_max: ``kinematic``: the most the curvature moves per second (1/(m·s)).
+        curvature_range: ``kinematic``: bounds of the path curvature (1/m).
     """
 
     chunk_len: int = 5
@@ -45,6 +80,19 @@ class DecoderConfig:
     heading_bins: int = 17
     heading_range: tuple[float, float] = (-0.08, 0.08)
     dropout: float = 0.0
+    training: DecoderTraining = "rollout"
+    output: DecoderOutput = "kinematic"
+    input_noise: float = 0.5
+    jerk_max: float = 4.0
+    curvature_rate_max: float = 0.2
+    curvature_range: tuple[float, float] = (-0.2, 0.2)
+
+    def __post_init__(self):
+        if self.training not in ("teacher_forcing", "noisy_teacher", "rollout", "context_only"):
+            raise ValueError(f"model.vla.decoder.training={self.training!r}: expected teacher_forcing, "
+                             "noisy_teacher, rollout or context_only")
+        if self.output not in ("delta", "kinematic"):
+            raise ValueError(f"model.vla.decoder.output={self.output!r}: expected delta or kinematic")
 
 
 def _bin(values: Tensor, low: float, high: float, bins: int) -> Tensor:
@@ -65,8 +113,39 @@ def motion_targets(future_delta: Tensor, v0: Tensor, cfg: DecoderConfig) -> tupl
     return (_bin(accel, *cfg.accel_range, cfg.accel_bins), _bin(dpsi, *cfg.heading_range, cfg.heading_bins))
 
 
+def start_state(ego_history: Tensor) -> tuple[Tensor, Tensor]:
+    """The kinematic rollout's initial acceleration (m/s², along x at t0) and curvature (1/m) from the last
+    history row: (B,) each."""
+    return ego_history[:, -1, 2].float(), history_curvature(ego_history.float())
+
+
+def integrate_kinematic(accel_end: Tensor, kappa_end: Tensor, v0: Tensor, a0: Tensor, kappa0: Tensor,
+                        chunk_len: int) -> Tensor:
+    """Per-step displacements (B, K·chunk_len, 2) m from each chunk's end acceleration (B, K) m/s² and end
+    curvature (B, K) 1/m, interpolated linearly within chunks from the previous chunk's end (chunk 0 from
+    ``a0``, ``kappa0``), with v_t = max(v_{t-1} + a_t·DT, 0) from ``v0`` (m/s).
+
+    The clamp at zero is applied in closed form (the Lindley recursion: v_t = S_t - min(0, min_{s<=t} S_s)
+    with S_t = v0 + Σ a·DT), so the whole integration is parallel over steps.
+    """
+    b, k = accel_end.shape
+    frac = (torch.arange(1, chunk_len + 1, device=accel_end.device, dtype=accel_end.dtype) / chunk_len)
+
+    def interpolate(start: Tensor, ends: Tensor) -> Tensor:
+        starts = torch.cat([start[:, None], ends[:, :-1]], dim=1)
+        return (starts[..., None] + (ends - starts)[..., None] * frac).reshape(b, k * chunk_len)
+
+    accel = interpolate(a0.to(accel_end.dtype), accel_end)
+    kappa = interpolate(kappa0.to(kappa_end.dtype), kappa_end)
+    free = v0.to(accel.dtype)[:, None] + torch.cumsum(accel * DT, dim=1)
+    speed = free - torch.cummin(free, dim=1).values.clamp_max(0.0)
+    psi = torch.cumsum(kappa * speed * DT, dim=1)
+    return torch.stack([speed * DT * torch.cos(psi), speed * DT * torch.sin(psi)], dim=-1)
+
+
 class ActionDecoder(nn.Module):
-    """Motion-token decoder. ``forward`` is teacher-forced; ``rollout`` is autoregressive."""
+    """Motion-token decoder. ``forward`` is the training pass (inputs per ``cfg.training``); ``rollout`` is the
+    inference pass (autoregressive, or one parallel pass for ``context_only``)."""
 
     def __init__(self, cfg: DecoderConfig, memory_dim: int):
         super().__init__()
@@ -83,8 +162,9 @@ class ActionDecoder(nn.Module):
         layer = nn.TransformerDecoderLayer(d, cfg.heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
         self.decoder = nn.TransformerDecoder(layer, cfg.layers)
         self.norm = nn.LayerNorm(d)
-        self.per_step = cfg.accel_bins + cfg.heading_bins + 2
-        self.out = nn.Linear(d, cfg.chunk_len * self.per_step)
+        self.n_logits = cfg.accel_bins + cfg.heading_bins
+        motion = 2 * cfg.chunk_len if cfg.output == "delta" else 2
+        self.out = nn.Linear(d, cfg.chunk_len * self.n_logits + motion)
         mask = torch.triu(torch.full((self.n_chunks, self.n_chunks), float("-inf")), diagonal=1)
         self.register_buffer("causal_mask", mask, persistent=False)
 
@@ -95,32 +175,67 @@ class ActionDecoder(nn.Module):
         motion = self.motion_embed(prev_chunks[:, 1:].reshape(b, k - 1, self.cfg.chunk_len * 2) / (DT * SPEED_SCALE))
         return torch.cat([start, motion], dim=1) + self.position[:k]
 
-    def _decode(self, tokens: Tensor, memory: Tensor) -> dict[str, Tensor]:
-        k = tokens.shape[1]
+    def _decode(self, tokens: Tensor, memory: Tensor, v0: Tensor, start: tuple[Tensor, Tensor]) -> dict[str, Tensor]:
+        b, k = tokens.shape[:2]
+        cfg = self.cfg
         hidden = self.decoder(tokens, memory, tgt_mask=self.causal_mask[:k, :k], tgt_is_causal=True)
-        out = self.out(self.norm(hidden)).reshape(tokens.shape[0], k * self.cfg.chunk_len, self.per_step)
-        na, nh = self.cfg.accel_bins, self.cfg.heading_bins
-        return {"accel_logits": out[..., :na], "heading_logits": out[..., na : na + nh],
-                "delta": out[..., na + nh :]}
+        raw = self.out(self.norm(hidden))
+        logits = raw[..., : cfg.chunk_len * self.n_logits].reshape(b, k * cfg.chunk_len, self.n_logits)
+        motion = raw[..., cfg.chunk_len * self.n_logits :]
+        if cfg.output == "delta":
+            delta = motion.reshape(b, k * cfg.chunk_len, 2)
+        else:
+            chunk_s = cfg.chunk_len * DT
+            a0, kappa0 = start
+            accel_end = (a0[:, None] + torch.cumsum(torch.tanh(motion[..., 0]) * cfg.jerk_max * chunk_s, dim=1)
+                         ).clamp(*cfg.accel_range)
+            kappa_end = (kappa0[:, None] + torch.cumsum(torch.tanh(motion[..., 1]) * cfg.curvature_rate_max
+                                                        * chunk_s, dim=1)).clamp(*cfg.curvature_range)
+            delta = integrate_kinematic(accel_end.float(), kappa_end.float(), v0.float(), a0, kappa0, cfg.chunk_len)
+        return {"accel_logits": logits[..., : cfg.accel_bins], "heading_logits": logits[..., cfg.accel_bins :],
+                "delta": delta}
 
-    def forward(self, memory: Tensor, future_delta: Tensor, v0: Tensor) -> dict[str, Tensor]:
-        """Teacher forcing. memory (B, Q, memory_dim), future_delta (B, 50, 2) m, v0 (B,) m/s.
+    def training_inputs(self, memory: Tensor, future_delta: Tensor, v0: Tensor, ego_history: Tensor) -> Tensor:
+        """The (B, 50, 2) displacements whose chunks the motion tokens embed in training, per ``cfg.training``
+        (token k embeds chunk k-1 of these)."""
+        mode = self.cfg.training
+        if mode == "teacher_forcing":
+            return future_delta
+        if mode == "noisy_teacher":
+            speed_noise = torch.randn(future_delta.shape[:2], device=future_delta.device) * self.cfg.input_noise
+            direction = future_delta / torch.linalg.vector_norm(future_delta, dim=-1, keepdim=True).clamp_min(1e-6)
+            return future_delta + direction * (speed_noise * DT)[..., None]
+        if mode == "rollout":
+            with torch.no_grad():
+                return self.rollout(memory, v0, ego_history).to(future_delta.dtype)
+        return torch.zeros_like(future_delta)
+
+    def forward(self, memory: Tensor, future_delta: Tensor, v0: Tensor, ego_history: Tensor) -> dict[str, Tensor]:
+        """Training pass. memory (B, Q, memory_dim), future_delta (B, 50, 2) m, v0 (B,) m/s, ego_history
+        (B, 16, 4).
 
         Returns ``accel_logits`` (B, 50, accel_bins), ``heading_logits`` (B, 50, heading_bins) and ``delta``
         (B, 50, 2) metres.
         """
         b = future_delta.shape[0]
-        chunks = future_delta.reshape(b, self.n_chunks, self.cfg.chunk_len, 2)
+        inputs = self.training_inputs(memory, future_delta, v0, ego_history)
+        chunks = inputs.reshape(b, self.n_chunks, self.cfg.chunk_len, 2)
         shifted = torch.cat([torch.zeros_like(chunks[:, :1]), chunks[:, :-1]], dim=1)
-        return self._decode(self._embed(shifted, v0), self.memory_proj(memory))
+        return self._decode(self._embed(shifted, v0), self.memory_proj(memory), v0, start_state(ego_history))
 
     @torch.no_grad()
-    def rollout(self, memory: Tensor, v0: Tensor) -> Tensor:
-        """Autoregressive: each chunk's input is the previous chunk's predicted displacements. (B, 50, 2) m."""
+    def rollout(self, memory: Tensor, v0: Tensor, ego_history: Tensor) -> Tensor:
+        """Inference: each chunk's input is the previous chunk's predicted displacements (``context_only``:
+        none, in one pass). Returns (B, 50, 2) m."""
         b = memory.shape[0]
         mem = self.memory_proj(memory)
-        chunks = torch.zeros(b, 1, self.cfg.chunk_len, 2, device=memory.device, dtype=mem.dtype)
+        start = start_state(ego_history)
+        chunk = self.cfg.chunk_len
+        if self.cfg.training == "context_only":
+            zeros = torch.zeros(b, self.n_chunks, chunk, 2, device=memory.device, dtype=mem.dtype)
+            return self._decode(self._embed(zeros, v0), mem, v0, start)["delta"].float()
+        chunks = torch.zeros(b, 1, chunk, 2, device=memory.device, dtype=mem.dtype)
         for _ in range(self.n_chunks):
-            step = self._decode(self._embed(chunks, v0), mem)["delta"][:, -self.cfg.chunk_len :]
-            chunks = torch.cat([chunks, step.reshape(b, 1, self.cfg.chunk_len, 2).to(chunks.dtype)], dim=1)
+            step = self._decode(self._embed(chunks, v0), mem, v0, start)["delta"][:, -chunk:]
+            chunks = torch.cat([chunks, step.reshape(b, 1, chunk, 2).to(chunks.dtype)], dim=1)
         return chunks[:, 1:].reshape(b, FUTURE_STEPS, 2).float()

@@ -2,7 +2,8 @@
 
 Bus order (one place builds it; ``TokenBus`` documents the slots)::
 
-    [vision: 5 frames x rows*cols][ego: ego_tokens][route: route_tokens + goal][rule: n_tl + n_sl][queries]
+    [vision: 5 frames x rows*cols][ego: ego_tokens][route: route_tokens + goal][oracle: 2, bound only]
+    [rule: n_tl + n_sl][queries]
 
 The LLM runs causally over the whole bus once per planning query; its hidden states (not text) are used.
 Rule slots come after all context and before the action queries, so the rule heads read states that have
@@ -21,6 +22,7 @@ from redlight.data.schema import IMAGE_FRAMES
 from redlight.model.action_decoder import ActionDecoder, DecoderConfig
 from redlight.model.backbone import TowerConfig, build_tower, hidden_size
 from redlight.model.encoders import ContextConfig, EgoEncoder, RouteEncoder, VisionConfig, VisionEncoder
+from redlight.model.oracle import OracleConfig, OracleEncoder
 from redlight.model.rule_tokens import AuxTaskConfig, RuleTokens
 
 
@@ -40,6 +42,8 @@ class VLAConfig:
         aux: rule tokens and heads.
         decoder: the motion-token action decoder.
         action_queries: learned query tokens at the end of the bus.
+        oracle: the privileged ceiling bound: perception's rule state as input tokens (off for every condition
+            of the method; ``experiments/oracle.yaml`` turns it on).
     """
 
     vision: VisionConfig = field(default_factory=VisionConfig)
@@ -48,6 +52,7 @@ class VLAConfig:
     aux: AuxTaskConfig = field(default_factory=AuxTaskConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     action_queries: int = 4
+    oracle: OracleConfig = field(default_factory=OracleConfig)
 
 
 @dataclass(frozen=True)
@@ -80,7 +85,8 @@ class VLA(nn.Module):
     """Vision-language-action policy.
 
     Reads only ``redlight.data.schema.MODEL_INPUT_FIELDS`` of a batch (plus ``future_delta`` for teacher
-    forcing in ``forward``); light and stop-line fields are targets and never reach the bus.
+    forcing in ``forward``); light and stop-line fields are targets and never reach the bus, except through
+    the oracle bound's ``OracleEncoder`` when ``cfg.oracle.enabled``.
     """
 
     def __init__(self, cfg: VLAConfig | None = None):
@@ -96,12 +102,14 @@ class VLA(nn.Module):
         self.queries = nn.Parameter(torch.zeros(cfg.action_queries, d))
         nn.init.normal_(self.queries, std=0.02)
         self.segment_embedding = nn.Parameter(torch.zeros(5, d))  # vision, ego, route, rule, query
+        self.oracle = OracleEncoder(cfg.oracle, d) if cfg.oracle.enabled else None
         self.decoder = ActionDecoder(cfg.decoder, d)
         vision_tokens = IMAGE_FRAMES * cfg.vision.tokens_per_frame if cfg.vision.enabled else 0
         self.bus = TokenBus.build([
             ("vision", vision_tokens),
             ("ego", cfg.context.ego_tokens),
             ("route", cfg.context.route_tokens + 1),
+            ("oracle", OracleEncoder.tokens if cfg.oracle.enabled else 0),
             ("rule", self.rules.count),
             ("query", cfg.action_queries),
         ])
@@ -119,11 +127,13 @@ class VLA(nn.Module):
         parts = []
         if self.vision is not None:
             if "images" not in batch:
-                raise KeyError("model.vision.enabled is true but the batch has no 'images' "
-                               "(set model.model.vision.enabled: false for camera-less data)")
+                raise KeyError("model.vla.vision.enabled is true but the batch has no 'images' "
+                               "(set model.vla.vision.enabled: false for camera-less data)")
             parts.append(self.vision(batch["images"]) + self.segment_embedding[0])
         parts.append(self.ego(batch["ego_history"]) + self.segment_embedding[1])
         parts.append(self.route(batch["route"], batch["goal"]) + self.segment_embedding[2])
+        if self.oracle is not None:
+            parts.append(self.oracle(batch))
         if self.rules.count:
             parts.append(self.rules.tokens(b) + self.segment_embedding[3])
         parts.append(self.queries.unsqueeze(0).expand(b, -1, -1) + self.segment_embedding[4])
@@ -134,7 +144,7 @@ class VLA(nn.Module):
     def forward(self, batch: dict) -> dict[str, Tensor]:
         """Teacher-forced pass for training: decoder outputs plus rule-head outputs."""
         hidden = self.encode(batch)
-        out = self.decoder(hidden[:, self.query_slots()], batch["future_delta"], batch["v0"])
+        out = self.decoder(hidden[:, self.query_slots()], batch["future_delta"], batch["v0"], batch["ego_history"])
         out.update(self.rules(hidden[:, self.rule_slots()]))
         return out
 
@@ -142,6 +152,6 @@ class VLA(nn.Module):
     def rollout(self, batch: dict) -> dict[str, Tensor]:
         """Inference: ``future_delta`` (B, 50, 2) metres rolled out autoregressively, plus rule-head outputs."""
         hidden = self.encode(batch)
-        out = {"future_delta": self.decoder.rollout(hidden[:, self.query_slots()], batch["v0"])}
+        out = {"future_delta": self.decoder.rollout(hidden[:, self.query_slots()], batch["v0"], batch["ego_history"])}
         out.update(self.rules(hidden[:, self.rule_slots()]))
         return out

@@ -61,8 +61,21 @@ class RunRecord:
         return bool(self.get("model.vla.aux.tl", False)), bool(self.get("model.vla.aux.sl", False))
 
     @property
+    def is_oracle(self) -> bool:
+        return bool(self.get("model.vla.oracle.enabled", False))
+
+    @property
+    def is_blind(self) -> bool:
+        return self.get("model.vla.vision.enabled", True) is False
+
+    @property
+    def is_bound(self) -> bool:
+        """The floor (blind) or the ceiling (oracle): drawn beside the conditions, never their Δ reference."""
+        return self.is_oracle or self.is_blind
+
+    @property
     def is_baseline(self) -> bool:
-        return not self.weighters and not any(self.aux)
+        return not self.weighters and not any(self.aux) and not self.is_bound
 
     @property
     def is_full(self) -> bool:
@@ -96,7 +109,7 @@ def collect_runs(sweep_dir: str | Path) -> list[RunRecord]:
 
 
 def _order(runs: list[RunRecord]) -> list[RunRecord]:
-    rank = {"baseline": 0, "br": 1, "aux": 2, "full": 3}
+    rank = {"blind": 0, "baseline": 1, "br": 2, "aux": 3, "full": 4, "oracle": 5}
     return sorted(runs, key=lambda r: (rank.get(r.name.split("-")[0], 9), r.name))
 
 
@@ -128,6 +141,10 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
         md.append(comparison_table("Rule compliance (TL slice; lower is better)", table, PREFIX, RULE_ROWS,
                                    base and base.name))
         md.append(comparison_table("Aux agreement", table, PREFIX, AUX_ROWS, base and base.name))
+        if any(PREFIX + "probe/travel_delta@5s" in r.metrics for r in done):
+            md.append(comparison_table("Counterfactual probe (the light's colour swapped in the pixels, all else "
+                                       "identical; a policy blind to the light scores 0)", table, PREFIX,
+                                       PROBE_ROWS, base and base.name))
         for sl, label in (("tl", "TL"), ("nontl", "non-TL")):
             rows = [(b, f"bucket/{sl}/{b}/ade@5s") for b in (*BUCKETS, "overall")]
             md.append(comparison_table(f"Scenario-bucketed ADE@5s (m), {label} slice, Δ vs Baseline", table,
@@ -149,6 +166,24 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
     return md_path, html_path, text
 
 
+HEADLINE_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),
+                 ("TL future-decel ADE@5s (m)", "bucket/tl/future_decel/ade@5s"),
+                 ("TL future-accel ADE@5s (m)", "bucket/tl/future_accel/ade@5s"),
+                 ("red-light overshoot", "rule/red_overshoot"), ("green false stop", "rule/green_false_stop"),
+                 ("stop-line vel err (m/s)", "rule/stopline_vel_err"),
+                 ("probe: travel green - red @5s (m)", "probe/travel_delta@5s"),
+                 ("probe: stop/go decision flips", "probe/decision_flip"),
+                 ("probe: overshoot with red shown green", "probe/red_overshoot/swapped")]
+"""The panels of the bounds figure: the headline metrics and the counterfactual probe."""
+PROBE_ROWS = [("travel green - red @5s (m)", "probe/travel_delta@5s"),
+              ("red overshoot, as rendered", "probe/red_overshoot/original"),
+              ("red overshoot, red shown green", "probe/red_overshoot/swapped"),
+              ("stop/go decision flips", "probe/decision_flip"),
+              ("aux colour flips", "probe/aux_color_flip"),
+              ("aux P(red), red frames", "probe/aux_p_red/red"),
+              ("aux P(red), red frames shown green", "probe/aux_p_red/red_swapped"),
+              ("aux P(red), green frames", "probe/aux_p_red/green"),
+              ("aux P(red), green frames shown red", "probe/aux_p_red/green_swapped")]
 SEED_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),
              ("TL future-decel ADE@5s (m)", "bucket/tl/future_decel/ade@5s"),
              ("TL future-accel ADE@5s (m)", "bucket/tl/future_accel/ade@5s"),
@@ -181,8 +216,36 @@ def _across_seeds(runs: list[RunRecord]) -> list[str]:
     return lines + [""]
 
 
+def _condition(run: RunRecord) -> str:
+    return re.sub(r"-seed\d+", "", run.name)
+
+
+def _bounds(runs: list[RunRecord], out: Path) -> list[str]:
+    """The bounds figure, when the sweep has a floor or a ceiling beside its conditions."""
+    if not any(r.is_bound for r in runs) or all(r.is_bound for r in runs):
+        return []
+    conditions: dict[str, list[dict]] = {}
+    for r in runs:
+        if not r.is_bound:
+            conditions.setdefault(_condition(r), []).append(r.metrics)
+    floor = [r.metrics for r in runs if r.is_blind] or None
+    ceiling = [r.metrics for r in runs if r.is_oracle] or None
+    metrics = [(label, key) for label, key in HEADLINE_KEYS
+               if any(PREFIX + key in m for ms in conditions.values() for m in ms)]
+
+    def strip(ms):
+        return None if ms is None else [{k.removeprefix(PREFIX): v for k, v in m.items()} for m in ms]
+
+    figures.bounds_figure(metrics, {name: strip(ms) for name, ms in conditions.items()}, out / "bounds.png",
+                          strip(floor), strip(ceiling))
+    return ["### Between the floor and the ceiling", "",
+            "Each panel is one headline metric on the test split: every condition's value with its 95% CI (one "
+            "point per seed when several ran), the blind floor and the oracle ceiling as dashed lines.", "",
+            "![bounds](bounds.png)", ""]
+
+
 def _figures(runs: list[RunRecord], base: RunRecord | None, out: Path) -> list[str]:
-    md: list[str] = []
+    md: list[str] = _bounds(runs, out)
     first = runs[0].metrics
     coverage = {g: {f: (first.get(f"{PREFIX}coverage/{g}/{f}") or {}).get("value") for f in FRACTIONS}
                 for g in GROUPS}

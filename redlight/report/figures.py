@@ -116,3 +116,52 @@ def overlay_figure(frames: dict[str, np.ndarray], max_frames: int = 6):
             ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     return fig
+
+
+def bounds_figure(metrics: list[tuple[str, str]], conditions: dict[str, list[dict]], path: Path,
+                  floor: list[dict] | None = None, ceiling: list[dict] | None = None,
+                  floor_label: str = "blind (floor)", ceiling_label: str = "oracle (ceiling)") -> Path:
+    """Where each condition lies between the floor and the ceiling, one panel per headline metric.
+
+    Args:
+        metrics: (label, key) per panel.
+        conditions: condition name -> one results dict per seed (``{key: {"value", "ci95", "n"}}``). One seed
+            draws the value with its 95% CI; several draw one point per seed and their mean as a bar.
+        floor, ceiling: the bounds' results per seed; each panel draws their (mean) value as a dashed line.
+    """
+    names = list(conditions)
+    cols = min(4, len(metrics))
+    rows = math.ceil(len(metrics) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
+    x = np.arange(len(names))
+    for ax, (label, key) in zip(axes.flat, metrics):
+        for i, name in enumerate(names):
+            runs = [r.get(key) for r in conditions[name] if r.get(key) and r[key].get("value") is not None]
+            vals = [e["value"] for e in runs if not math.isnan(e["value"])]
+            if len(runs) == 1 and vals:
+                e = runs[0]
+                lo, hi = (e.get("ci95") or [None, None])[:2]
+                err = None if lo is None or hi is None else [[max(vals[0] - lo, 0)], [max(hi - vals[0], 0)]]
+                ax.errorbar([i], vals, yerr=err, fmt="o", color="tab:blue", capsize=3)
+            elif vals:
+                jitter = np.linspace(-0.12, 0.12, len(vals)) if len(vals) > 1 else [0.0]
+                ax.plot(i + np.asarray(jitter), vals, "o", color="tab:blue", alpha=0.8, ms=4)
+                ax.hlines(np.mean(vals), i - 0.25, i + 0.25, color="tab:blue")
+        for bound, style, blabel in ((floor, ("tab:gray", "--"), floor_label),
+                                     (ceiling, ("tab:green", "--"), ceiling_label)):
+            vals = [r[key]["value"] for r in bound or [] if r.get(key) and r[key].get("value") is not None
+                    and not math.isnan(r[key]["value"])]
+            if vals:
+                ax.axhline(float(np.mean(vals)), color=style[0], linestyle=style[1], label=blabel)
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.set_title(label, fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    for ax in list(axes.flat)[len(metrics):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="upper right", fontsize=8)
+    fig.suptitle("Conditions between the floor (blind) and the ceiling (oracle): value and 95% CI, or one "
+                 "point per seed", fontsize=10)
+    fig.tight_layout()
+    return save(fig, path)

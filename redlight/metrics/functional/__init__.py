@@ -16,11 +16,13 @@ from redlight.metrics.functional.displacement import (
     displacement_columns,
     displacement_specs,
 )
+from redlight.metrics.functional.probe import PROBE_SPECS, counterfactual_probe, probe_columns
 from redlight.metrics.functional.rules import RULE_SPECS, rule_columns, rule_compliance
 from redlight.metrics.functional.summary import Spec, summarize
 
 __all__ = [
-    "AUX_SPECS", "COMFORT_SPECS", "COVERAGE_SPECS", "DISPLACEMENT_SPECS", "RULE_SPECS", "MetricConfig", "Spec",
-    "aux_agreement", "aux_columns", "comfort", "comfort_columns", "coverage", "coverage_columns",
+    "AUX_SPECS", "COMFORT_SPECS", "COVERAGE_SPECS", "DISPLACEMENT_SPECS", "PROBE_SPECS", "RULE_SPECS",
+    "MetricConfig", "Spec", "aux_agreement", "aux_columns", "comfort", "comfort_columns", "counterfactual_probe",
+    "coverage", "coverage_columns", "probe_columns",
     "displacement", "displacement_columns", "displacement_specs", "rule_columns", "rule_compliance", "summarize",
 ]

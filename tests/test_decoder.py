@@ -1,0 +1,112 @@
+"""The motion-token decoder: what each training mode feeds the motion tokens, that the rollout follows the
+same mode, the kinematic integration on hand-computed profiles, and its smoothness bound."""
+
+import math
+
+import pytest
+import torch
+
+from redlight.kinematics import DT, step_speeds
+from redlight.model.action_decoder import ActionDecoder, DecoderConfig, integrate_kinematic
+
+MODES = ("teacher_forcing", "noisy_teacher", "rollout", "context_only")
+
+
+def decoder(**kw):
+    torch.manual_seed(0)
+    return ActionDecoder(DecoderConfig(**kw), memory_dim=16).eval()
+
+
+def inputs(b=3):
+    gen = torch.Generator().manual_seed(1)
+    memory = torch.randn(b, 4, 16, generator=gen)
+    v0 = torch.tensor([3.0, 8.0, 0.0])[:b]
+    history = torch.zeros(b, 16, 4)
+    history[:, :, 0] = v0[:, None]
+    expert = torch.zeros(b, 50, 2)
+    expert[..., 0] = (v0[:, None] + 0.05 * torch.arange(1, 51)) * DT
+    return memory, v0, history, expert
+
+
+@pytest.mark.parametrize("output", ["delta", "kinematic"])
+def test_teacher_forcing_feeds_the_expert_and_its_rollout_feeds_back_its_own_output(output):
+    dec = decoder(training="teacher_forcing", output=output)
+    memory, v0, history, expert = inputs()
+    assert torch.equal(dec.training_inputs(memory, expert, v0, history), expert)
+    rolled = dec.rollout(memory, v0, history)
+    # Fed its own rollout as the "expert", the parallel pass reproduces it: the rollout is autoregressive.
+    assert torch.allclose(dec(memory, rolled, v0, history)["delta"], rolled, atol=1e-5)
+    assert not torch.allclose(dec(memory, expert, v0, history)["delta"], rolled, atol=1e-3)
+
+
+def test_rollout_mode_trains_on_its_own_rollout():
+    dec = decoder(training="rollout")
+    memory, v0, history, expert = inputs()
+    own = dec.rollout(memory, v0, history)
+    assert torch.equal(dec.training_inputs(memory, expert, v0, history), own)
+    assert torch.allclose(dec(memory, expert, v0, history)["delta"], own, atol=1e-5)
+
+
+def test_context_only_sees_no_motion_and_rolls_out_in_one_identical_pass():
+    dec = decoder(training="context_only")
+    memory, v0, history, expert = inputs()
+    assert torch.equal(dec.training_inputs(memory, expert, v0, history), torch.zeros_like(expert))
+    train = dec(memory, expert, v0, history)["delta"]
+    assert torch.equal(train, dec(memory, expert * 3 + 1, v0, history)["delta"])  # the expert never enters
+    assert torch.allclose(dec.rollout(memory, v0, history), train, atol=1e-6)
+
+
+def test_noisy_teacher_perturbs_only_the_speed_of_the_expert_chunks():
+    dec = decoder(training="noisy_teacher", input_noise=0.5)
+    memory, v0, history, expert = inputs()
+    noisy = dec.training_inputs(memory, expert, v0, history)
+    moving = step_speeds(expert) > 0.5
+    assert torch.allclose(noisy[..., 1], expert[..., 1])  # the expert moves along x: direction kept
+    speed_noise = (step_speeds(noisy) - step_speeds(expert))[moving]
+    assert 0.4 < speed_noise.std().item() < 0.6 and abs(speed_noise.mean().item()) < 0.1
+
+
+def test_an_unknown_training_mode_names_the_key():
+    with pytest.raises(ValueError, match="decoder.training='scheduled'"):
+        DecoderConfig(training="scheduled")
+
+
+def test_kinematic_integration_known_answers():
+    z = torch.zeros(1)
+    # From rest at a constant 1 m/s² and no curvature: v_t = 0.1 t m/s, so step t covers 0.01 t metres.
+    delta = integrate_kinematic(torch.ones(1, 10), torch.zeros(1, 10), z, torch.ones(1), z, chunk_len=5)
+    assert torch.allclose(delta[0, :, 0], 0.01 * torch.arange(1, 51.0), atol=1e-6)
+    assert torch.equal(delta[0, :, 1], torch.zeros(50))
+    # 1 m/s braking at -2 m/s²: 0.8, 0.6, 0.4, 0.2, 0 m/s, then standing (not reversing), then a launch at
+    # +1 m/s² from chunk 3 onwards restarts from 0 (the clamp is the sequential max(v + a·DT, 0)).
+    accel_end = torch.tensor([[-2.0, -2.0, -2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]])
+    a0 = torch.tensor([-2.0])
+    delta = integrate_kinematic(accel_end, torch.zeros(1, 10), torch.ones(1), a0, z, chunk_len=5)
+    accel = torch.cat([torch.full((15,), -2.0), -2.0 + 3.0 * torch.arange(1, 6) / 5, torch.ones(30)])
+    v, expected = 1.0, []
+    for a in accel.tolist():
+        v = max(v + a * DT, 0.0)
+        expected.append(v * DT)
+    assert torch.allclose(delta[0, :, 0], torch.tensor(expected), atol=1e-6)
+    assert delta[0, 4:15, 0].abs().max() < 1e-6
+    # Constant speed 10 m/s on a constant curvature 0.02 1/m: the heading after step t is 0.02 t rad.
+    kappa = torch.full((1, 10), 0.02)
+    delta = integrate_kinematic(torch.zeros(1, 10), kappa, torch.tensor([10.0]), z, torch.tensor([0.02]), 5)
+    psi = 0.02 * torch.arange(1, 51.0)
+    assert torch.allclose(delta[0], torch.stack([torch.cos(psi), torch.sin(psi)], -1), atol=1e-5)
+    assert math.isclose(float(delta[0, :, 1].sum()), float(torch.sin(psi).sum()), rel_tol=1e-5)
+
+
+def test_kinematic_output_is_jerk_bounded_whatever_the_network_says():
+    dec = decoder(training="teacher_forcing", output="kinematic", jerk_max=4.0)
+    with torch.no_grad():
+        dec.out.bias.normal_(0, 50.0)  # saturate the tanh with wild outputs
+        dec.out.weight.normal_(0, 50.0)
+    memory, v0, history, expert = inputs()
+    delta = dec.rollout(memory, v0, history)
+    speeds = torch.cat([v0[:, None], step_speeds(delta)], 1)
+    accel = torch.diff(speeds, dim=1) / DT
+    jerk = torch.diff(accel, dim=1) / DT
+    moving = (speeds[:, 2:] > 1e-3) & (speeds[:, 1:-1] > 1e-3)  # a stop ends the deceleration at once
+    assert jerk[moving].abs().max() <= 4.0 + 1e-3
+    assert accel.min() >= -8.0 - 1e-4 and accel.max() <= 4.0 + 1e-4
