@@ -11,7 +11,8 @@ from pathlib import Path
 
 import yaml
 
-from redlight.data.shards import SplitData, atomic_write_bytes
+from redlight.atomic import atomic_write_bytes
+from redlight.data.shards import SplitData
 from redlight.data.stats import split_batch
 from redlight.reweighting import ReweightingConfig, trigger_masks
 

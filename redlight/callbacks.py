@@ -10,6 +10,8 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint
 
+from redlight.atomic import atomic_path
+
 PREDICTION_KEYS = ("future_delta", "tl_presence_logit", "tl_color_logit", "sl_presence_logit", "sl_rho_hat",
                    "sl_orient_hat", "swapped_future_delta", "swapped_tl_color_logit")
 """What ``redlight predict`` writes; ``swapped_*`` are the counterfactual probe's rollouts (when the data has
@@ -19,11 +21,9 @@ light-swapped frames)."""
 def save_predictions(path: str | Path, sample_ids: list[str], arrays: dict[str, np.ndarray]) -> None:
     """Atomically write a predictions npz: ``sample_id`` (N,) str, ``future_delta`` (N, 50, 2) float32,
     plus any aux outputs."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.npz")
-    np.savez(tmp, sample_id=np.asarray(sample_ids, dtype=str), **{k: v.astype(np.float32) for k, v in arrays.items()})
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, sample_id=np.asarray(sample_ids, dtype=str),
+                 **{k: v.astype(np.float32) for k, v in arrays.items()})
 
 
 class PredictionWriter(BasePredictionWriter):
@@ -64,12 +64,15 @@ class RunCheckpoint(ModelCheckpoint):
 
 
 class WandbDashboard(L.Callback):
-    """At each validation end: per-bucket and rule tables as ``wandb.Table`` and the BEV overlay image.
+    """At each validation end: per-bucket, rule and counterfactual-probe tables as ``wandb.Table`` and the
+    BEV overlay image, all of the validation that just ran.
 
-    Does nothing unless the trainer logs to W&B (any WandbLogger). Runs on rank 0 only.
+    Hooked on ``on_validation_end``: Lightning runs callbacks' ``on_validation_epoch_end`` before the
+    module's, which is where this validation's results are computed. Does nothing unless the trainer logs to
+    W&B (any WandbLogger). Runs on rank 0 only.
     """
 
-    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+    def on_validation_end(self, trainer, pl_module) -> None:
         from lightning.pytorch.loggers import WandbLogger
 
         loggers = [lg for lg in trainer.loggers if isinstance(lg, WandbLogger)]
@@ -90,7 +93,13 @@ class WandbDashboard(L.Callback):
         for name in ("red_overshoot", "green_false_stop", "stopline_vel_err"):
             key = f"val/rule/{name}"
             rules.add_data(name, results.get(key), int(results.get(f"{key}/n", 0)))
-        payload = {"val/tables/buckets": buckets, "val/tables/rules": rules}
+        from redlight.metrics.functional.probe import PROBE_SPECS
+
+        probe = wandb.Table(columns=["metric", "value", "n"])
+        for spec in PROBE_SPECS:
+            key = f"val/{spec.key}"
+            probe.add_data(spec.key.removeprefix("probe/"), results.get(key), int(results.get(f"{key}/n", 0)))
+        payload = {"val/tables/buckets": buckets, "val/tables/rules": rules, "val/tables/probe": probe}
         frames = pl_module.qualitative_frames()
         if frames is not None:
             import matplotlib.pyplot as plt

@@ -12,6 +12,37 @@ import sys
 PROJECT_VERBS = ("data", "calibrate", "evaluate", "sweep", "report")
 
 
+def stage_config_name(stage) -> str:
+    """The file a stage's resolved config is saved to in the run folder: ``config.yaml`` for fit (the run's
+    config, what ``predict`` and ``test`` start from), ``<stage>_config.yaml`` for the others. ``stage`` is a
+    name or Lightning's ``TrainerFn``."""
+    name = str(getattr(stage, "value", stage))
+    return "config.yaml" if name == "fit" else f"{name}_config.yaml"
+
+
+def _run_config_callback():
+    from lightning.pytorch.cli import SaveConfigCallback
+
+    from redlight.atomic import atomic_write_bytes
+
+    class RunConfigCallback(SaveConfigCallback):
+        """Saves each stage's resolved config into ``trainer.default_root_dir`` (the run folder) whatever the
+        logger, as ``stage_config_name(stage)``: the test stage never overwrites the fit config."""
+
+        def __init__(self, *args, **kwargs):
+            kwargs["save_to_log_dir"] = False
+            super().__init__(*args, **kwargs)
+
+        def save_config(self, trainer, pl_module, stage: str) -> None:
+            if trainer.is_global_zero:
+                from pathlib import Path
+
+                text = self.parser.dump(self.config, skip_none=False)
+                atomic_write_bytes(Path(trainer.default_root_dir) / stage_config_name(stage), text.encode())
+
+    return RunConfigCallback
+
+
 def lightning_cli(args: list[str] | None = None, run: bool = True):
     """The LightningCLI over RedLightModule and any DrivingDataModule subclass."""
     from lightning.pytorch.cli import LightningCLI
@@ -23,6 +54,7 @@ def lightning_cli(args: list[str] | None = None, run: bool = True):
         RedLightModule,
         DrivingDataModule,
         subclass_mode_data=True,
+        save_config_callback=_run_config_callback(),
         save_config_kwargs={"overwrite": True},
         args=args,
         run=run,

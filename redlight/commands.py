@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from redlight.errors import ConfigError, RedlightError
+
 
 def _data_parser(sub) -> None:
     data = sub.add_parser("data", help="generate, convert and describe datasets")
@@ -47,7 +49,7 @@ def _run_data(args) -> int:
         print(f"wrote {path}")
         return 0
     if args.data_verb == "stats":
-        from redlight.data.shards import atomic_write_json
+        from redlight.atomic import atomic_write_json
         from redlight.data.stats import dataset_statistics, format_statistics
 
         stats = dataset_statistics(args.dir)
@@ -109,7 +111,7 @@ def _evaluate_parser(sub) -> None:
 
 
 def _run_evaluate(args) -> int:
-    from redlight.data.shards import atomic_write_json
+    from redlight.atomic import atomic_write_json
     from redlight.evaluate import compare, evaluate, format_comparison
     from redlight.metrics.bootstrap import BootstrapConfig
     from redlight.metrics.results import json_safe
@@ -126,7 +128,7 @@ def _run_evaluate(args) -> int:
         print(run_tables(result, f"{args.split}/"))
         payload = {"data": args.data, "split": args.split, "predictions": args.predictions, "metrics": result}
     else:
-        raise ValueError("give --predictions FILE or --compare A B")
+        raise ConfigError("give --predictions FILE or --compare A B")
     if args.out:
         atomic_write_json(args.out, json_safe(payload))
         print(f"wrote {args.out}")
@@ -145,7 +147,9 @@ def _sweep_parser(sub) -> None:
     sw.add_argument("--only", help="comma-separated run indices (used by SLURM array tasks)")
     sw.add_argument("--slurm", action="store_true", help="write runs/<sweep>/sweep.sbatch instead of running")
     sw.add_argument("--slurm-gpus", type=int, default=1, help="GPUs per run per node under SLURM")
-    sw.add_argument("--slurm-nodes", type=int, default=1)
+    sw.add_argument("--slurm-nodes", type=int, default=1, help="nodes per run under SLURM")
+    sw.add_argument("--nodes", type=int, default=None,
+                    help="nodes per run (passed as --trainer.num_nodes; SLURM tasks set it themselves)")
     sw.add_argument("--slurm-time", default="24:00:00")
     sw.add_argument("--slurm-partition")
 
@@ -169,7 +173,7 @@ def _run_sweep(args) -> int:
         print(f"wrote {script}; submit with: sbatch {script}")
         return 0
     gpus = args.gpus.split(",") if args.gpus else None
-    return run_sweep(sweep, args.parallel, args.devices, gpus, only=_ints(args.only))
+    return run_sweep(sweep, args.parallel, args.devices, gpus, only=_ints(args.only), num_nodes=args.nodes)
 
 
 def _report_parser(sub) -> None:
@@ -206,6 +210,6 @@ def run_project_verb(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     try:
         return RUNNERS[args.verb](args)
-    except (FileNotFoundError, ValueError, RuntimeError, KeyError) as err:
+    except RedlightError as err:  # bad input: one line; anything else is a bug and keeps its traceback
         print(f"redlight {args.verb}: error: {err}", file=sys.stderr)
         return 2

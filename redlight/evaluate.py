@@ -16,6 +16,8 @@ import torch
 from redlight.data.schema import FUTURE_STEPS
 from redlight.data.shards import SplitData
 from redlight.data.stats import split_batch
+from redlight.data.targets import check_target_rules, recorded_target_rules
+from redlight.errors import RedlightError
 from redlight.metrics.bootstrap import BootstrapConfig, paired_bootstrap
 from redlight.metrics.collection import metric_template
 from redlight.metrics.functional.config import MetricConfig
@@ -26,7 +28,7 @@ AUX_KEYS = {"tl_presence_logit": (), "tl_color_logit": (), "sl_presence_logit": 
 """Optional prediction arrays and their per-sample shapes (``swapped_*``: the counterfactual probe's)."""
 
 
-class PredictionsError(ValueError):
+class PredictionsError(RedlightError, ValueError):
     """A predictions file does not fit the split; the message names the file and what is wrong."""
 
 
@@ -95,6 +97,8 @@ def evaluate(data_dir: str | Path, split: str, predictions: str | Path, cfg: Met
 
 def _scored(data_dir, split, predictions, cfg):
     data = SplitData(data_dir, split)
+    check_target_rules({"metrics.targets": cfg.targets}, recorded_target_rules(data.manifest),
+                       str(Path(data_dir) / "manifest.json"))
     preds = load_predictions(predictions, data)
     batch = split_batch(data)
     collection = metric_template(cfg).clone(prefix=f"{split}/")

@@ -27,9 +27,9 @@ class RedLightWandbLogger(WandbLogger):
         save_dir: parent folder of the ``wandb/`` run directory.
         offline: None = offline exactly when no credentials are configured (sync later with
             ``wandb sync DIR/wandb/offline-run-*``).
-        group: W&B group (the sweep name).
-        job_type: W&B job type (the condition).
-        tags: W&B tags.
+        group: W&B group (the sweep name); None leaves it to ``WANDB_RUN_GROUP`` (``redlight sweep`` sets it).
+        job_type: W&B job type (the condition); None leaves it to ``WANDB_JOB_TYPE``.
+        tags: W&B tags; None leaves them to ``WANDB_TAGS``. A None ``name`` likewise reads ``WANDB_NAME``.
         log_model: upload checkpoints as artifacts (see WandbLogger).
     """
 
@@ -49,4 +49,4 @@ class RedLightWandbLogger(WandbLogger):
         self.is_offline = offline
         os.makedirs(save_dir, exist_ok=True)
         super().__init__(project=project, name=name, save_dir=save_dir, offline=offline, group=group,
-                         job_type=job_type, tags=tags or [], log_model=log_model)
+                         job_type=job_type, tags=tags, log_model=log_model)

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from redlight.data.targets import TargetConfig, capped_stop_line, tl_is_red, tl_presence
+from redlight.errors import ConfigError
 from redlight.model.action_decoder import DecoderConfig, motion_targets
 from redlight.reweighting import ReweightingConfig, behavior_weights, weighted_masked_mean
 
@@ -58,7 +59,7 @@ class AuxLossConfig:
     def __post_init__(self):
         for name, value in vars(self).items():
             if value < 0:
-                raise ValueError(f"aux_loss.{name}={value}: coefficients must be >= 0")
+                raise ConfigError(f"aux_loss.{name}={value}: coefficients must be >= 0")
 
 
 @dataclass

@@ -16,9 +16,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from redlight.atomic import atomic_path, atomic_write_json
 from redlight.data.schema import TL_GREEN, TL_RED
-from redlight.data.shards import atomic_write_json
-from redlight.data.targets import capped_stop_line, tl_is_red, tl_presence
+from redlight.data.targets import capped_stop_line, check_target_rules, tl_is_red, tl_presence
+from redlight.errors import ConfigError, RedlightError
 from redlight.losses import LossConfig, total_loss
 from redlight.metrics.bootstrap import BootstrapConfig
 from redlight.metrics.collection import stage_collections
@@ -52,7 +53,23 @@ QUALITATIVE_FRAMES = 6
 """TL frames kept per evaluation epoch for the BEV overlays (W&B images, the report)."""
 
 
-class NonFiniteError(RuntimeError):
+def per_device_batch_size(trainer) -> int:
+    """The training batch per device: the datamodule's ``batch_size``, else that of a DataLoader passed to
+    ``fit(train_dataloaders=...)`` (its ``batch_size`` or its batch sampler's). Raises ConfigError when
+    neither says (the LR scaling would otherwise guess)."""
+    datamodule = getattr(trainer, "datamodule", None)
+    if datamodule is not None and getattr(datamodule, "batch_size", None):
+        return int(datamodule.batch_size)
+    source = getattr(getattr(trainer, "fit_loop", None), "_data_source", None)
+    loader = getattr(source, "instance", None)
+    for source in (loader, getattr(loader, "batch_sampler", None)):
+        if source is not None and getattr(source, "batch_size", None):
+            return int(source.batch_size)
+    raise ConfigError("the LR scales with the global batch, but neither a datamodule nor the train dataloader "
+                      "states a batch_size; pass a datamodule (data.batch_size) or a DataLoader with batch_size")
+
+
+class NonFiniteError(RedlightError, RuntimeError):
     """A batch or loss is NaN/inf. The message names the step and the sample ids."""
 
 
@@ -100,6 +117,19 @@ class RedLightModule(L.LightningModule):
         self.last_test_results: dict | None = None
         self.last_val_results: dict | None = None
         self.qualitative: list[dict] = []
+
+    def setup(self, stage: str) -> None:
+        """Check the configured target rules against the ones the dataset was made with (its manifest): the
+        loss, the metrics and the oracle must read the targets by the rules that built them."""
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if datamodule is None or not hasattr(datamodule, "target_rules"):
+            return
+        configured = {"model.loss.targets": self.loss_config.targets,
+                      "model.metrics.targets": self.metric_config.targets}
+        if self.vla_config.oracle.enabled:
+            configured["model.vla.oracle"] = dataclasses.replace(self.loss_config.targets,
+                                                                 cap_distance=self.vla_config.oracle.cap_distance)
+        check_target_rules(configured, datamodule.target_rules(), str(datamodule.dataset_path() / "manifest.json"))
 
     # ----- training -------------------------------------------------------------------------------------
     def _check_finite(self, batch: dict, loss: Tensor | None) -> str | None:
@@ -257,10 +287,8 @@ class RedLightModule(L.LightningModule):
                 atomic_write_json(path, json_safe(self.last_test_results))
                 frames = self.qualitative_frames()
                 if frames is not None:
-                    qual = Path(path).with_name("qualitative.npz")
-                    tmp = qual.with_name(".qualitative.tmp.npz")
-                    np.savez(tmp, **frames)
-                    tmp.replace(qual)
+                    with atomic_path(Path(path).with_name("qualitative.npz"), suffix=".npz") as tmp:
+                        np.savez(tmp, **frames)
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         out = self.rollout_with_probe(batch)
@@ -296,8 +324,9 @@ class RedLightModule(L.LightningModule):
 
     # ----- optimisation -------------------------------------------------------------------------------------
     def configure_optimizers(self):
+        """AdamW groups and the schedule; the peak LR follows the global batch = per-device batch x devices x
+        nodes x accumulation (``trainer.world_size`` counts devices x nodes)."""
         trainer = self.trainer
-        global_batch = (self.trainer.datamodule.batch_size * trainer.world_size
-                        * trainer.accumulate_grad_batches) if trainer.datamodule is not None else 32
+        global_batch = per_device_batch_size(trainer) * trainer.world_size * trainer.accumulate_grad_batches
         total = int(trainer.estimated_stepping_batches)
         return build_optimizer(self, self.optim_config, global_batch, total)

@@ -15,6 +15,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
+from redlight.errors import ConfigKeyError
 from redlight.weighters import (  # noqa: F401 (re-exported: the public names of BR live here too)
     WEIGHTERS,
     ACCLConfig,
@@ -53,14 +54,14 @@ def _evaluate(future_delta, future_mask, v0, config, names, fields):
     out = {}
     for name in names:
         if name not in WEIGHTERS:
-            raise KeyError(
+            raise ConfigKeyError(
                 f"reweighting.weighters: unknown weighter {name!r}; registered: {sorted(WEIGHTERS)}"
             )
         entry = WEIGHTERS[name]
         kwargs = {}
         for key in entry.reads:
             if fields is None or key not in fields:
-                raise KeyError(f"reweighting.weighters: weighter {name!r} reads the batch field {key!r}, "
+                raise ConfigKeyError(f"reweighting.weighters: weighter {name!r} reads the batch field {key!r}, "
                                "which this batch does not have")
             kwargs[key] = fields[key]
         out[name] = entry.fn(future_delta, future_mask.bool(), v0, config, **kwargs)

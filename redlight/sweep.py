@@ -23,7 +23,8 @@ from pathlib import Path
 
 import yaml
 
-from redlight.data.shards import atomic_write_json
+from redlight.atomic import atomic_write_bytes, atomic_write_json
+from redlight.errors import RedlightError
 
 SHORT_NAMES = {
     "model.loss.reweighting.w_max": "wmax",
@@ -45,7 +46,7 @@ SHORT_NAMES = {
 """Short labels of common keys in run names; other keys use their last dotted component."""
 
 
-class SweepError(ValueError):
+class SweepError(RedlightError, ValueError):
     """A sweep YAML is malformed; the message names the file and the key."""
 
 
@@ -78,6 +79,7 @@ class Sweep:
     command: list[str]
     parameters: dict[str, list]
     runs: list[Run] = field(default_factory=list)
+    seeds: list[int] | None = None
 
 
 def _value_label(value) -> str:
@@ -141,7 +143,8 @@ def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int
     if seeds is not None:
         axes["seed_everything"] = list(seeds)
     name = str(spec.get("name") or path.stem)
-    sweep = Sweep(name=name, path=path, command=[str(c) for c in command], parameters=axes)
+    sweep = Sweep(name=name, path=path, command=[str(c) for c in command], parameters=axes,
+                  seeds=list(seeds) if seeds is not None else None)
     root = Path(runs_root) / name
     keys = list(axes)
     seen = set()
@@ -173,21 +176,24 @@ def base_command(sweep: Sweep, run: Run) -> list[str]:
     return out
 
 
-def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None) -> list[str]:
-    """The fit or test command of a run, with its folder, logger fields and checkpoint wired in."""
+def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None,
+                  num_nodes: int | None = None) -> list[str]:
+    """The fit or test command of a run, with its folder and checkpoint wired in.
+
+    Only logger-independent arguments are added (every Lightning logger has ``save_dir``), so a sweep runs
+    with W&B, CSV or TensorBoard alike; W&B's run fields travel as environment variables
+    (``run_environment``).
+    """
     cmd = base_command(sweep, run)
     if "fit" not in cmd:
         raise SweepError(f"{sweep.path}: the command must run 'redlight fit'")
     cmd[cmd.index("fit")] = stage
     folder = str(run.folder)
-    cmd += [f"--trainer.default_root_dir={folder}",
-            f"--trainer.logger.init_args.save_dir={folder}",
-            f"--trainer.logger.init_args.group={sweep.name}",
-            f"--trainer.logger.init_args.job_type={run.condition}",
-            f"--trainer.logger.init_args.name={run.name}" + ("" if stage == "fit" else f"-{stage}"),
-            f"--trainer.logger.init_args.tags={json.dumps([sweep.name, run.condition])}"]
+    cmd += [f"--trainer.default_root_dir={folder}", f"--trainer.logger.init_args.save_dir={folder}"]
     if devices:
         cmd += [f"--trainer.devices={devices}", "--trainer.strategy=ddp"]
+    if num_nodes and num_nodes > 1:
+        cmd.append(f"--trainer.num_nodes={num_nodes}")
     if stage == "fit":
         if run.last_checkpoint.is_file():
             cmd.append(f"--ckpt_path={run.last_checkpoint}")
@@ -195,6 +201,13 @@ def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None
         ckpt = run.best_checkpoint if run.best_checkpoint.is_file() else run.last_checkpoint
         cmd += [f"--ckpt_path={ckpt}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
     return cmd
+
+
+def run_environment(sweep: Sweep, run: Run, stage: str) -> dict[str, str]:
+    """W&B's own environment variables for a run's stage: name, group (the sweep), job type (the condition)
+    and tags. Other loggers ignore them."""
+    return {"WANDB_NAME": run.name if stage == "fit" else f"{run.name}-{stage}", "WANDB_RUN_GROUP": sweep.name,
+            "WANDB_JOB_TYPE": run.condition, "WANDB_TAGS": f"{sweep.name},{run.condition}"}
 
 
 def _write_status(run: Run, status: str, **extra) -> None:
@@ -222,22 +235,23 @@ def _run_stage(cmd: list[str], log: Path, env: dict, children: list) -> int:
             children.remove(proc)
 
 
-def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children: list, stopping) -> str:
+def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children: list, stopping,
+                num_nodes: int | None = None) -> str:
     """Fit (resuming if possible), then test on the best checkpoint. Returns the final status."""
     if run.finished:
         return "finished"
     run.folder.mkdir(parents=True, exist_ok=True)
-    fit_cmd = stage_command(sweep, run, "fit", devices)
+    fit_cmd = stage_command(sweep, run, "fit", devices, num_nodes)
     _write_status(run, "running", fit_command=fit_cmd)
-    code = _run_stage(fit_cmd, run.folder / "fit.log", env, children)
+    code = _run_stage(fit_cmd, run.folder / "fit.log", {**env, **run_environment(sweep, run, "fit")}, children)
     if stopping():
         _write_status(run, "interrupted")
         return "interrupted"
     if code != 0:
         _write_status(run, "failed", stage="fit", returncode=code, log=str(run.folder / "fit.log"))
         return "failed"
-    test_cmd = stage_command(sweep, run, "test", devices)
-    code = _run_stage(test_cmd, run.folder / "test.log", env, children)
+    test_cmd = stage_command(sweep, run, "test", devices, num_nodes)
+    code = _run_stage(test_cmd, run.folder / "test.log", {**env, **run_environment(sweep, run, "test")}, children)
     if stopping():
         _write_status(run, "interrupted")
         return "interrupted"
@@ -248,22 +262,32 @@ def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children
     return "finished"
 
 
+def slot_environment(slot: int, gpus: list[str] | None) -> dict[str, str]:
+    """Environment of parallel slot ``slot``: its GPU (ids handed out round-robin), if any were given."""
+    return {"CUDA_VISIBLE_DEVICES": gpus[slot % len(gpus)]} if gpus else {}
+
+
 def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus: list[str] | None = None,
-              only: list[int] | None = None, out=sys.stdout) -> int:
-    """Run (or resume) every run of the sweep; returns the exit code (non-zero if any run failed)."""
+              only: list[int] | None = None, out=sys.stdout, num_nodes: int | None = None) -> int:
+    """Run (or resume) every run of the sweep; returns the exit code (non-zero if any run failed).
+
+    SIGTERM and SIGINT (Ctrl-C) stop it the same way: the runs' process groups (started in their own
+    sessions, so a terminal's Ctrl-C does not reach them directly) get SIGTERM, finished runs are kept and a
+    rerun continues; the exit code is 128 + the signal.
+    """
     runs = [r for i, r in enumerate(sweep.runs) if only is None or i in only]
     children: list[subprocess.Popen] = []
-    state = {"stop": False}
+    state = {"stop": None}
 
-    def on_term(signum, frame):
-        state["stop"] = True
+    def on_signal(signum, frame):
+        state["stop"] = signum
         for proc in list(children):
             try:
                 os.killpg(proc.pid, signal.SIGTERM)
             except ProcessLookupError:
                 pass
 
-    previous = signal.signal(signal.SIGTERM, on_term)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     results: dict[str, str] = {}
     try:
         pending = [r for r in runs if not r.finished]
@@ -277,17 +301,15 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
         lock = threading.Lock()
 
         def worker(run: Run, slot: int):
-            env = dict(os.environ)
-            if gpus:
-                env["CUDA_VISIBLE_DEVICES"] = gpus[slot % len(gpus)]
-            status = execute_run(sweep, run, devices, env, children, lambda: state["stop"])
+            env = {**os.environ, **slot_environment(slot, gpus)}
+            status = execute_run(sweep, run, devices, env, children, lambda: state["stop"] is not None, num_nodes)
             with lock:
                 results[run.name] = status
                 print(f"[{status}] {run.name}", file=out, flush=True)
 
         slots = list(range(max(1, parallel)))
-        while pending and not state["stop"]:
-            while pending and len(active) < len(slots) and not state["stop"]:
+        while pending and state["stop"] is None:
+            while pending and len(active) < len(slots) and state["stop"] is None:
                 run = pending.pop(0)
                 used = {s for _, s in active}
                 slot = next(s for s in slots if s not in used)
@@ -300,11 +322,14 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
         for t, _ in active:
             t.join()
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     failed = [r for r in runs if results.get(r.name) == "failed"]
-    if state["stop"]:
-        print("sweep interrupted by SIGTERM: finished runs are kept; rerun to continue", file=out, flush=True)
-        return 143
+    if state["stop"] is not None:
+        name = signal.Signals(state["stop"]).name
+        print(f"sweep interrupted by {name}: its runs were stopped, finished runs are kept; rerun to continue",
+              file=out, flush=True)
+        return 128 + int(state["stop"])
     if failed:
         print("failed runs:", file=out)
         for r in failed:
@@ -319,8 +344,9 @@ def dry_run(sweep: Sweep, devices: int | None = None, out=sys.stdout) -> None:
     for run in sweep.runs:
         state = "finished" if run.finished else ("resume" if run.last_checkpoint.is_file() else "new")
         print(f"# {run.name} ({state})", file=out)
-        print(shlex.join(stage_command(sweep, run, "fit", devices)), file=out)
-        print(shlex.join(stage_command(sweep, run, "test", devices)), file=out)
+        for stage in ("fit", "test"):
+            env = " ".join(f"{k}={shlex.quote(v)}" for k, v in run_environment(sweep, run, stage).items())
+            print(f"{env} {shlex.join(stage_command(sweep, run, stage, devices))}", file=out)
 
 
 def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 1, time_limit: str = "24:00:00",
@@ -338,11 +364,14 @@ def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 
     devices = gpus_per_run if gpus_per_run > 1 or nodes > 1 else None
     cmd = [sys.executable, "-m", "redlight", "sweep", str(sweep.path), "--runs",
            str(sweep.runs[0].folder.parent.parent), "--only", "${SLURM_ARRAY_TASK_ID}"]
+    if sweep.seeds is not None:  # the array spans the seeded grid: each task must expand the same one
+        cmd += ["--seeds", ",".join(str(s) for s in sweep.seeds)]
     if devices:
         cmd += ["--devices", str(devices)]
+    if nodes > 1:
+        cmd += ["--nodes", str(nodes)]
     lines += ["set -euo pipefail", f"cd {shlex.quote(os.getcwd())}",
               "srun " + " ".join(c if c.startswith("${") else shlex.quote(c) for c in cmd), ""]
-    script.parent.mkdir(parents=True, exist_ok=True)
-    script.write_text("\n".join(lines))
+    atomic_write_bytes(script, "\n".join(lines).encode())
     script.chmod(0o755)
     return script

@@ -1,4 +1,4 @@
-# CSV logging instead of W&B: compose after base.yaml. (Sweeps set W&B fields on the logger; use W&B there.)
+# CSV logging instead of W&B: compose after base.yaml (single runs and sweeps alike).
 trainer:
   logger:
     class_path: lightning.pytorch.loggers.CSVLogger

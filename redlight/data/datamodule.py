@@ -1,10 +1,13 @@
 """Lightning datamodules over the on-disk format: any dataset directory, or the synthetic world cached by
 config hash.
 
-Training batches are a pure function of (seed, global batch number, rank): ``StepIndexedBatchSampler``
-starts each pass at the trainer's restored step, so a run resumed from any checkpoint, at an epoch boundary
-or mid-epoch, sees exactly the batches an uninterrupted run would (Lightning's own mid-epoch restart does
-not fast-forward a plain DataLoader; this sampler makes it unnecessary). Evaluation shards rows round-robin
+Training batches are a pure function of (seed, epoch, batch within the epoch, rank): ``StepIndexedBatchSampler``
+starts each pass where Lightning's fit loop stands (the batches it has taken, restored from a checkpoint on
+resume, split into Lightning epochs), so a run resumed from any checkpoint, at an epoch boundary or
+mid-epoch, sees exactly the batches an uninterrupted run would (Lightning's own mid-epoch restart does not
+fast-forward a plain DataLoader; this sampler makes it unnecessary). Optimizer steps never enter the count:
+with gradient accumulation that does not divide an epoch Lightning also steps on its last batch, and
+``limit_train_batches`` shortens every epoch. Evaluation shards rows round-robin
 without padding, so metrics gathered across ranks see each frame once. The trainer must run with
 ``use_distributed_sampler: false`` (``experiments/base.yaml`` sets it) so Lightning keeps these samplers.
 """
@@ -32,6 +35,7 @@ from redlight.data.synthetic.generate import (
     generate_dataset,
 )
 from redlight.data.synthetic.world import WorldConfig
+from redlight.errors import ConfigError
 
 
 class FrameDataset(Dataset):
@@ -54,34 +58,33 @@ class FrameDataset(Dataset):
 
 
 class StepIndexedBatchSampler(Sampler[list[int]]):
-    """Batches of a seeded, per-epoch permutation, addressed by global batch number.
+    """Batches of a seeded, per-epoch permutation, addressed by (epoch, batch within the epoch).
 
-    Global batch k lies in epoch e = k // n and slot j = k % n (n = batches per epoch, the remainder
-    dropped); rank r of W takes rows [(j·W + r)·B, (j·W + r + 1)·B) of permutation(seed, e). Each
-    ``__iter__`` starts at ``position()`` (the number of batches already trained) and runs to the end of that
-    epoch, so iteration after a restore continues exactly where the interrupted run stopped.
+    Epoch e holds n = length // (B·W) batches (the remainder dropped); rank r of W takes rows
+    [(j·W + r)·B, (j·W + r + 1)·B) of permutation(seed, e) for batch j. Each ``__iter__`` asks ``position()``
+    for the (epoch, batch) to start at and runs to the end of that epoch (Lightning stops earlier under
+    ``limit_train_batches``), so iteration after a restore continues exactly where the interrupted run stopped.
     """
 
     def __init__(self, length: int, batch_size: int, rank: int = 0, world_size: int = 1, seed: int = 0,
                  position=None):
         self.length, self.batch_size, self.rank, self.world = length, batch_size, rank, world_size
         self.seed = seed
-        self.position = position or (lambda: 0)
+        self.position = position or (lambda: (0, 0))
         self.per_epoch = length // (batch_size * world_size)
         if self.per_epoch == 0:
-            raise ValueError(f"{length} training frames cannot fill one batch of {batch_size} x {world_size} ranks")
+            raise ConfigError(f"{length} training frames cannot fill one batch of {batch_size} x {world_size} ranks")
 
-    def batch(self, k: int) -> list[int]:
-        epoch, slot = divmod(k, self.per_epoch)
+    def batch(self, epoch: int, slot: int) -> list[int]:
+        """Row indices of batch ``slot`` of ``epoch`` on this rank."""
         perm = torch.randperm(self.length, generator=torch.Generator().manual_seed(self.seed * 1_000_003 + epoch))
         start = (slot * self.world + self.rank) * self.batch_size
         return perm[start : start + self.batch_size].tolist()
 
     def __iter__(self):
-        k = int(self.position())
-        end = (k // self.per_epoch + 1) * self.per_epoch
-        for i in range(k, end):
-            yield self.batch(i)
+        epoch, slot = (int(v) for v in self.position())
+        for j in range(slot, self.per_epoch):
+            yield self.batch(epoch, j)
 
     def __len__(self) -> int:
         return self.per_epoch
@@ -106,7 +109,7 @@ def nested_fraction_indices(sequence_index: dict[str, list[int]], fraction: floa
     The order depends only on ``seed`` and the sequence ids, so 0.25 ⊂ 0.5 ⊂ 0.75 ⊂ 1.0.
     """
     if not 0.0 < fraction <= 1.0:
-        raise ValueError(f"train_fraction={fraction}: must lie in (0, 1]")
+        raise ConfigError(f"train_fraction={fraction}: must lie in (0, 1]")
     ids = sorted(sequence_index)
     order = np.random.default_rng([seed, 0x5EED]).permutation(len(ids))
     keep = sorted(ids[j] for j in order[: math.ceil(fraction * len(ids))])
@@ -160,6 +163,13 @@ class DrivingDataModule(L.LightningDataModule):
     def dataset_path(self) -> Path:
         return Path(self.path)
 
+    def target_rules(self):
+        """The target rules recorded in the dataset's manifest (``TargetConfig``), or None if not recorded."""
+        from redlight.data.shards import read_manifest
+        from redlight.data.targets import recorded_target_rules
+
+        return recorded_target_rules(read_manifest(self.dataset_path()))
+
     def split(self, name: str) -> SplitData:
         if name not in self._splits:
             self._splits[name] = SplitData(self.dataset_path(), name)
@@ -180,11 +190,22 @@ class DrivingDataModule(L.LightningDataModule):
                           persistent_workers=self.num_workers > 0,
                           generator=torch.Generator().manual_seed(self.shuffle_seed), **batching)
 
-    def _batches_done(self) -> int:
+    def _train_position(self, per_epoch: int) -> tuple[int, int]:
+        """(epoch, batch within it) of the next training batch, from Lightning's own loop state.
+
+        The fit loop's ``batch_progress.total.ready`` counts the training batches it has taken (restored on
+        resume); each Lightning epoch takes ``per_epoch`` batches, or fewer under ``limit_train_batches``.
+        """
         trainer = getattr(self, "trainer", None)
         if trainer is None:
-            return 0
-        return int(trainer.global_step) * int(trainer.accumulate_grad_batches)
+            return 0, 0
+        taken = int(trainer.fit_loop.epoch_loop.batch_progress.total.ready)
+        limit = trainer.limit_train_batches
+        if isinstance(limit, int):
+            per_lightning_epoch = min(per_epoch, limit)
+        else:  # a fraction, as Lightning parses it
+            per_lightning_epoch = per_epoch if float(limit) >= 1.0 else int(per_epoch * float(limit))
+        return divmod(taken, max(1, per_lightning_epoch))
 
     def train_dataset(self) -> FrameDataset:
         data = self.split("train")
@@ -196,8 +217,8 @@ class DrivingDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         dataset = self.train_dataset()
         rank, world = self._world()
-        sampler = StepIndexedBatchSampler(len(dataset), self.batch_size, rank, world, self.shuffle_seed,
-                                          position=self._batches_done)
+        sampler = StepIndexedBatchSampler(len(dataset), self.batch_size, rank, world, self.shuffle_seed)
+        sampler.position = lambda: self._train_position(sampler.per_epoch)
         return self._loader(dataset, batch_sampler=sampler)
 
     def _eval_loader(self, split: str, max_frames: int | None = None) -> DataLoader:

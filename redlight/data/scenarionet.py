@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import pickle
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,7 @@ from redlight.data.schema import (
 from redlight.data.shards import clear_incomplete, write_manifest, write_split
 from redlight.data.synthetic.generate import split_assignment
 from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
+from redlight.errors import InputNotFoundError, RedlightError
 from redlight.kinematics import DT
 
 # Dataset light states -> (contract state, is an arrow). Arrows apply only when the ego turns (see below).
@@ -70,7 +72,7 @@ DATABASE_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
 STOP_LINE_HALF_M = 2.0
 
 
-class ScenarioError(ValueError):
+class ScenarioError(RedlightError, ValueError):
     """An unreadable, foreign or inconsistent scenario file; the message names the file."""
 
 
@@ -296,10 +298,10 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
     """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out``; returns a summary."""
     src, out = Path(src), Path(out)
     if not src.is_dir():
-        raise FileNotFoundError(f"--src {src}: no such directory")
+        raise InputNotFoundError(f"--src {src}: no such directory")
     files = sorted(p for p in src.rglob("*.pkl") if p.name not in DATABASE_INDEX_FILES)
     if not files:
-        raise FileNotFoundError(f"--src {src}: no .pkl scenario files")
+        raise InputNotFoundError(f"--src {src}: no .pkl scenario files")
     per_file, skipped = [], []
     for path in files:
         samples = convert_scenario(load_scenario(path), str(path), frame_stride, targets)
@@ -317,7 +319,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
             continue
         splits[split] = write_split(out, split, (s for i in indices for s in per_file[i][1]))
     write_manifest(out, splits, {"name": "redlight.scenarionet", "src": str(src), "frame_stride": frame_stride,
-                                 "files": [p.name for p, _ in per_file], "seed": seed})
+                                 "files": [p.name for p, _ in per_file], "seed": seed, "targets": asdict(targets)})
     return {"scenarios": len(files), "converted": len(per_file), "skipped_too_short": len(skipped),
             "skipped_files": [p.name for p, _ in skipped],
             "frames": {k: v["frames"] for k, v in splits.items()}, "out": str(out)}

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from redlight.errors import ConfigError, ConfigKeyError, RedlightError
+
 SCHEMA_VERSION = 1
 HISTORY_STEPS = 16
 FUTURE_STEPS = 50
@@ -67,7 +69,7 @@ ORACLE_INPUT_FIELDS = ("tl_state", "stop_line_present", "stop_line_rho", "stop_l
 IMAGE_FIELDS = ("images", "images_swapped")
 
 
-class SampleError(ValueError):
+class SampleError(RedlightError, ValueError):
     """A sample breaks the contract. The message names the sample id and the field."""
 
 
@@ -125,7 +127,7 @@ def make_sample(sample_id: str, sequence_id: str, **fields) -> dict:
     synthetic world, the ScenarioNet adapter) builds its samples here."""
     unknown = set(fields) - set(FIELDS_BY_NAME)
     if unknown:
-        raise KeyError(f"sample {sample_id!r}: fields {sorted(unknown)} are not in the contract")
+        raise ConfigKeyError(f"sample {sample_id!r}: fields {sorted(unknown)} are not in the contract")
     sample = {"sample_id": sample_id, "sequence_id": sequence_id}
     for name, value in fields.items():
         sample[name] = np.asarray(value, dtype=FIELDS_BY_NAME[name].dtype)
@@ -141,7 +143,7 @@ def collate(samples: list[dict]) -> dict:
     ``has_swapped`` (B,) bool says which rows are real counterfactuals.
     """
     if not samples:
-        raise ValueError("collate: empty list of samples")
+        raise ConfigError("collate: empty list of samples")
     batch: dict = {name: [s[name] for s in samples] for name in ID_FIELDS}
     if any("images_swapped" in s for s in samples) and all("images" in s for s in samples):
         batch["images_swapped"] = torch.from_numpy(np.stack([np.asarray(s.get("images_swapped", s["images"]))

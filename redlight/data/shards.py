@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import zlib
 from collections.abc import Iterable
 from pathlib import Path
@@ -26,31 +25,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from redlight.atomic import atomic_path, atomic_write_bytes, atomic_write_json  # noqa: F401 (re-exported)
 from redlight.data.schema import FIELDS, FIELDS_BY_NAME, SCHEMA_VERSION, validate_sample
+from redlight.errors import RedlightError
 
 MANIFEST = "manifest.json"
 SPLITS = ("train", "val", "test")
 IMAGE_ENCODING = "zlib"
 
 
-class DatasetError(RuntimeError):
+class DatasetError(RedlightError, RuntimeError):
     """A dataset directory, manifest or shard is missing, corrupt or of another schema version."""
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename, so readers see all or nothing."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 def file_sha256(path: Path) -> str:
@@ -79,7 +64,7 @@ def samples_to_table(samples: list[dict]) -> pa.Table:
             if any("images_swapped" in s for s in samples):
                 shape = next(s["images_swapped"].shape for s in samples if "images_swapped" in s)
                 if any(s["images_swapped"].shape != shape for s in samples if "images_swapped" in s):
-                    raise ValueError("all swapped images in a shard must share one shape")
+                    raise DatasetError("all swapped images in a shard must share one shape")
                 columns["images_swapped"] = pa.array(
                     [zlib.compress(s["images_swapped"].tobytes(), 6) if "images_swapped" in s else None
                      for s in samples], pa.binary())
@@ -88,11 +73,11 @@ def samples_to_table(samples: list[dict]) -> pa.Table:
         if f.name == "images":
             if not all("images" in s for s in samples):
                 if any("images" in s for s in samples):
-                    raise ValueError("either every sample in a shard has images or none does")
+                    raise DatasetError("either every sample in a shard has images or none does")
                 continue
             shape = samples[0]["images"].shape
             if any(s["images"].shape != shape for s in samples):
-                raise ValueError("all images in a shard must share one shape")
+                raise DatasetError("all images in a shard must share one shape")
             columns["images"] = pa.array([zlib.compress(s["images"].tobytes(), 6) for s in samples], pa.binary())
             metadata["images_shape"] = json.dumps(list(shape))
             metadata["images_encoding"] = IMAGE_ENCODING
@@ -111,13 +96,9 @@ def samples_to_table(samples: list[dict]) -> pa.Table:
 def write_shard(path: Path, samples: list[dict]) -> dict:
     """Write one shard atomically; return its manifest entry (file name, rows, bytes, sha256)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pq.write_table(samples_to_table(samples), tmp, compression="zstd", write_page_checksum=True,
-                   row_group_size=1024)
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(samples_to_table(samples), tmp, compression="zstd", write_page_checksum=True,
+                       row_group_size=1024)
     return {"file": path.name, "rows": len(samples), "bytes": path.stat().st_size, "sha256": file_sha256(path)}
 
 
@@ -133,7 +114,7 @@ def clear_incomplete(root: Path) -> None:
     """Remove a stale manifest and leftover temporary files before (re)writing a dataset in place."""
     root = Path(root)
     (root / MANIFEST).unlink(missing_ok=True)
-    for tmp in root.glob("**/.*.tmp-*"):
+    for tmp in root.glob("**/.*.tmp*"):
         tmp.unlink(missing_ok=True)
 
 

@@ -14,6 +14,7 @@ import numpy as np
 from torch import Tensor
 
 from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED
+from redlight.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,31 @@ def stop_line_fields(lines: Sequence[RoadLine], config: TargetConfig = TargetCon
     ahead = [c for c in candidates if c[0] >= 0.0]
     rho, phi = min(ahead) if ahead else max(candidates)
     return True, float(rho), np.array([math.sin(phi), math.cos(phi)], dtype=np.float32)
+
+
+def recorded_target_rules(manifest: dict) -> TargetConfig | None:
+    """The target rules a dataset was made with, as its manifest records them (``generator.targets``, or the
+    synthetic world's ``generator.config.targets``); None for a manifest that predates the record."""
+    generator = manifest.get("generator") or {}
+    rules = generator.get("targets") or (generator.get("config") or {}).get("targets")
+    return None if rules is None else TargetConfig(**rules)
+
+
+def check_target_rules(configured: dict[str, TargetConfig], recorded: TargetConfig | None, source: str) -> None:
+    """Every configured copy of the target rules (by config key) must equal the dataset's record.
+
+    Raises:
+        ConfigError: naming the key, both values and the manifest, for the first disagreement.
+    """
+    if recorded is None:
+        return
+    for key, rules in configured.items():
+        for name in ("corridor_half_width", "max_angle_deg", "cap_distance"):
+            mine, theirs = getattr(rules, name), getattr(recorded, name)
+            if float(mine) != float(theirs):
+                raise ConfigError(f"{key}.{name}={mine} disagrees with the dataset's {name}={theirs} (recorded in "
+                                  f"{source}); the targets were built with the dataset's rules, so set {key}."
+                                  f"{name}: {theirs} or regenerate the data")
 
 
 def capped_stop_line(present: Tensor, rho: Tensor, config: TargetConfig = TargetConfig()) -> Tensor:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from redlight.errors import ConfigError
 from redlight.metrics.functional.summary import Spec, spec_mask
 
 
@@ -89,7 +90,7 @@ def paired_bootstrap(
     ``p_b_better`` (share of resamples in which B is better, by the spec's direction).
     """
     if not torch.equal(columns_a["groups"].cpu(), columns_b["groups"].cpu()):
-        raise ValueError("paired bootstrap: the two column sets are not aligned on the same frames")
+        raise ConfigError("paired bootstrap: the two column sets are not aligned on the same frames")
     groups = columns_a["groups"].cpu()
     _, inverse = torch.unique(groups, return_inverse=True)
     n_groups = int(inverse.max()) + 1

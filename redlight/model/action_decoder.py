@@ -40,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from redlight.data.schema import FUTURE_STEPS
+from redlight.errors import ConfigError
 from redlight.kinematics import DT, headings, history_curvature, speeds_with_v0, wrap_angle
 from redlight.model.encoders import SPEED_SCALE
 
@@ -89,10 +90,10 @@ class DecoderConfig:
 
     def __post_init__(self):
         if self.training not in ("teacher_forcing", "noisy_teacher", "rollout", "context_only"):
-            raise ValueError(f"model.vla.decoder.training={self.training!r}: expected teacher_forcing, "
+            raise ConfigError(f"model.vla.decoder.training={self.training!r}: expected teacher_forcing, "
                              "noisy_teacher, rollout or context_only")
         if self.output not in ("delta", "kinematic"):
-            raise ValueError(f"model.vla.decoder.output={self.output!r}: expected delta or kinematic")
+            raise ConfigError(f"model.vla.decoder.output={self.output!r}: expected delta or kinematic")
 
 
 def _bin(values: Tensor, low: float, high: float, bins: int) -> Tensor:
@@ -150,7 +151,7 @@ class ActionDecoder(nn.Module):
     def __init__(self, cfg: DecoderConfig, memory_dim: int):
         super().__init__()
         if FUTURE_STEPS % cfg.chunk_len:
-            raise ValueError(f"decoder.chunk_len={cfg.chunk_len} must divide {FUTURE_STEPS}")
+            raise ConfigError(f"decoder.chunk_len={cfg.chunk_len} must divide {FUTURE_STEPS}")
         self.cfg = cfg
         self.n_chunks = FUTURE_STEPS // cfg.chunk_len
         d = cfg.d_model

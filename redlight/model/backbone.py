@@ -14,6 +14,8 @@ import torch
 from peft import LoraConfig, inject_adapter_in_model
 from transformers import AutoConfig, AutoModel, PreTrainedModel
 
+from redlight.errors import ConfigError, InputNotFoundError
+
 TrainMode = Literal["frozen", "lora", "full"]
 
 
@@ -68,7 +70,7 @@ def build_tower(cfg: TowerConfig, vision: bool = False) -> torch.nn.Module:
     if cfg.pretrained_path is not None:
         path = Path(cfg.pretrained_path).expanduser()
         if not path.is_dir() or not (path / "config.json").is_file():
-            raise FileNotFoundError(
+            raise InputNotFoundError(
                 f"pretrained_path {str(path)!r}: no such local model directory (expected config.json from "
                 "save_pretrained there); redlight never downloads weights"
             )
@@ -85,7 +87,7 @@ def build_tower(cfg: TowerConfig, vision: bool = False) -> torch.nn.Module:
                           target_modules=list(cfg.lora_targets))
         model = inject_adapter_in_model(lora, model)
     elif cfg.train_mode != "full":
-        raise ValueError(f"train_mode={cfg.train_mode!r}: expected 'frozen', 'lora' or 'full'")
+        raise ConfigError(f"train_mode={cfg.train_mode!r}: expected 'frozen', 'lora' or 'full'")
     _freeze_unused(model, vision)
     return model
 

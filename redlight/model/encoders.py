@@ -12,6 +12,7 @@ import torch
 from torch import Tensor, nn
 
 from redlight.data.schema import HISTORY_STEPS, IMAGE_FRAMES, ROUTE_POINTS
+from redlight.errors import ConfigError
 from redlight.model.backbone import TowerConfig, build_tower, hidden_size
 
 SPEED_SCALE = 10.0
@@ -87,7 +88,7 @@ class ChunkTokens(nn.Module):
     def __init__(self, length: int, channels: int, tokens: int, d_model: int, scale: float):
         super().__init__()
         if length % tokens:
-            raise ValueError(f"{length} steps do not split into {tokens} tokens")
+            raise ConfigError(f"{length} steps do not split into {tokens} tokens")
         self.tokens, self.scale = tokens, scale
         chunk = length // tokens * channels
         self.mlp = nn.Sequential(nn.Linear(chunk, d_model), nn.GELU(), nn.Linear(d_model, d_model))

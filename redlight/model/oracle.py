@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from redlight.data.schema import ORACLE_INPUT_FIELDS
+from redlight.errors import ConfigKeyError
 
 
 @dataclass
@@ -48,7 +49,7 @@ class OracleEncoder(nn.Module):
     def forward(self, batch: dict) -> Tensor:
         for name in ORACLE_INPUT_FIELDS:
             if name not in batch:
-                raise KeyError(f"model.vla.oracle.enabled: the oracle reads the batch field {name!r}, which this "
+                raise ConfigKeyError(f"model.vla.oracle.enabled: the oracle reads the batch field {name!r}, which this "
                                "data does not have")
         rho = batch["stop_line_rho"].float()
         capped = (batch["stop_line_present"].bool() & (rho >= 0) & (rho <= self.cfg.cap_distance)).float()

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from redlight.data.schema import IMAGE_FRAMES
+from redlight.errors import ConfigKeyError
 from redlight.model.action_decoder import ActionDecoder, DecoderConfig
 from redlight.model.backbone import TowerConfig, build_tower, hidden_size
 from redlight.model.encoders import ContextConfig, EgoEncoder, RouteEncoder, VisionConfig, VisionEncoder
@@ -127,7 +128,7 @@ class VLA(nn.Module):
         parts = []
         if self.vision is not None:
             if "images" not in batch:
-                raise KeyError("model.vla.vision.enabled is true but the batch has no 'images' "
+                raise ConfigKeyError("model.vla.vision.enabled is true but the batch has no 'images' "
                                "(set model.vla.vision.enabled: false for camera-less data)")
             parts.append(self.vision(batch["images"]) + self.segment_embedding[0])
         parts.append(self.ego(batch["ego_history"]) + self.segment_embedding[1])

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from redlight.data.shards import atomic_write_bytes
+from redlight.atomic import atomic_write_bytes
+from redlight.errors import InputNotFoundError
 from redlight.metrics.functional.coverage import FRACTIONS, GROUPS
 from redlight.metrics.functional.displacement import BUCKETS
 from redlight.report import figures
@@ -86,6 +87,14 @@ class RunRecord:
         return float(self.get("data.init_args.train_fraction", 1.0) or 1.0)
 
     @property
+    def seed(self) -> int | None:
+        value = self.get("seed_everything")
+        if value is None:
+            match = re.search(r"-seed(\d+)", self.name)
+            value = match.group(1) if match else None
+        return None if value is None else int(value)
+
+    @property
     def w_max(self) -> float:
         return float(self.get("model.loss.reweighting.w_max", 15.0))
 
@@ -93,7 +102,7 @@ class RunRecord:
 def collect_runs(sweep_dir: str | Path) -> list[RunRecord]:
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
-        raise FileNotFoundError(f"{sweep_dir}: no such sweep folder")
+        raise InputNotFoundError(f"{sweep_dir}: no such sweep folder")
     runs = []
     for folder in sorted(p for p in sweep_dir.iterdir() if p.is_dir()):
         status_file, metrics_file = folder / "run.json", folder / "metrics.json"
@@ -104,7 +113,7 @@ def collect_runs(sweep_dir: str | Path) -> list[RunRecord]:
         config = yaml.safe_load((folder / "config.yaml").read_text()) if (folder / "config.yaml").is_file() else {}
         runs.append(RunRecord(folder.name, folder, metrics, config or {}, status))
     if not runs:
-        raise FileNotFoundError(f"{sweep_dir}: no runs (folders with run.json or metrics.json)")
+        raise InputNotFoundError(f"{sweep_dir}: no runs (folders with run.json or metrics.json)")
     return runs
 
 
@@ -118,6 +127,20 @@ def _baseline(runs: list[RunRecord]) -> RunRecord | None:
     return max(candidates, key=lambda r: r.train_fraction) if candidates else None
 
 
+def delta_references(runs: list[RunRecord], base: RunRecord | None) -> dict[str, str]:
+    """Each run's Δ reference: the Baseline of the same seed (and train fraction) when the sweep has one, else
+    the sweep's full-data Baseline."""
+    baselines = [r for r in runs if r.is_baseline]
+    out = {}
+    for r in runs:
+        same = [b for b in baselines if b.seed == r.seed and b.train_fraction == r.train_fraction]
+        same = same or [b for b in baselines if b.seed == r.seed]
+        ref = max(same, key=lambda b: b.train_fraction) if same else base
+        if ref is not None:
+            out[r.name] = ref.name
+    return out
+
+
 def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tuple[Path, Path, str]:
     """Write report.md, report.html and the PNGs; returns their paths and the Markdown text."""
     sweep_dir = Path(sweep_dir)
@@ -126,10 +149,13 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
     done = [r for r in runs if r.metrics]
     table = {r.name: r.metrics for r in done}
     base = _baseline(done)
+    refs = delta_references(done, base)
+    several_seeds = len({r.seed for r in done}) > 1
     md = [f"# redlight report: {sweep_dir.name}", "",
           f"{len(done)} of {len(runs)} runs have test metrics (best checkpoint, test split); values are "
           "`value [95% CI] (n)`, CIs from a sequence-level bootstrap."
-          + (f" Δ is against `{base.name}`." if base else ""), ""]
+          + ((" Δ is against the Baseline of the same seed." if several_seeds else f" Δ is against `{base.name}`.")
+             if base else ""), ""]
     md += ["| run | status | BR weighters | aux TL/SL | train fraction | w_max |", "|---|---|---|---|---|---|"]
     md += [f"| {r.name} | {r.status} | {'+'.join(r.weighters) or 'off'} | {int(r.aux[0])}/{int(r.aux[1])} | "
            f"{r.train_fraction:g} | {r.w_max:g} |" for r in runs]
@@ -137,18 +163,18 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
     if done:
         disp_rows = [(f"{label} ADE@3s (m)", f"{s}/ade@3s") for label, s in DISPLACEMENT_ROWS]
         disp_rows += [(f"{label} FDE@3s (m)", f"{s}/fde@3s") for label, s in DISPLACEMENT_ROWS]
-        md.append(comparison_table("TL / non-TL ADE and FDE @3s", table, PREFIX, disp_rows, base and base.name))
+        md.append(comparison_table("TL / non-TL ADE and FDE @3s", table, PREFIX, disp_rows, refs))
         md.append(comparison_table("Rule compliance (TL slice; lower is better)", table, PREFIX, RULE_ROWS,
-                                   base and base.name))
-        md.append(comparison_table("Aux agreement", table, PREFIX, AUX_ROWS, base and base.name))
+                                   refs))
+        md.append(comparison_table("Aux agreement", table, PREFIX, AUX_ROWS, refs))
         if any(PREFIX + "probe/travel_delta@5s" in r.metrics for r in done):
             md.append(comparison_table("Counterfactual probe (the light's colour swapped in the pixels, all else "
                                        "identical; a policy blind to the light scores 0)", table, PREFIX,
-                                       PROBE_ROWS, base and base.name))
+                                       PROBE_ROWS, refs))
         for sl, label in (("tl", "TL"), ("nontl", "non-TL")):
             rows = [(b, f"bucket/{sl}/{b}/ade@5s") for b in (*BUCKETS, "overall")]
             md.append(comparison_table(f"Scenario-bucketed ADE@5s (m), {label} slice, Δ vs Baseline", table,
-                                       PREFIX, rows, base and base.name))
+                                       PREFIX, rows, refs))
         if any(set(r.weighters) - {"dccl", "accl"} for r in done):
             columns = WEIGHTER_STUDY_COLUMNS + [c for c in PROBE_COLUMNS
                                                 if any(PREFIX + c[1] in r.metrics for r in done)]

@@ -64,17 +64,23 @@ def run_tables(results: dict, prefix: str) -> str:
 
 
 def comparison_table(title: str, runs: dict[str, dict], prefix: str, rows: list[tuple[str, str]],
-                     baseline: str | None = None, digits: int = 3) -> str:
-    """One row per metric, one column per run; with ``baseline``, each cell also shows Δ vs it."""
+                     baseline: str | dict[str, str] | None = None, digits: int = 3) -> str:
+    """One row per metric, one column per run; with ``baseline``, each cell also shows Δ vs it.
+
+    ``baseline`` is one run's name (every Δ against it) or a map run -> its reference run (e.g. the Baseline
+    of the same seed); a run without a reference, or that is its own, shows no Δ.
+    """
     names = list(runs)
+    reference = baseline if isinstance(baseline, dict) else {n: baseline for n in names} if baseline else {}
     body = []
     for label, key in rows:
         cells = [label]
-        base = runs.get(baseline, {}).get(prefix + key) if baseline else None
         for name in names:
             entry = runs[name].get(prefix + key)
             cell = fmt(entry, digits)
-            if base and entry and name != baseline and _finite(entry) and _finite(base):
+            ref = reference.get(name)
+            base = runs.get(ref, {}).get(prefix + key) if ref else None
+            if base and entry and name != ref and _finite(entry) and _finite(base):
                 cell += f" Δ {entry['value'] - base['value']:+.{digits}f}"
             cells.append(cell)
         body.append(cells)

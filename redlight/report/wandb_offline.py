@@ -10,6 +10,8 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
+from redlight.errors import ConfigError, InputNotFoundError
+
 BLOCK = 32768
 HEADER = 7
 FULL, FIRST, MIDDLE, LAST = 1, 2, 3, 4
@@ -21,7 +23,7 @@ def read_records(path: str | Path) -> list:
 
     data = Path(path).read_bytes()
     if data[:4] != b":W&B":
-        raise ValueError(f"{path}: not a W&B run file")
+        raise ConfigError(f"{path}: not a W&B run file")
     pos, pending, records = HEADER, b"", []
     while pos + HEADER <= len(data):
         left = BLOCK - pos % BLOCK
@@ -54,7 +56,7 @@ def logged_keys(run_dir: str | Path) -> set[str]:
     under their own key too)."""
     files = list(Path(run_dir).glob("run-*.wandb"))
     if not files:
-        raise FileNotFoundError(f"{run_dir}: no run-*.wandb file")
+        raise InputNotFoundError(f"{run_dir}: no run-*.wandb file")
     keys: set[str] = set()
     for record in read_records(files[0]):
         kind = record.WhichOneof("record_type")

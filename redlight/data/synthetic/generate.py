@@ -30,6 +30,7 @@ from redlight.data.synthetic.world import (
     ego_light_index,
     simulate_sequence,
 )
+from redlight.errors import ConfigError
 
 DEFAULT_SEQUENCES = 5000
 """Total sequences of the default dataset: 2,000 train and 1,500 each for val and test, so that every
@@ -76,7 +77,7 @@ def make_samples(seed: int, index: int, config: WorldConfig, counterfactual: boo
 def split_assignment(sequences: int, seed: int, val_fraction: float, test_fraction: float) -> dict[str, list[int]]:
     """Sequence indices of each split: a seeded permutation cut by the fractions, each part sorted."""
     if not 0.0 <= val_fraction < 1.0 or not 0.0 <= test_fraction < 1.0 or val_fraction + test_fraction >= 1.0:
-        raise ValueError(f"val_fraction={val_fraction} and test_fraction={test_fraction} must leave a train split")
+        raise ConfigError(f"val_fraction={val_fraction} and test_fraction={test_fraction} must leave a train split")
     order = np.random.default_rng([seed, 0xC0FFEE]).permutation(sequences)
     n_val, n_test = int(round(sequences * val_fraction)), int(round(sequences * test_fraction))
     parts = {"val": order[:n_val], "test": order[n_val : n_val + n_test], "train": order[n_val + n_test :]}
