@@ -20,6 +20,8 @@ from redlight.metrics.functional import (
     rule_columns,
     rule_compliance,
 )
+from redlight.metrics.functional.config import MetricConfig
+from redlight.metrics.functional.displacement import displacement_columns
 from redlight.metrics.rules import RuleComplianceMetrics
 
 DT = 0.1
@@ -79,8 +81,12 @@ def test_red_overshoot_known_answers():
     assert res["rule/red_overshoot"].item() == 1.0 and res["rule/red_overshoot/n"].item() == 1
     cols = rule_columns(pred, batch)
     assert cols["red_overshoot_eligible"].tolist() == [True, False, False, False]
-    res_stop = rule_compliance(batch["future_delta"], batch)  # the expert itself never overshoots
-    assert res_stop["rule/red_overshoot"].item() == 0.0
+    # Crossing is strict: a prediction that stops with its front exactly on the line (x = 20 m) has not
+    # crossed; one that ends 5 cm past it has.
+    on_line = torch.stack([deltas([10.0] * 10 + [5.0] * 20 + [0.0] * 20)] * 4)     # 10 + 10 = 20.0 m
+    past = torch.stack([deltas([10.0] * 10 + [5.0] * 20 + [0.5] * 1 + [0.0] * 19)] * 4)  # 20.05 m
+    assert rule_compliance(on_line, batch)["rule/red_overshoot"].item() == 0.0
+    assert rule_compliance(past, batch)["rule/red_overshoot"].item() == 1.0
 
 
 def test_stop_line_velocity_error_uses_closest_approach_or_first_crossing():
@@ -90,10 +96,14 @@ def test_stop_line_velocity_error_uses_closest_approach_or_first_crossing():
         # Crosses 12 m at step 15 (10 m after 10 steps at 10 m/s, then 0.5 m per step): speed there 5 m/s.
         frame([10.0] * 10 + [5.0] * 40, tl_state=2, rho=12.0, present=True, sid="cross"),
     ]
-    pred = torch.stack([deltas([8.0] * 50)] * 2)
+    # The prediction's speed is 0.2 (k + 1) m/s at step index k, so every index gives a different error.
+    pred = torch.stack([deltas([0.2 * (k + 1) for k in range(50)])] * 2)
     cols = rule_columns(pred, batch_of(frames))
-    # No crossing: closest approach is the first step at x = 15 (step 20, GT speed 5 m/s): |8 - 5| = 3.
-    assert cols["stopline_vel_err"].tolist() == pytest.approx([3.0, 3.0], abs=1e-4)
+    # no_cross: GT reaches 15 m at index 19 and stays there; the closest approach is the first such index,
+    # 19, where GT moves at 5 m/s and the prediction at 4.0: error 1.0 (index 20 would give |4.2 - 0| = 4.2).
+    # cross: GT is at 10 m after index 9, then +0.5 m per step: 12.0 m at index 13 (on the line, not past),
+    # 12.5 m at index 14, the first crossing: |3.0 - 5| = 2.0 (index 13 would give 2.2, index 15 1.8).
+    assert cols["stopline_vel_err"].tolist() == pytest.approx([1.0, 2.0], abs=1e-4)
     assert cols["stopline_vel_eligible"].tolist() == [True, True]
 
 
@@ -166,14 +176,50 @@ def assert_same(a, b):
         assert (torch.isnan(x) and torch.isnan(y)) or torch.allclose(x, y, atol=1e-5), (k, x, y)
 
 
-def test_class_equals_functional_twin(tiny_dataset):
+def _brute_force(preds: torch.Tensor, batch: dict) -> dict[str, float]:
+    """TL ADE@3s and the red-overshoot rate from the README's definitions, frame by frame in plain Python (no
+    redlight metric code): an independent reference for the torchmetrics classes."""
+    ade, overshoot = [], []
+    for i in range(len(batch["sample_id"])):
+        gt, pr = batch["future_delta"][i].double(), preds[i].double()
+        mask, rho = batch["future_mask"][i], float(batch["stop_line_rho"][i])
+        sin, cos = (float(v) for v in batch["stop_line_sincos"][i])
+        capped = bool(batch["stop_line_present"][i]) and 0.0 <= rho <= 40.0
+        tl = int(batch["tl_state"][i]) != 0 or capped
+        gx = gy = px = py = 0.0
+        errors, gt_cross, pr_cross = [], False, False
+        for t in range(50):
+            gx, gy, px, py = gx + float(gt[t, 0]), gy + float(gt[t, 1]), px + float(pr[t, 0]), py + float(pr[t, 1])
+            if t < 30:
+                errors.append(math.hypot(px - gx, py - gy))
+            gt_cross |= (gx - rho) * cos + gy * sin > 0
+            pr_cross |= (px - rho) * cos + py * sin > 0
+        if tl and bool(mask[:30].all()):
+            ade.append(sum(errors) / 30)
+        if int(batch["tl_state"][i]) == 2 and capped and rho > 0 and bool(mask.all()) and not gt_cross:
+            overshoot.append(float(pr_cross))
+    return {"tl/ade@3s": sum(ade) / len(ade), "rule/red_overshoot": sum(overshoot) / len(overshoot),
+            "n_ade": len(ade), "n_overshoot": len(overshoot)}
+
+
+def test_classes_accumulated_batch_by_batch_match_a_frame_by_frame_reference(tiny_dataset):
     batches = real_batches(tiny_dataset)
-    metric = DisplacementMetrics()
-    for i, b in enumerate(batches):
-        metric.update(fake_predictions(b, i), b)
-    whole = concat_batches(batches)
-    preds = torch.cat([fake_predictions(b, i)["future_delta"] for i, b in enumerate(batches)])
-    assert_same(metric.compute(), displacement(preds, whole))
+    preds = [fake_predictions(b, i) for i, b in enumerate(batches)]
+    displacement_metric, rules_metric = DisplacementMetrics(), RuleComplianceMetrics()
+    for order in (range(len(batches)), reversed(range(len(batches)))):  # order of updates must not matter
+        displacement_metric.reset()
+        rules_metric.reset()
+        for i in order:
+            displacement_metric.update(preds[i], batches[i])
+            rules_metric.update(preds[i], batches[i])
+        whole = concat_batches(batches)
+        reference = _brute_force(torch.cat([p["future_delta"] for p in preds]), whole)
+        d, r = displacement_metric.compute(), rules_metric.compute()
+        assert d["tl/ade@3s/n"].item() == reference["n_ade"] > 0
+        assert d["tl/ade@3s"].item() == pytest.approx(reference["tl/ade@3s"], rel=1e-5)
+        assert r["rule/red_overshoot/n"].item() == reference["n_overshoot"] > 0
+        assert r["rule/red_overshoot"].item() == pytest.approx(reference["rule/red_overshoot"], abs=1e-6)
+    assert_same(displacement_metric.compute(), displacement(torch.cat([p["future_delta"] for p in preds]), whole))
 
 
 def _ddp_metrics(rank, world, batches):
@@ -253,3 +299,53 @@ def test_paired_bootstrap_detects_a_real_difference():
     assert out["high"] < 0 and out["p_b_better"] == 1.0
     with pytest.raises(ValueError, match="not aligned"):
         paired_bootstrap(a, dict(a, groups=a["groups"].flip(0)), spec)
+
+
+def _bucket_frame(v0, kappa=0.0, tl_state=0, present=False, rho=0.0, speeds=None, sid="x"):
+    f = frame(speeds or [v0] * 50, tl_state=tl_state, rho=rho, present=present, v0=v0, sid=sid)
+    # History: constant speed v0 along x with lateral acceleration v0² κ, so history_curvature = κ.
+    f["ego_history"][:, 0], f["ego_history"][:, 3] = v0, v0 * v0 * kappa
+    return f
+
+
+def test_speed_buckets_at_their_edges():
+    from redlight.metrics.functional.displacement import scenario_buckets
+
+    frames = [_bucket_frame(v, sid=str(v)) for v in (0.999, 1.0, 4.999, 5.0, 9.999, 10.0)]
+    b = scenario_buckets(batch_of(frames), MetricConfig())
+    # stationary v0 < 1; low 1 <= v0 < 5; medium 5 <= v0 < 10; high v0 >= 10 (README).
+    assert b["stationary"].tolist() == [True, False, False, False, False, False]
+    assert b["low_speed"].tolist() == [False, True, True, False, False, False]
+    assert b["medium_speed"].tolist() == [False, False, False, True, True, False]
+    assert b["high_speed"].tolist() == [False, False, False, False, False, True]
+
+
+def test_curvature_buckets_at_the_edge_and_for_a_stationary_frame():
+    from redlight.metrics.functional.displacement import scenario_buckets
+
+    frames = [_bucket_frame(10.0, kappa=0.02, sid="edge"), _bucket_frame(10.0, kappa=0.0201, sid="above"),
+              _bucket_frame(10.0, kappa=-0.0201, sid="left"), _bucket_frame(0.5, kappa=0.5, sid="stationary")]
+    b = scenario_buckets(batch_of(frames), MetricConfig())
+    # |κ| = 0.02 is low (high needs > 0.02); a frame slower than 1 m/s counts as low curvature.
+    assert b["high_curvature"].tolist() == [False, True, True, False]
+    assert b["low_curvature"].tolist() == [True, False, False, True]
+
+
+def test_future_trigger_buckets_follow_the_dccl_and_accl_triggers():
+    from redlight.metrics.functional.displacement import scenario_buckets
+
+    brake = [10.0] * 5 + [max(10.0 - 0.4 * k, 0.0) for k in range(1, 46)]  # -4 m/s²: hard brake
+    launch = [0.1 * k for k in range(1, 51)]  # from rest at +1 m/s²
+    frames = [_bucket_frame(10.0, speeds=brake, sid="brake"), _bucket_frame(0.0, speeds=launch, sid="launch"),
+              _bucket_frame(10.0, sid="cruise")]
+    b = scenario_buckets(batch_of(frames), MetricConfig())
+    assert b["future_decel"].tolist() == [True, False, False]
+    assert b["future_accel"].tolist() == [False, True, False]
+
+
+def test_a_frame_with_only_a_stop_line_is_on_the_tl_slice():
+    frames = [frame([10.0] * 50, tl_state=0, present=True, rho=30.0, sid="line_only"),
+              frame([10.0] * 50, tl_state=0, present=True, rho=41.0, sid="line_beyond_cap"),
+              frame([10.0] * 50, tl_state=0, sid="nothing")]
+    cols = displacement_columns(deltas([11.0] * 50)[None].expand(3, -1, -1), batch_of(frames))
+    assert cols["tl"].tolist() == [True, False, False] and cols["nontl"].tolist() == [False, True, True]

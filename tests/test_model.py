@@ -112,3 +112,67 @@ def test_every_trainable_parameter_gets_a_gradient(batch):
         total_loss(model(batch), batch, LossConfig(), model.cfg.decoder)["loss"].backward()
         missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
         assert not missing, missing
+
+
+def test_the_oracle_reads_exactly_the_fields_it_documents(batch):
+    from redlight.data.schema import ORACLE_INPUT_FIELDS
+    from redlight.model.oracle import OracleConfig
+
+    assert set(ORACLE_INPUT_FIELDS) == {"tl_state", "stop_line_present", "stop_line_rho", "stop_line_sincos"}
+    assert [n for n, _, _ in VLA(VLAConfig(oracle=OracleConfig(enabled=True))).bus.segments] == [
+        "vision", "ego", "route", "oracle", "rule", "query"]
+    camera_less = VisionConfig(enabled=False)  # the oracle needs no pixels; this keeps the test fast
+    torch.manual_seed(0)
+    oracle = VLA(VLAConfig(vision=camera_less, oracle=OracleConfig(enabled=True))).eval()
+    torch.manual_seed(0)
+    plain = VLA(VLAConfig(vision=camera_less)).eval()
+    base = oracle.rollout(batch)["future_delta"]
+    for name, change in (("tl_state", lambda v: (v + 1) % 3), ("stop_line_present", lambda v: ~v),
+                         ("stop_line_rho", lambda v: v + 7.0), ("stop_line_sincos", lambda v: v.flip(-1))):
+        if name in ("stop_line_rho", "stop_line_sincos"):  # only a capped line enters: make one present
+            batch = dict(batch, stop_line_present=torch.ones_like(batch["stop_line_present"]),
+                         stop_line_rho=torch.full_like(batch["stop_line_rho"], 15.0))
+            base = oracle.rollout(batch)["future_delta"]
+        changed = dict(batch, **{name: change(batch[name])})
+        assert not torch.allclose(oracle.rollout(changed)["future_delta"], base), name
+        assert torch.equal(plain.rollout(changed)["future_delta"], plain.rollout(batch)["future_delta"]), name
+    raw = dict(batch, tl_any_raw=~batch["tl_any_raw"], tl_ego_relevant_raw=~batch["tl_ego_relevant_raw"])
+    assert torch.equal(oracle.rollout(raw)["future_delta"], oracle.rollout(batch)["future_delta"])
+
+
+def test_the_oracle_on_data_without_a_rule_field_names_it(batch):
+    from redlight.model.oracle import OracleConfig
+
+    model = VLA(VLAConfig(oracle=OracleConfig(enabled=True)))
+    with pytest.raises(KeyError, match="model.vla.oracle.enabled.*'stop_line_rho'"):
+        model.rollout({k: v for k, v in batch.items() if k != "stop_line_rho"})
+
+
+def test_br_in_training_logs_the_weights_of_the_batch_it_trained_on(tiny_dataset, tmp_path):
+    import lightning as L
+
+    from redlight.data.datamodule import DrivingDataModule
+    from redlight.losses import LossConfig
+    from redlight.module import RedLightModule
+    from redlight.reweighting import ReweightingConfig, behavior_weights
+
+    checks = []
+
+    class Check(L.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            expected = behavior_weights(batch["future_delta"].float(), batch["future_mask"], batch["v0"].float(),
+                                        pl_module.loss_config.reweighting, fields=batch)
+            logged = trainer.callback_metrics
+            checks.append((logged["train/weight_mean"].item(), expected.mean().item(),
+                           logged["train/weight_max"].item(), expected.max().item()))
+
+    module = RedLightModule(vla=VLAConfig(vision=VisionConfig(enabled=False)),
+                            loss=LossConfig(reweighting=ReweightingConfig(weighters=["dccl", "accl"])))
+    trainer = L.Trainer(max_steps=6, limit_val_batches=0, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, use_distributed_sampler=False, log_every_n_steps=1,
+                        callbacks=[Check()], default_root_dir=tmp_path)
+    trainer.fit(module, datamodule=DrivingDataModule(str(tiny_dataset), batch_size=16, camera_less=True))
+    assert len(checks) == 6
+    for mean, expected_mean, top, expected_top in checks:
+        assert mean == pytest.approx(expected_mean) and top == expected_top
+    assert any(top > 1.0 for _, _, top, _ in checks), "some training batch must fire a trigger"

@@ -46,9 +46,20 @@ def test_lines_that_do_not_count_for_the_capped_target(line):
     assert not capped(line)
 
 
-def test_corridor_and_angle_boundaries_are_inclusive():
-    assert capped(transverse_line(20.0, angle_deg=29.9))
-    assert capped(transverse_line(20.0, y=10.9, half=5.0))  # nearest point 5.9 m
+@pytest.mark.parametrize("angle", [30.0, -30.0, 0.0, 29.999])
+def test_the_angle_boundary_is_inclusive_at_exactly_30_degrees(angle):
+    assert capped(transverse_line(20.0, angle_deg=angle))
+
+
+@pytest.mark.parametrize("angle", [30.001, -30.001])
+def test_just_past_30_degrees_does_not_count(angle):
+    assert not capped(transverse_line(20.0, angle_deg=angle))
+
+
+def test_the_corridor_boundary_is_inclusive_at_exactly_6_metres():
+    assert capped(transverse_line(20.0, y=11.0, half=5.0))  # nearest point exactly 6.0 m to the left
+    assert capped(transverse_line(20.0, y=-11.0, half=5.0))  # and to the right
+    assert not capped(transverse_line(20.0, y=11.001, half=5.0))
 
 
 def test_nearest_line_ahead_wins_over_one_behind():
