@@ -40,7 +40,10 @@ class PredictionWriter(BasePredictionWriter):
     def write_on_epoch_end(self, trainer: L.Trainer, pl_module, predictions, batch_indices) -> None:
         batches = predictions[0] if predictions and isinstance(predictions[0], list) else predictions
         ids = [sid for b in batches for sid in b["sample_id"]]
-        arrays = {k: torch.cat([b[k] for b in batches]).numpy() for k in PREDICTION_KEYS if k in batches[0]}
+        # A batch without counterfactual rows has no swapped_* keys: its rows repeat their own prediction,
+        # exactly as rows without a counterfactual do inside a batch that has some.
+        arrays = {k: torch.cat([b[k] if k in b else b[k.removeprefix("swapped_")] for b in batches]).numpy()
+                  for k in PREDICTION_KEYS if any(k in b for b in batches)}
         if trainer.world_size > 1:
             gathered = [None] * trainer.world_size
             torch.distributed.all_gather_object(gathered, (ids, arrays))

@@ -34,6 +34,9 @@ def _data_parser(sub) -> None:
     conv.add_argument("--test-fraction", type=float, default=0.2)
     conv.add_argument("--seed", type=int, default=0)
     conv.add_argument("--frame-stride", type=int, default=10, help="steps between frames cut from a scenario")
+    conv.add_argument("--smooth", choices=("auto", "none", "rts"), default="auto",
+                      help="ego-track smoothing: auto = only tracks that fail the plausibility rule (more than 2%% of "
+                           "steps with |a| > 8 m/s² or |jerk| > 50 m/s³); none; rts = always (RTS smoother)")
 
 
 def _run_data(args) -> int:
@@ -58,12 +61,17 @@ def _run_data(args) -> int:
             atomic_write_json(args.json, stats)
         return 0
     if args.data_verb == "convert-scenarionet":
+        from redlight.data.ego_track import TrackConditioning
+        from redlight.data.quality import format_quality
         from redlight.data.scenarionet import convert_directory
 
         summary = convert_directory(args.src, args.out, val_fraction=args.val_fraction,
                                     test_fraction=args.test_fraction, seed=args.seed,
-                                    frame_stride=args.frame_stride)
+                                    frame_stride=args.frame_stride, conditioning=TrackConditioning(smooth=args.smooth))
         print(json.dumps(summary, indent=2))
+        print("\n".join(format_quality(summary["quality"], f"\nEgo-track quality per source (--smooth {args.smooth})")))
+        for warning in summary["warnings"]:
+            print(f"warning: {warning}", file=sys.stderr)
         return 0
     raise AssertionError(args.data_verb)
 

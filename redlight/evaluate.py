@@ -126,5 +126,6 @@ def format_comparison(result: dict, a: str, b: str) -> str:
     for key, r in result.items():
         if r["delta"] != r["delta"]:
             continue
-        lines.append(f"| {key} | {r['delta']:+.4f} | [{r['low']:+.4f}, {r['high']:+.4f}] | {r['p_b_better']:.3f} |")
+        p = "n/a (tie)" if r["p_b_better"] != r["p_b_better"] else f"{r['p_b_better']:.3f}"
+        lines.append(f"| {key} | {r['delta']:+.4f} | [{r['low']:+.4f}, {r['high']:+.4f}] | {p} |")
     return "\n".join(lines)

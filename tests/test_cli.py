@@ -174,15 +174,18 @@ def test_resume_is_exact(tiny_dataset, tmp_path, kill_at, every_n_steps):
     assert resumed == pytest.approx(straight[kill_at:], rel=1e-6, abs=1e-7)
 
 
-def test_offline_wandb_run_holds_the_metric_keys(tiny_dataset, tmp_path):
+def test_offline_wandb_run_holds_the_metric_keys_tables_and_the_sweep_fields(tiny_dataset, tmp_path, monkeypatch):
     from redlight.report.wandb_offline import logged_keys, run_config
 
+    # What `redlight sweep` sets for a run (W&B's own variables; other loggers ignore them).
+    for key, value in {"WANDB_RUN_GROUP": "g1", "WANDB_JOB_TYPE": "full", "WANDB_TAGS": "g1,full",
+                       "WANDB_NAME": "full-seed0"}.items():
+        monkeypatch.setenv(key, value)
     cli = lightning_cli(["fit", *config_args("full"), *data_args(tiny_dataset),
                          "--trainer.max_steps", "4", "--trainer.val_check_interval", "2",
                          "--trainer.log_every_n_steps", "1", "--trainer.limit_val_batches", "2",
                          "--trainer.default_root_dir", str(tmp_path),
                          "--trainer.logger.init_args.save_dir", str(tmp_path),
-                         "--trainer.logger.init_args.group", "g1", "--trainer.logger.init_args.job_type", "full",
                          "--trainer.enable_progress_bar", "false"])
     assert cli.trainer.logger.is_offline
     import wandb
@@ -193,7 +196,10 @@ def test_offline_wandb_run_holds_the_metric_keys(tiny_dataset, tmp_path):
     for key in ("train/loss", "train/weight_mean", "train/aux_tl_presence", "val/tl/ade@3s",
                 "val/rule/red_overshoot", "val/bucket/tl/future_decel/ade@5s", "val/aux/tl_color_acc"):
         assert key in keys, key
-    assert run_config(run_dir)["group"] == "g1" and run_config(run_dir)["job_type"] == "full"
+    info = run_config(run_dir)
+    assert info["group"] == "g1" and info["job_type"] == "full" and "g1" in info["tags"]
+    assert {"val/tables/buckets", "val/tables/rules", "val/tables/probe", "val/overlays"} <= keys
+    assert list((run_dir / "files" / "media" / "table").rglob("*.table.json"))
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
 
 

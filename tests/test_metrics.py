@@ -349,3 +349,15 @@ def test_a_frame_with_only_a_stop_line_is_on_the_tl_slice():
               frame([10.0] * 50, tl_state=0, sid="nothing")]
     cols = displacement_columns(deltas([11.0] * 50)[None].expand(3, -1, -1), batch_of(frames))
     assert cols["tl"].tolist() == [True, False, False] and cols["nontl"].tolist() == [False, True, True]
+
+
+def test_paired_ties_have_no_better_side():
+    from redlight.metrics.functional.summary import Spec
+
+    cols = synthetic_columns(40)
+    specs = [Spec("same", "value", ("ok",)), Spec("better", "value", ("ok",))]
+    b = dict(cols)
+    result = paired_bootstrap(cols, {**b, "value": cols["value"]}, specs[:1], BootstrapConfig(resamples=200))
+    assert result["same"]["delta"] == 0.0 and math.isnan(result["same"]["p_b_better"])  # on main: p = 0
+    lower = paired_bootstrap(cols, {**b, "value": cols["value"] - 0.5}, specs[1:], BootstrapConfig(resamples=200))
+    assert lower["better"]["p_b_better"] == 1.0  # lower is better by default

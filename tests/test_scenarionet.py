@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from redlight.data.ego_track import TrackConditioning, condition_track
 from redlight.data.scenarionet import ScenarioError, convert_directory, convert_scenario, load_scenario
 from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED, validate_sample
 from redlight.data.shards import SplitData
@@ -115,9 +116,13 @@ def test_real_scenarios_reconstruct_speed_and_position():
     for path in sorted(REAL.glob("*.pkl")):
         scenario = load_scenario(path)
         track = scenario["tracks"][scenario["metadata"]["sdc_id"]]["state"]
-        pos = np.asarray(track["position"], dtype=np.float64)[:, :2]
-        vel = np.asarray(track["velocity"], dtype=np.float64)[:, :2]
-        heading = np.asarray(track["heading"], dtype=np.float64).reshape(-1)
+        # The reference is the logged track on the exact 0.1 s grid (one file's stamps stray by 18 ms).
+        pos, heading, vel, _, _ = condition_track(
+            np.asarray(scenario["metadata"]["ts"], dtype=np.float64),
+            np.asarray(track["position"], dtype=np.float64)[:, :2],
+            np.asarray(track["heading"], dtype=np.float64).reshape(-1),
+            np.asarray(track["velocity"], dtype=np.float64)[:, :2],
+            np.asarray(track["valid"], dtype=bool).reshape(-1), TrackConditioning(smooth="none"))
         samples = convert_scenario(scenario, str(path))
         assert samples, path
         for s in samples:

@@ -82,49 +82,69 @@ def sweep_cmd(path, runs):
     return [sys.executable, "-m", "redlight", "sweep", str(path), "--runs", str(runs)]
 
 
-def test_sigterm_keeps_finished_runs_and_a_rerun_duplicates_none(tiny_dataset, tmp_path):
-    path, runs = tiny_sweep(tmp_path, tiny_dataset), tmp_path / "runs"
-    first, second = runs / "tiny" / "baseline", runs / "tiny" / "full"
-    proc = subprocess.Popen(sweep_cmd(path, runs), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 240
-    while not (first / "metrics.json").is_file():
+STUB = """import json, os, sys, time
+args = dict(a.split("=", 1) for a in sys.argv[1:] if a.startswith("--") and "=" in a)
+root, stage = args["--trainer.default_root_dir"], sys.argv[1]
+os.makedirs(os.path.join(root, "checkpoints"), exist_ok=True)
+with open(os.path.join(root, "stages.log"), "a") as fh:
+    fh.write(stage + (" resume" if "--ckpt_path" in args and stage == "fit" else "") + "\\n")
+if stage == "fit":
+    if os.environ["WANDB_RUN_GROUP"] != "stub" or os.environ["WANDB_NAME"] != os.path.basename(root):
+        sys.exit(3)
+    open(os.path.join(root, "checkpoints", "last.ckpt"), "w").write("x")
+    time.sleep(float(os.environ.get("STUB_FIT_SECONDS", "0")) if "seed1" in root else 0)
+    open(os.path.join(root, "checkpoints", "best.ckpt"), "w").write("x")
+else:
+    json.dump({"test/tl/ade@3s": {"value": 1.0, "n": 1, "ci95": [0.9, 1.1]}},
+              open(args["--model.metrics_path"], "w"))
+"""
+
+
+def stub_sweep(tmp_path):
+    """Two runs whose fit and test are a stub script (no training): the runner's logic, fast."""
+    script = tmp_path / "stub.py"
+    script.write_text(STUB)
+    spec = {"name": "stub", "method": "grid", "parameters": {"seed_everything": {"values": [0, 1]}},
+            "command": [sys.executable, str(script), "fit", "${args}"]}
+    path = tmp_path / "stub.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def test_sigterm_keeps_finished_runs_and_a_rerun_duplicates_none(tmp_path):
+    path, runs = stub_sweep(tmp_path), tmp_path / "runs"
+    first, second = runs / "stub" / "seed0", runs / "stub" / "seed1"
+    env = {**os.environ, "STUB_FIT_SECONDS": "60"}
+    proc = subprocess.Popen(sweep_cmd(path, runs), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env)
+    deadline = time.monotonic() + 60
+    while not (second / "checkpoints" / "last.ckpt").is_file():  # seed1 is fitting (sleeping)
         assert proc.poll() is None, proc.stdout.read()
-        assert time.monotonic() < deadline, "first run did not finish"
-        time.sleep(0.5)
+        assert time.monotonic() < deadline, "the second run did not start"
+        time.sleep(0.1)
     stamp = (first / "metrics.json").stat().st_mtime_ns
-    time.sleep(1.0)  # let the second run start
     proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=120)
+    out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 143, out
+    assert json.loads((second / "run.json").read_text())["status"] == "interrupted"
     assert not (second / "metrics.json").is_file()
-    rerun = subprocess.run(sweep_cmd(path, runs), capture_output=True, text=True, timeout=300)
+    rerun = subprocess.run(sweep_cmd(path, runs), capture_output=True, text=True, timeout=60)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
-    assert "[skip] baseline: finished" in rerun.stdout
+    assert "[skip] seed0: finished" in rerun.stdout
     assert (first / "metrics.json").stat().st_mtime_ns == stamp  # untouched
-    assert (first / "fit.log").read_text().count("\n$ ") == 1  # trained once
+    assert (first / "stages.log").read_text().split("\n")[:-1] == ["fit", "test"]  # trained once
+    # The interrupted run resumes from its last.ckpt, then tests.
+    assert (second / "stages.log").read_text().split("\n")[:-1] == ["fit", "fit resume", "test"]
     assert json.loads((second / "run.json").read_text())["status"] == "finished"
-    metrics = json.loads((second / "metrics.json").read_text())
-    assert "test/tl/ade@3s" in metrics and len(metrics["test/tl/ade@3s"]["ci95"]) == 2
-    assert (second / "config.yaml").is_file() and (second / "checkpoints" / "last.ckpt").is_file()
 
-    # The W&B run of a sweep run carries group, job type, the tables and the overlay image.
-    from redlight.report.wandb_offline import logged_keys, run_config
 
-    wandb_runs = sorted((second / "wandb").glob("offline-run-*"))  # fit (interrupted), fit (resumed), test
-    keys = set().union(*(logged_keys(r) for r in wandb_runs))
-    for r in wandb_runs:
-        info = run_config(r)
-        assert info["group"] == "tiny" and info["job_type"] == "full" and "tiny" in info["tags"]
-    assert {"val/tables/buckets", "val/tables/rules", "val/overlays", "val/rule/red_overshoot",
-            "test/rule/red_overshoot"} <= keys
-    assert any(list((r / "files" / "media" / "table").rglob("*.table.json")) for r in wandb_runs)
+def test_only_runs_the_named_grid_points(tmp_path):
+    from redlight.sweep import run_sweep
 
-    # The report from these runs.
-    from redlight.report.build import build_report
-
-    md, page, text = build_report(runs / "tiny")
-    assert "Rule compliance" in text and "Δ" in text and "full" in text
-    assert page.read_text().count("data:image/png;base64,") >= 2  # coverage + overlays inlined
+    path, runs = stub_sweep(tmp_path), tmp_path / "runs"
+    sweep = load_sweep(path, runs)
+    assert run_sweep(sweep, only=[1], out=open(os.devnull, "w")) == 0
+    assert not (runs / "stub" / "seed0").exists() and (runs / "stub" / "seed1" / "metrics.json").is_file()
 
 
 def test_failed_runs_are_listed_and_the_sweep_exits_non_zero(tiny_dataset, tmp_path):

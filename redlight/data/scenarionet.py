@@ -9,7 +9,11 @@ velocity, valid), ``dynamic_map_states[id]`` (per-step ``object_state``, a ``sto
 
 Per ego frame (t0 every ``frame_stride`` steps with a full 1.6 s history):
 
-- ``ego_history``: logged velocity in the t0 ego frame, acceleration by backward finite differences.
+- The ego track is first conditioned (``redlight.data.ego_track``): timestamps to an exact 0.1 s grid (a
+  step stamped at or before its predecessor is dropped and counted), and under ``--smooth auto`` an RTS
+  smoother for a track that fails the plausibility rule. Clean tracks pass through untouched.
+- ``ego_history``: logged velocity (the smoother's for a smoothed track) in the t0 ego frame, acceleration
+  by backward finite differences.
 - ``future_delta``/``future_mask``: from logged positions and valid flags (a valid prefix).
 - ``route``: the lane-graph path from the ego's lane at t0, 20 points 5 m apart. At a fork it takes the exit
   lane the logged trajectory enters (what a navigation route knows), and it always runs the full 95 m,
@@ -26,11 +30,13 @@ from __future__ import annotations
 
 import math
 import pickle
-from dataclasses import asdict
+from collections import Counter
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track
 from redlight.data.schema import (
     FUTURE_STEPS,
     HISTORY_STEPS,
@@ -48,7 +54,18 @@ from redlight.errors import InputNotFoundError, RedlightError
 from redlight.kinematics import DT
 
 # Dataset light states -> (contract state, is an arrow). Arrows apply only when the ego turns (see below).
+# Three encodings occur: WOMD's integer codes, its LANE_STATE_* names, and MetaDrive's TRAFFIC_LIGHT_* type
+# names (ScenarioNet's nuPlan converter, among others). Yellow is amber: red, like CAUTION.
 TL_STATE_TABLE: dict[str, tuple[int, bool]] = {
+    "TRAFFIC_LIGHT_GREEN": (TL_GREEN, False),
+    "TRAFFIC_LIGHT_RED": (TL_RED, False),
+    "TRAFFIC_LIGHT_YELLOW": (TL_RED, False),
+    "TRAFFIC_LIGHT_UNKNOWN": (TL_NONE, False),
+    "TRAFFIC_LIGHT_ARROW_GREEN": (TL_GREEN, True),
+    "TRAFFIC_LIGHT_ARROW_RED": (TL_RED, True),
+    "TRAFFIC_LIGHT_ARROW_YELLOW": (TL_RED, True),
+    "TRAFFIC_LIGHT_FLASHING_RED": (TL_RED, False),
+    "TRAFFIC_LIGHT_FLASHING_YELLOW": (TL_NONE, False),
     "LANE_STATE_UNKNOWN": (TL_NONE, False),
     "LANE_STATE_ARROW_STOP": (TL_RED, True),
     "LANE_STATE_ARROW_CAUTION": (TL_RED, True),
@@ -93,20 +110,28 @@ def load_scenario(path: str | Path) -> dict:
     return scenario
 
 
+UNKNOWN_STATES = {"LANE_STATE_UNKNOWN", "TRAFFIC_LIGHT_UNKNOWN"}
+
+
 def decode_state(value) -> str:
-    """A light state in either encoding (int code or ``LANE_STATE_*`` string) as its string name."""
+    """A light state in any encoding (int code, ``LANE_STATE_*`` or ``TRAFFIC_LIGHT_*``) as its string name.
+    A string in no table comes back as it is (``map_light_state`` maps it to none; the summary counts it)."""
     if value is None:
         return "LANE_STATE_UNKNOWN"
     if isinstance(value, (int, np.integer)):
-        return WOMD_INT_CODES[int(value)] if 0 <= int(value) < len(WOMD_INT_CODES) else "LANE_STATE_UNKNOWN"
+        return WOMD_INT_CODES[int(value)] if 0 <= int(value) < len(WOMD_INT_CODES) else f"WOMD_CODE_{int(value)}"
     text = str(value)
     if text.isdigit():
         return decode_state(int(text))
-    return text if text in TL_STATE_TABLE else "LANE_STATE_UNKNOWN"
+    return text
+
+
+def is_known_state(name: str) -> bool:
+    return name in TL_STATE_TABLE
 
 
 def map_light_state(value, ego_turns: bool) -> int:
-    state, arrow = TL_STATE_TABLE[decode_state(value)]
+    state, arrow = TL_STATE_TABLE.get(decode_state(value), (TL_NONE, False))
     return TL_NONE if arrow and not ego_turns else state
 
 
@@ -214,18 +239,44 @@ def _at(values, t: int):
     return arr
 
 
-def convert_scenario(scenario: dict, source: str, frame_stride: int = 10, targets: TargetConfig = TargetConfig()):
+@dataclass
+class ScenarioResult:
+    """One scenario's samples and what converting it found."""
+
+    samples: list
+    track: TrackReport
+    unknown_states: Counter
+    skipped: str | None = None  # "no valid steps" or "too short"
+
+
+def convert_scenario(scenario: dict, source: str, frame_stride: int = 10, targets: TargetConfig = TargetConfig(),
+                     conditioning: TrackConditioning = TrackConditioning()) -> list[dict]:
     """Contract samples (camera-less) of one scenario; [] if it is too short for one frame."""
+    return convert_scenario_with_report(scenario, source, frame_stride, targets, conditioning).samples
+
+
+def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int = 10,
+                                 targets: TargetConfig = TargetConfig(),
+                                 conditioning: TrackConditioning = TrackConditioning()) -> ScenarioResult:
+    """``convert_scenario`` plus the track-conditioning report and the unknown light states it met."""
     meta = scenario["metadata"]
     track = scenario["tracks"][meta["sdc_id"]]["state"]
     pos = np.asarray(track["position"], dtype=np.float64)[:, :2]
     heading = np.asarray(track["heading"], dtype=np.float64).reshape(-1)
     vel = np.asarray(track["velocity"], dtype=np.float64)[:, :2]
     valid = np.asarray(track["valid"], dtype=bool).reshape(-1)
-    ts = np.asarray(meta.get("ts", np.arange(len(valid)) * DT), dtype=np.float64)
-    if len(ts) > 1 and abs(float(np.median(np.diff(ts))) - DT) > 0.01:
-        raise ScenarioError(f"{source}: steps of {float(np.median(np.diff(ts))):.3f} s; redlight needs {DT} s "
-                            "(resample with ScenarioNet first)")
+    unknown: Counter = Counter()
+    if not valid.any():
+        return ScenarioResult([], TrackReport(steps=len(valid)), unknown, skipped="no valid steps")
+    ts = meta.get("ts")
+    ts = None if ts is None else np.asarray(ts, dtype=np.float64).reshape(-1)
+    if ts is not None and len(ts) > 1:
+        increasing = np.diff(ts)[np.diff(ts) > 0]
+        median = float(np.median(increasing)) if len(increasing) else 0.0
+        if abs(median - DT) > 0.01:
+            raise ScenarioError(f"{source}: steps of {median:.3f} s; redlight needs {DT} s (resample with "
+                                "ScenarioNet first)")
+    pos, heading, vel, valid, report = condition_track(ts, pos, heading, vel, valid, conditioning)
     lanes = Lanes(scenario["map_features"])
     lights = list(_light_entries(scenario))
     scenario_id = str(scenario.get("id", meta.get("scenario_id", Path(source).stem)))
@@ -267,9 +318,11 @@ def convert_scenario(scenario: dict, source: str, frame_stride: int = 10, target
             stop_ego = _to_ego(stop_xy, origin, h0)
             distance = float(np.hypot(*stop_ego))
             state_value = states[min(t0, len(states) - 1)]
+            if not is_known_state(decode_state(state_value)):
+                unknown[decode_state(state_value)] += 1
             lane_id = None if lane is None else str(int(_at(lane, t0)) if not isinstance(lane, str) else lane)
             relevant = lane_id in controlled
-            if distance <= LIGHT_RANGE_M and (decode_state(state_value) != "LANE_STATE_UNKNOWN" or relevant):
+            if distance <= LIGHT_RANGE_M and (decode_state(state_value) not in UNKNOWN_STATES or relevant):
                 observations.append(LightObservation(map_light_state(state_value, ego_turns), relevant,
                                                      distance=float(stop_ego[0])))
             if lane_id in lanes.polylines:
@@ -283,7 +336,7 @@ def convert_scenario(scenario: dict, source: str, frame_stride: int = 10, target
             future_delta=future_delta, future_mask=future_mask, route=route[:ROUTE_POINTS], goal=route[ROUTE_POINTS],
             **perception_targets(visible, lines, targets),
         ))
-    return samples
+    return ScenarioResult(samples, report, unknown, skipped=None if samples else "too short")
 
 
 def _turn_angle(route: np.ndarray, within: float = 40.0) -> float:
@@ -294,20 +347,32 @@ def _turn_angle(route: np.ndarray, within: float = 40.0) -> float:
 
 
 def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.2, test_fraction: float = 0.2,
-                      seed: int = 0, frame_stride: int = 10, targets: TargetConfig = TargetConfig()) -> dict:
-    """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out``; returns a summary."""
+                      seed: int = 0, frame_stride: int = 10, targets: TargetConfig = TargetConfig(),
+                      conditioning: TrackConditioning = TrackConditioning()) -> dict:
+    """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out``; returns a summary: counts,
+    skipped files by reason, timestamp repairs, unknown light states by name, the per-source data quality
+    and any noisy-trigger warnings."""
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise InputNotFoundError(f"--src {src}: no such directory")
     files = sorted(p for p in src.rglob("*.pkl") if p.name not in DATABASE_INDEX_FILES)
     if not files:
         raise InputNotFoundError(f"--src {src}: no .pkl scenario files")
-    per_file, skipped = [], []
+    per_file, skipped, reports, unknown, repairs = [], {"too short": [], "no valid steps": []}, [], Counter(), {}
     for path in files:
-        samples = convert_scenario(load_scenario(path), str(path), frame_stride, targets)
-        (per_file if samples else skipped).append((path, samples))
+        scenario = load_scenario(path)
+        result = convert_scenario_with_report(scenario, str(path), frame_stride, targets, conditioning)
+        unknown.update(result.unknown_states)
+        if result.track.repaired_timestamps:
+            repairs[path.name] = result.track.repaired_timestamps
+        if result.skipped:
+            skipped[result.skipped].append(path.name)
+            continue
+        reports.append((str(scenario["metadata"].get("dataset", "scenarionet")), result.track))
+        per_file.append((path, result.samples))
     if not per_file:
-        raise ScenarioError(f"{src}: every scenario is too short for one frame")
+        raise ScenarioError(f"{src}: no scenario gives a frame (too short: {len(skipped['too short'])}, no valid "
+                            f"ego steps: {len(skipped['no valid steps'])})")
     out.mkdir(parents=True, exist_ok=True)
     clear_incomplete(out)
     assignment = split_assignment(len(per_file), seed, val_fraction, test_fraction)
@@ -319,10 +384,23 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
             continue
         splits[split] = write_split(out, split, (s for i in indices for s in per_file[i][1]))
     write_manifest(out, splits, {"name": "redlight.scenarionet", "src": str(src), "frame_stride": frame_stride,
-                                 "files": [p.name for p, _ in per_file], "seed": seed, "targets": asdict(targets)})
-    return {"scenarios": len(files), "converted": len(per_file), "skipped_too_short": len(skipped),
-            "skipped_files": [p.name for p, _ in skipped],
-            "frames": {k: v["frames"] for k, v in splits.items()}, "out": str(out)}
+                                 "files": [p.name for p, _ in per_file], "seed": seed, "targets": asdict(targets),
+                                 "conditioning": asdict(conditioning)})
+    from redlight.data.quality import as_tensors, noisy_trigger_warnings, track_quality, trigger_rates
+
+    rates = trigger_rates(as_tensors([s for _, samples in per_file for s in samples]))
+    quality = track_quality(reports, conditioning)
+    steps = sum(max(len(r.abs_accel), 1) for _, r in reports)
+    implausible = sum(r.implausible_after * max(len(r.abs_accel), 1) for _, r in reports) / steps
+    return {"scenarios": len(files), "converted": len(per_file), "skipped_too_short": len(skipped["too short"]),
+            "skipped_no_valid_steps": len(skipped["no valid steps"]),
+            "skipped_files": sorted(skipped["too short"] + skipped["no valid steps"]),
+            "timestamp_repairs": {"repaired": "steps stamped at or before their predecessor were dropped",
+                                  "files": repairs},
+            "unknown_light_states": dict(sorted(unknown.items())),
+            "frames": {k: v["frames"] for k, v in splits.items()}, "out": str(out),
+            "quality": quality, "trigger_rates": rates,
+            "warnings": noisy_trigger_warnings(rates, implausible=implausible)}
 
 
 def _at_least_one_each(n: int) -> dict[str, list[int]]:

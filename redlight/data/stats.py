@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from redlight.data.quality import format_quality, frame_quality, noisy_trigger_warnings, trigger_rates
 from redlight.data.schema import concat_batches
 from redlight.data.shards import SplitData, read_manifest
 from redlight.data.targets import capped_stop_line
@@ -63,6 +64,9 @@ def dataset_statistics(root: str | Path, cfg: MetricConfig = MetricConfig()) -> 
         batches.append(batch)
         out[split] = split_statistics(batch, cfg)
         out[split]["swapped_frames"] = data.swapped_frames
+        quality = out[split]["quality"] = frame_quality(batch)
+        implausible = sum(q["implausible"] * q["frames"] for q in quality.values()) / max(len(data), 1)
+        out[split]["warnings"] = noisy_trigger_warnings(trigger_rates(batch), implausible=implausible)
         if split in visibility:
             out[split]["lamp_visibility"] = dict(visibility[split])
     out["all"] = split_statistics(concat_batches(batches), cfg)
@@ -108,6 +112,10 @@ def format_statistics(stats: dict) -> str:
             frac = visibility_fraction(counts)
             lines.append(f"| {s} | {counts['frames'] if counts else 'n/a'} | "
                          + ("n/a" if frac != frac else f"{100 * frac:.2f}%") + " |")
+    for s in splits:
+        if "quality" in stats[s]:
+            lines += [""] + format_quality(stats[s]["quality"], f"Trajectory quality, {s} split (frames' own futures)")
+            lines += [f"warning: {w}" for w in stats[s]["warnings"]]
     lines += ["", "Counterfactual (light-swapped) frames for the probe: "
               + ", ".join(f"{s} {stats[s].get('swapped_frames', 0)}" for s in splits)]
     lines += ["", "Rule-metric eligible frames", "| metric | " + " | ".join(splits) + " |",

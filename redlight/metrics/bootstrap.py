@@ -87,7 +87,8 @@ def paired_bootstrap(
     """Paired bootstrap of B - A on the same frames (same order, same ``groups``).
 
     Returns per key: ``delta`` (point estimate of B - A), ``low``/``high`` (CI of the difference) and
-    ``p_b_better`` (share of resamples in which B is better, by the spec's direction).
+    ``p_b_better`` (share of resamples in which B is better, by the spec's direction). A tie in every
+    resample (e.g. a column that reads only the ground truth) has no better side: ``p_b_better`` is NaN.
     """
     if not torch.equal(columns_a["groups"].cpu(), columns_b["groups"].cpu()):
         raise ConfigError("paired bootstrap: the two column sets are not aligned on the same frames")
@@ -106,7 +107,8 @@ def paired_bootstrap(
         col = diffs[:, k]
         finite = ~torch.isnan(col)
         better = (col > 0) if spec.higher_is_better else (col < 0)
-        share = float(better[finite].double().mean()) if finite.any() else float("nan")
+        tied = not finite.any() or bool((col[finite] == 0).all())
+        share = float("nan") if tied else float(better[finite].double().mean())
         out[spec.key] = {"delta": float(point[k]), "low": float(low[k]), "high": float(high[k]),
                          "p_b_better": share}
     return out

@@ -1,0 +1,188 @@
+"""Ego-track conditioning for real logs: timestamps to an exact 0.1 s grid, a plausibility rule, and an
+RTS (Kalman) smoother on a constant-acceleration model, applied before any speed, acceleration or
+``future_delta`` is derived.
+
+Why: some sources stamp ego poses on a nominal 0.1 s grid although they were taken a few milliseconds off
+it (nuScenes-style jitter). Speeds from consecutive positions then jump between steps (8.2 -> 9.8 -> 7.9
+m/s), one-step accelerations reach +-15 m/s², and every acceleration trigger reads noise as behaviour. Clean
+sources (WOMD) pass through untouched under ``auto``.
+
+The plausibility rule: a step is implausible when its longitudinal acceleration exceeds ``accel_limit``
+(8 m/s², beyond what road vehicles brake) or its jerk ``jerk_limit`` (50 m/s³) in magnitude, both from
+finite differences of the positions at 0.1 s. ``auto`` smooths a track whose share of implausible steps
+exceeds ``implausible_share``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from redlight.errors import ConfigError
+from redlight.kinematics import DT
+
+SmoothMode = Literal["auto", "none", "rts"]
+
+
+@dataclass(frozen=True)
+class TrackConditioning:
+    """How the adapter conditions the ego track.
+
+    Attributes:
+        smooth: ``auto`` (smooth only a track that fails the plausibility rule), ``none`` (never) or ``rts``
+            (always).
+        accel_limit: a step with |a| above this is implausible (m/s²).
+        jerk_limit: a step with |jerk| above this is implausible (m/s³).
+        implausible_share: ``auto`` smooths when more than this share of a track's steps is implausible.
+        position_noise_m: the smoother's measurement noise: std of a logged position (m). 0.15 m is the
+            error of a pose taken 15 ms off its stamp at 10 m/s.
+        jerk_noise: the smoother's process noise: std of the jerk the constant-acceleration model allows
+            (m/s³ per sqrt(s)); lower is smoother.
+        grid_tolerance_s: timestamps within this of the exact 0.1 s grid count as on it (no resampling):
+            5 ms is under 8 cm of position at 15 m/s. WOMD's stamps stray by up to 3 ms.
+    """
+
+    smooth: SmoothMode = "auto"
+    accel_limit: float = 8.0
+    jerk_limit: float = 50.0
+    implausible_share: float = 0.02
+    position_noise_m: float = 0.15
+    jerk_noise: float = 3.0
+    grid_tolerance_s: float = 0.005
+
+    def __post_init__(self):
+        if self.smooth not in ("auto", "none", "rts"):
+            raise ConfigError(f"--smooth {self.smooth!r}: expected auto, none or rts")
+
+
+@dataclass
+class TrackReport:
+    """What conditioning did to one track."""
+
+    steps: int = 0
+    repaired_timestamps: int = 0
+    resampled: bool = False
+    smoothed: bool = False
+    implausible_before: float = 0.0
+    implausible_after: float = 0.0
+    abs_accel: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    abs_jerk: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def step_profile(pos: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|a| (m/s²) and |jerk| (m/s³) of each step from positions (T, 2) on the 0.1 s grid, over runs of
+    valid steps only: two 1-D arrays (all steps whose differences are defined)."""
+    speed = np.linalg.norm(np.diff(pos, axis=0), axis=1) / DT
+    ok = valid[1:] & valid[:-1]
+    accel = np.diff(speed) / DT
+    ok_a = ok[1:] & ok[:-1]
+    jerk = np.diff(accel) / DT
+    ok_j = ok_a[1:] & ok_a[:-1]
+    return np.abs(accel[ok_a]), np.abs(jerk[ok_j])
+
+
+def implausible_fraction(abs_accel: np.ndarray, abs_jerk: np.ndarray, cfg: TrackConditioning) -> float:
+    """The share of steps breaking the plausibility rule (|a| or |jerk| above its limit)."""
+    n = max(len(abs_accel), 1)
+    bad_a = abs_accel > cfg.accel_limit
+    bad_j = np.zeros_like(bad_a)
+    bad_j[: len(abs_jerk)] |= abs_jerk > cfg.jerk_limit
+    return float((bad_a | bad_j).sum()) / n
+
+
+def repair_timestamps(ts: np.ndarray) -> tuple[np.ndarray, int]:
+    """Indices of the steps to keep so that timestamps strictly increase (a step stamped at or before its
+    predecessor is dropped), and how many were dropped."""
+    keep, last = [], -np.inf
+    for i, t in enumerate(ts):
+        if t > last:
+            keep.append(i)
+            last = t
+    return np.asarray(keep, dtype=int), len(ts) - len(keep)
+
+
+def resample(ts: np.ndarray, values: np.ndarray, valid: np.ndarray,
+             grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation of (T, ...) ``values`` at ``grid`` times; a grid time is valid when both
+    bracketing samples are valid. Headings must be unwrapped before."""
+    flat = values.reshape(len(ts), -1)
+    out = np.stack([np.interp(grid, ts, flat[:, k]) for k in range(flat.shape[1])], axis=1)
+    right = np.clip(np.searchsorted(ts, grid, side="left"), 0, len(ts) - 1)
+    left = np.clip(right - 1, 0, len(ts) - 1)
+    exact = np.isclose(ts[right], grid)
+    ok = np.where(exact, valid[right], valid[left] & valid[right])
+    return out.reshape(len(grid), *values.shape[1:]), ok
+
+
+def rts_smooth(pos: np.ndarray, valid: np.ndarray, cfg: TrackConditioning) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel smoothing of positions (T, 2) under a constant-acceleration (white-jerk) model,
+    both axes at once (they share the model, so they share the gains). Invalid steps are predicted, not
+    measured. Returns smoothed positions (T, 2) m and velocities (T, 2) m/s."""
+    t_len = len(pos)
+    f = np.array([[1.0, DT, DT * DT / 2], [0.0, 1.0, DT], [0.0, 0.0, 1.0]])
+    q = cfg.jerk_noise ** 2 * np.array([[DT ** 5 / 20, DT ** 4 / 8, DT ** 3 / 6],
+                                        [DT ** 4 / 8, DT ** 3 / 3, DT ** 2 / 2],
+                                        [DT ** 3 / 6, DT ** 2 / 2, DT]])
+    r = cfg.position_noise_m ** 2
+    first = int(np.argmax(valid))
+    x = np.zeros((3, 2))
+    x[0] = pos[first]
+    p = np.diag([r, 100.0, 100.0])
+    xs_f, xs_p = np.zeros((t_len, 3, 2)), np.zeros((t_len, 3, 2))
+    ps_f, ps_p = np.zeros((t_len, 3, 3)), np.zeros((t_len, 3, 3))
+    for t in range(t_len):
+        if t > 0:
+            x, p = f @ x, f @ p @ f.T + q
+        xs_p[t], ps_p[t] = x, p
+        if valid[t]:
+            gain = p[:, 0] / (p[0, 0] + r)
+            x = x + np.outer(gain, pos[t] - x[0])
+            p = p - np.outer(gain, p[0])
+        xs_f[t], ps_f[t] = x, p
+    xs = xs_f.copy()
+    for t in range(t_len - 2, -1, -1):
+        c = ps_f[t] @ f.T @ np.linalg.inv(ps_p[t + 1])
+        xs[t] = xs_f[t] + c @ (xs[t + 1] - xs_p[t + 1])
+    return xs[:, 0], xs[:, 1]
+
+
+def condition_track(ts: np.ndarray | None, pos: np.ndarray, heading: np.ndarray, vel: np.ndarray,
+                    valid: np.ndarray, cfg: TrackConditioning = TrackConditioning()):
+    """The ego track on an exact 0.1 s grid, smoothed per ``cfg``.
+
+    Args:
+        ts: (T,) timestamps (s) or None (steps are then taken as 0.1 s apart).
+        pos: (T, 2) m; heading: (T,) rad; vel: (T, 2) m/s; valid: (T,) bool.
+
+    Returns:
+        ``(pos, heading, vel, valid, report)`` on the grid. A smoothed track's velocity is the smoother's
+        (consistent with its positions); an unsmoothed one keeps the logged velocity.
+    """
+    report = TrackReport()
+    if ts is not None and len(ts) == len(valid) and len(ts) > 1:
+        ts = np.asarray(ts, dtype=np.float64)
+        keep, report.repaired_timestamps = repair_timestamps(ts)
+        ts, pos, heading, vel, valid = ts[keep], pos[keep], heading[keep], vel[keep], valid[keep]
+        grid = ts[0] + DT * np.arange(int(np.floor((ts[-1] - ts[0]) / DT + cfg.grid_tolerance_s / DT)) + 1)
+        regular = len(grid) == len(ts) and np.allclose(ts, grid, atol=cfg.grid_tolerance_s)
+        if report.repaired_timestamps or not regular:
+            report.resampled = True
+            pos, ok = resample(ts, pos, valid, grid)
+            vel, _ = resample(ts, vel, valid, grid)
+            heading, _ = resample(ts, np.unwrap(heading), valid, grid)
+            valid = ok
+    report.steps = len(valid)
+    report.abs_accel, report.abs_jerk = step_profile(pos, valid)
+    report.implausible_before = implausible_fraction(report.abs_accel, report.abs_jerk, cfg)
+    report.implausible_after = report.implausible_before
+    if valid.sum() >= 3 and (cfg.smooth == "rts" or (cfg.smooth == "auto"
+                                                       and report.implausible_before > cfg.implausible_share)):
+        pos_s, vel_s = rts_smooth(pos, valid, cfg)
+        pos = np.where(valid[:, None], pos_s, pos)
+        vel = np.where(valid[:, None], vel_s, vel)
+        report.smoothed = True
+        report.abs_accel, report.abs_jerk = step_profile(pos, valid)
+        report.implausible_after = implausible_fraction(report.abs_accel, report.abs_jerk, cfg)
+    return pos, heading, vel, valid, report

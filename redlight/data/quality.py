@@ -1,0 +1,121 @@
+"""Data quality of trajectories: per source, the distribution of per-step |acceleration| and |jerk|, the
+share of physically implausible steps, and a warning when a behaviour trigger fires so often that the
+trajectories look noisy (the paper reports hard braking on about 1.5% of frames; noise makes it 65%).
+
+Used by ``redlight data convert-scenarionet`` (per source, before and after ego-track conditioning) and by
+``redlight data stats`` (per source, from the dataset's own ``future_delta``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from redlight.data.ego_track import TrackConditioning, TrackReport, implausible_fraction
+from redlight.kinematics import DT
+from redlight.reweighting import ReweightingConfig, trigger_masks
+
+NOISY_TRIGGER_SHARE = 0.20
+"""A trigger firing on more than this share of frames gets a warning."""
+PERCENTILES = (50, 95, 99)
+
+
+def distribution(values: np.ndarray) -> dict[str, float]:
+    """``p50``, ``p95``, ``p99`` and ``max`` of a 1-D array (NaN when empty)."""
+    if len(values) == 0:
+        return {**{f"p{q}": float("nan") for q in PERCENTILES}, "max": float("nan")}
+    return {**{f"p{q}": float(np.percentile(values, q)) for q in PERCENTILES}, "max": float(values.max())}
+
+
+def source_of(sequence_id: str) -> str:
+    """The source dataset of a sequence id (``womd-...`` -> ``womd``; synthetic ids -> ``synth``)."""
+    return sequence_id.split("-", 1)[0]
+
+
+def track_quality(reports: list[tuple[str, TrackReport]], cfg: TrackConditioning = TrackConditioning()) -> dict:
+    """Per source: tracks, how many were smoothed or had timestamps repaired, the implausible share of steps
+    before and after conditioning, and the |a| / |jerk| distributions after it."""
+    out: dict[str, dict] = {}
+    for source in sorted({s for s, _ in reports}):
+        mine = [r for s, r in reports if s == source]
+        steps = np.asarray([max(len(r.abs_accel), 1) for r in mine], dtype=float)
+        accel = np.concatenate([r.abs_accel for r in mine]) if mine else np.zeros(0)
+        jerk = np.concatenate([r.abs_jerk for r in mine]) if mine else np.zeros(0)
+        out[source] = {
+            "tracks": len(mine), "smoothed": sum(r.smoothed for r in mine),
+            "repaired_timestamps": sum(r.repaired_timestamps for r in mine),
+            "resampled": sum(r.resampled for r in mine),
+            "implausible_before": float(np.average([r.implausible_before for r in mine], weights=steps)),
+            "implausible_after": float(np.average([r.implausible_after for r in mine], weights=steps)),
+            "abs_accel": distribution(accel), "abs_jerk": distribution(jerk),
+        }
+    return out
+
+
+def frame_quality(batch: dict, cfg: TrackConditioning = TrackConditioning()) -> dict:
+    """Per source, from frames' own futures (v0 then the valid steps of ``future_delta``): the |a| and |jerk|
+    distributions and the implausible share of steps."""
+    out: dict[str, dict] = {}
+    sources = np.asarray([source_of(s) for s in batch["sequence_id"]])
+    delta = batch["future_delta"].double().numpy()
+    mask = batch["future_mask"].bool().numpy()
+    v0 = batch["v0"].double().numpy()
+    for source in sorted(set(sources.tolist())):
+        accel, jerk = [], []
+        for i in np.nonzero(sources == source)[0]:
+            n = int(mask[i].sum())
+            speed = np.concatenate([[v0[i]], np.linalg.norm(delta[i, :n], axis=1) / DT])
+            a = np.diff(speed) / DT
+            accel.append(np.abs(a))
+            jerk.append(np.abs(np.diff(a) / DT))
+        accel_all = np.concatenate(accel) if accel else np.zeros(0)
+        jerk_all = np.concatenate(jerk) if jerk else np.zeros(0)
+        out[source] = {"frames": int((sources == source).sum()), "abs_accel": distribution(accel_all),
+                       "abs_jerk": distribution(jerk_all),
+                       "implausible": implausible_fraction(accel_all, jerk_all, cfg)}
+    return out
+
+
+def trigger_rates(batch: dict, config: ReweightingConfig | None = None) -> dict[str, float]:
+    """The firing share of every sub-trigger of every weighter the batch can feed."""
+    fired = trigger_masks(batch["future_delta"].float(), batch["future_mask"].bool(), batch["v0"].float(),
+                          config or ReweightingConfig(), fields=batch)
+    return {k: float(v.float().mean()) for k, v in fired.items() if "/" in k}
+
+
+KINEMATIC_WEIGHTERS = ("dccl", "accl")
+"""The warning watches the triggers that read only the trajectory, which noise inflates; the rule and lateral
+triggers fire on whole classes of frames by design (green_go on most green frames)."""
+
+
+def noisy_trigger_warnings(rates: dict[str, float], share: float = NOISY_TRIGGER_SHARE,
+                           implausible: float | None = None) -> list[str]:
+    """One warning per DCCL/ACCL trigger that fires on more than ``share`` of frames. ``implausible`` (the
+    share of physically implausible steps) is quoted so a reader can tell noise (high) from behaviour (low)."""
+    rates = {k: v for k, v in rates.items() if k.split("/")[0] in KINEMATIC_WEIGHTERS}
+    quoted = "" if implausible is None else f"; {100 * implausible:.2f}% of steps are implausible"
+    return [f"trajectories look noisy: {name} fires on {100 * rate:.1f}% of frames (more than {100 * share:.0f}%"
+            f"{quoted}; check the ego track's timestamps, or convert with --smooth rts)"
+            for name, rate in sorted(rates.items()) if rate > share]
+
+
+def format_quality(quality: dict, title: str) -> list[str]:
+    """Markdown-ish lines: one row per source."""
+    lines = [title, "| source | n | abs accel p50/p95/p99 (m/s²) | abs jerk p50/p95/p99 (m/s³) | implausible steps |",
+             "|---|---|---|---|---|"]
+    for source, q in quality.items():
+        n = q.get("frames", q.get("tracks"))
+        a, j = q["abs_accel"], q["abs_jerk"]
+        share = q.get("implausible", q.get("implausible_after"))
+        before = f" (before conditioning {100 * q['implausible_before']:.1f}%)" if "implausible_before" in q else ""
+        lines.append(f"| {source} | {n} | {a['p50']:.2f} / {a['p95']:.2f} / {a['p99']:.2f} | "
+                     f"{j['p50']:.1f} / {j['p95']:.1f} / {j['p99']:.1f} | {100 * share:.2f}%{before} |")
+    return lines
+
+
+def as_tensors(samples: list[dict]) -> dict:
+    """The trajectory and rule fields of samples as one batch (no images)."""
+    keys = ("future_delta", "future_mask", "v0", "tl_state", "stop_line_present", "stop_line_rho", "route")
+    batch = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in keys}
+    batch["sequence_id"] = [s["sequence_id"] for s in samples]
+    return batch
