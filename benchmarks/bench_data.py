@@ -1,4 +1,5 @@
-"""Data: generation time of the default-size dataset and the loader's rate.
+"""Data: generation time of the default-size dataset, with the counterfactual (light-swapped) frames against
+without (target <= 1.5x), and the loader's rate.
 
 Generation is timed on ``--sequences`` (default 2,000) with 2 workers; the loader rate is samples/s of the
 training DataLoader (batch 32) including decoding and collation."""
@@ -16,14 +17,18 @@ from common import bench_dataset, write_result
 def main(sequences: int = 2000) -> dict:
     from redlight.data.datamodule import DrivingDataModule
     from redlight.data.synthetic.generate import generate_dataset
+    from redlight.data.synthetic.world import WorldConfig
 
+    times = {}
     tmp = tempfile.mkdtemp()
     try:
-        t = time.perf_counter()
-        generate_dataset(f"{tmp}/d", sequences=sequences, seed=5, workers=2, progress=False)
-        gen_s = time.perf_counter() - t
+        for name, world in (("without", WorldConfig(counterfactual_frames=False)), ("with", WorldConfig())):
+            t = time.perf_counter()
+            generate_dataset(f"{tmp}/{name}", sequences=sequences, seed=5, config=world, workers=2, progress=False)
+            times[name] = time.perf_counter() - t
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    gen_s = times["with"]
     dm = DrivingDataModule(str(bench_dataset()), batch_size=32, num_workers=0)
     loader = dm.train_dataloader()
     t, n = time.perf_counter(), 0
@@ -32,6 +37,8 @@ def main(sequences: int = 2000) -> dict:
             n += len(batch["sample_id"])
     rate = n / (time.perf_counter() - t)
     return write_result("data", {"sequences": sequences, "generate_seconds": round(gen_s, 2),
+                                 "generate_without_counterfactual_seconds": round(times["without"], 2),
+                                 "counterfactual_over_without": round(gen_s / times["without"], 3),
                                  "generate_under_2_min": gen_s < 120, "loader_samples_per_s": round(rate, 1)})
 
 

@@ -1,6 +1,8 @@
 """Run every ratio benchmark (``make bench``); results go to benchmarks/results/*.json."""
 
+import bench_convert
 import bench_data
+import bench_decoder
 import bench_metrics
 import bench_reweighting
 import bench_train
@@ -8,7 +10,9 @@ import gpu_step
 
 if __name__ == "__main__":
     bench_data.main()
+    bench_convert.main()
     bench_reweighting.main()
     bench_train.main()
+    bench_decoder.main()
     bench_metrics.main()
     gpu_step.main()

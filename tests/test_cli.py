@@ -18,7 +18,7 @@ from redlight.module import NonFiniteError, RedLightModule
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
 BASE = [str(EXPERIMENTS / "base.yaml"), str(EXPERIMENTS / "model" / "tiny.yaml")]
-CONDITIONS = ["baseline", "br", "aux", "full", "dccl", "accl", "aux_tl", "aux_sl"]
+CONDITIONS = ["baseline", "br", "aux", "full", "dccl", "accl", "aux_tl", "aux_sl", "blind", "oracle"]
 
 
 def config_args(*names):
@@ -77,6 +77,7 @@ def test_config_typo_fails_at_parse_time_naming_the_key(tmp_path, capsys):
     assert "reweightin" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("condition", CONDITIONS)
 def test_every_condition_runs_fast_dev_run(condition, tiny_dataset, tmp_path):
     cli = lightning_cli(["fit", *config_args(condition), *data_args(tiny_dataset),
@@ -94,6 +95,7 @@ def test_every_condition_runs_fast_dev_run(condition, tiny_dataset, tmp_path):
     assert "val/tl/ade@3s" in metrics and "val/rule/red_overshoot/n" in metrics
 
 
+@pytest.mark.ddp
 def test_ddp_two_process_fast_dev_run_of_full(tiny_dataset, tmp_path):
     cmd = [sys.executable, "-m", "redlight", "fit", *config_args("full"), *data_args(tiny_dataset),
            "--trainer.fast_dev_run", "2", "--trainer.accelerator", "cpu", "--trainer.devices", "2",
@@ -165,6 +167,7 @@ def train(tiny_dataset, root, ckpt=None, kill_at=None, every_n_steps=None):
     return recorder.losses
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kill_at, every_n_steps", [(3, None), (2, 1)], ids=["epoch_boundary", "mid_epoch"])
 def test_resume_is_exact(tiny_dataset, tmp_path, kill_at, every_n_steps):
     straight = train(tiny_dataset, tmp_path / "a")
@@ -174,6 +177,7 @@ def test_resume_is_exact(tiny_dataset, tmp_path, kill_at, every_n_steps):
     assert resumed == pytest.approx(straight[kill_at:], rel=1e-6, abs=1e-7)
 
 
+@pytest.mark.slow
 def test_offline_wandb_run_holds_the_metric_keys_tables_and_the_sweep_fields(tiny_dataset, tmp_path, monkeypatch):
     from redlight.report.wandb_offline import logged_keys, run_config
 
@@ -183,7 +187,7 @@ def test_offline_wandb_run_holds_the_metric_keys_tables_and_the_sweep_fields(tin
         monkeypatch.setenv(key, value)
     cli = lightning_cli(["fit", *config_args("full"), *data_args(tiny_dataset),
                          "--trainer.max_steps", "4", "--trainer.val_check_interval", "2",
-                         "--trainer.log_every_n_steps", "1", "--trainer.limit_val_batches", "2",
+                         "--trainer.log_every_n_steps", "1", "--trainer.limit_val_batches", "12",
                          "--trainer.default_root_dir", str(tmp_path),
                          "--trainer.logger.init_args.save_dir", str(tmp_path),
                          "--trainer.enable_progress_bar", "false"])
@@ -205,6 +209,7 @@ def test_offline_wandb_run_holds_the_metric_keys_tables_and_the_sweep_fields(tin
 
 @pytest.mark.parametrize("logger, pattern", [("csv", "csv/version_0/metrics.csv"),
                                              ("tensorboard", "tensorboard/version_0/events.out.tfevents.*")])
+@pytest.mark.slow
 def test_csv_and_tensorboard_loggers_are_one_config_away(logger, pattern, tiny_dataset, tmp_path):
     lightning_cli(["fit", *config_args("full"), "--config", str(EXPERIMENTS / "loggers" / f"{logger}.yaml"),
                    *data_args(tiny_dataset), "--trainer.max_steps", "2", "--trainer.limit_val_batches", "1",
@@ -218,6 +223,7 @@ def test_csv_and_tensorboard_loggers_are_one_config_away(logger, pattern, tiny_d
         assert "train/loss" in header and "val/tl/ade@3s" in header
 
 
+@pytest.mark.slow
 def test_a_checkpoint_loads_back_into_the_same_model(tiny_dataset, tmp_path):
     from redlight.data.schema import collate
     from redlight.data.shards import SplitData

@@ -33,6 +33,7 @@ class FakeExperiment:
         self.logged.append(payload)
 
 
+@pytest.mark.slow
 def test_wandb_tables_are_those_of_the_current_validation(tiny_dataset, tmp_path, monkeypatch):
     from lightning.pytorch.loggers import WandbLogger
 
@@ -92,6 +93,7 @@ def _stub_sweep(tmp_path, seconds=60):
     return path
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_training_children_too(tmp_path):
     path, runs = _stub_sweep(tmp_path), tmp_path / "runs"
     proc = subprocess.Popen([sys.executable, "-m", "redlight", "sweep", str(path), "--runs", str(runs)],
@@ -163,6 +165,7 @@ def test_target_rules_are_recorded_and_a_disagreement_names_both_values(tiny_dat
         evaluate(tiny_dataset, "val", preds, MetricConfig(targets=TargetConfig(corridor_half_width=5.0)))
 
 
+@pytest.mark.slow
 def test_fit_refuses_loss_targets_that_disagree_with_the_dataset(tiny_dataset, tmp_path):
     from redlight.data.datamodule import DrivingDataModule
     from redlight.losses import LossConfig
@@ -187,6 +190,7 @@ def test_sweep_commands_carry_no_logger_specific_arguments():
                    "WANDB_TAGS": "2x2,baseline"}
 
 
+@pytest.mark.slow
 def test_a_csv_logged_sweep_command_parses_and_its_configs_land_in_the_run_folder(tiny_dataset, tmp_path):
     from redlight.cli import lightning_cli
 

@@ -131,12 +131,14 @@ def _aux_ddp_step(rank, world):
     return [p.detach().clone() for p in model.parameters()]
 
 
+@pytest.mark.ddp
 def test_ddp_rank_without_positives_completes_and_stays_in_sync():
     params = run_on_ranks(_aux_ddp_step, timeout_s=90)
     for a, b in zip(*params):
         assert torch.equal(a, b)
 
 
+@pytest.mark.ddp
 def test_weighted_mean_is_global_under_ddp_for_gated_terms():
     # Positives on only one rank: the gated term must equal the single-process mean over all positives.
     results = run_on_ranks(_gated_term, timeout_s=60)

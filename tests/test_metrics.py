@@ -230,6 +230,7 @@ def _ddp_metrics(rank, world, batches):
     return {k: v.clone() for k, v in collection.compute().items()}
 
 
+@pytest.mark.ddp
 def test_two_ranks_equal_one_rank_on_all_the_data(tiny_dataset):
     batches = real_batches(tiny_dataset, n_batches=5, size=13)
     ranks = run_on_ranks(_ddp_metrics, batches, timeout_s=120)

@@ -148,6 +148,7 @@ def test_the_oracle_on_data_without_a_rule_field_names_it(batch):
         model.rollout({k: v for k, v in batch.items() if k != "stop_line_rho"})
 
 
+@pytest.mark.slow
 def test_br_in_training_logs_the_weights_of_the_batch_it_trained_on(tiny_dataset, tmp_path):
     import lightning as L
 

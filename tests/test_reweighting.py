@@ -172,6 +172,7 @@ def _ddp_gradient(rank, world, xs, ys, ms, ws):
     return loss.detach().clone(), model.module.weight.grad.clone()
 
 
+@pytest.mark.ddp
 def test_ddp_gradient_equals_single_process_on_the_concatenated_batch():
     gen = torch.Generator().manual_seed(3)
     sizes = (3, 5)  # ranks hold different batch sizes and different numbers of valid steps

@@ -8,6 +8,7 @@ import math
 import os
 from pathlib import Path
 
+import pytest
 import yaml
 
 from redlight.cli import lightning_cli
@@ -36,6 +37,7 @@ def run_stage(cmd, stage):
     lightning_cli([stage, *cmd[cmd.index(stage) + 1:]])
 
 
+@pytest.mark.slow
 def test_predict_evaluate_and_compare_from_a_sweep_run_folder(tiny_dataset, tmp_path, capsys):
     os.chdir(ROOT)
     sweep = tiny_sweep(tmp_path, tiny_dataset)

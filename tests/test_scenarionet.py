@@ -141,6 +141,7 @@ def test_real_scenarios_reconstruct_speed_and_position():
 
 
 @needs_real
+@pytest.mark.slow
 def test_real_logs_camera_less_end_to_end(tmp_path):
     redlight = [sys.executable, "-m", "redlight"]
 

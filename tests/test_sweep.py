@@ -111,6 +111,7 @@ def stub_sweep(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_sigterm_keeps_finished_runs_and_a_rerun_duplicates_none(tmp_path):
     path, runs = stub_sweep(tmp_path), tmp_path / "runs"
     first, second = runs / "stub" / "seed0", runs / "stub" / "seed1"
@@ -147,6 +148,7 @@ def test_only_runs_the_named_grid_points(tmp_path):
     assert not (runs / "stub" / "seed0").exists() and (runs / "stub" / "seed1" / "metrics.json").is_file()
 
 
+@pytest.mark.slow
 def test_failed_runs_are_listed_and_the_sweep_exits_non_zero(tiny_dataset, tmp_path):
     path = tiny_sweep(tmp_path, tiny_dataset, conditions=("baseline",), extra=("--data.path=/nonexistent/dir",))
     result = subprocess.run(sweep_cmd(path, tmp_path / "runs"), capture_output=True, text=True, timeout=300)

@@ -71,6 +71,7 @@ def test_limit_train_batches_starts_each_epoch_on_a_fresh_permutation(tiny_datas
     assert seen == expected(dm, 3, 2)
 
 
+@pytest.mark.slow
 def test_resume_under_accumulation_continues_with_the_same_batches(tiny_dataset, tmp_path):
     dm = datamodule(tiny_dataset, 40)
     per_epoch = len(dm.split("train")) // 40

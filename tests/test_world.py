@@ -208,6 +208,7 @@ def test_the_expert_launches_on_green_after_its_reaction_delay():
     assert 3.0 + 1.2 <= first_push * 0.1 <= 3.0 + 1.2 + 0.15, first_push
 
 
+@pytest.mark.slow
 def test_the_signal_head_is_in_view_in_at_least_99_percent_of_frames_with_a_light_within_60_m():
     cfg = WorldConfig(render_images=False)
     frames = visible = 0

@@ -81,7 +81,7 @@ class DecoderConfig:
     heading_bins: int = 17
     heading_range: tuple[float, float] = (-0.08, 0.08)
     dropout: float = 0.0
-    training: DecoderTraining = "rollout"
+    training: DecoderTraining = "teacher_forcing"
     output: DecoderOutput = "kinematic"
     input_noise: float = 0.5
     jerk_max: float = 4.0
