@@ -168,3 +168,55 @@ def test_real_logs_camera_less_end_to_end(tmp_path):
     out = run("evaluate", "--data", str(data), "--split", "test", "--predictions", str(predictions))
     assert "Rule compliance" in out and "Aux agreement" in out and "Scenario-bucketed" in out
     assert "(n=0)" in out  # metrics with no eligible frame say so
+
+
+def _fork_scenario(take_left: bool, steps=150):
+    """Lane 1 runs along x to x = 100 m and forks: lane 2 goes straight on, lane 3 bends left to +y. The ego
+    (10 m/s, 149 m in all) follows lane 2 or lane 3 past the fork."""
+    straight = np.stack([np.arange(0.0, 101.0, 2.0), np.zeros(51)], -1)
+    ahead = np.stack([np.arange(100.0, 301.0, 2.0), np.zeros(101)], -1)
+    angles = np.linspace(0, math.pi / 2, 40)
+    bend = np.stack([100.0 + 30.0 * np.sin(angles), 30.0 - 30.0 * np.cos(angles)], -1)
+    left = np.concatenate([bend, np.stack([np.full(60, 130.0), 30.0 + np.arange(1, 61) * 2.0], -1)])
+    path = np.concatenate([straight, left if take_left else ahead])
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    travel = 10.0 * 0.1 * np.arange(steps)
+    xy = np.stack([np.interp(travel, s, path[:, 0]), np.interp(travel, s, path[:, 1])], -1)
+    heading = np.unwrap(np.arctan2(np.gradient(xy[:, 1]), np.gradient(xy[:, 0])))
+    vel = np.stack([10 * np.cos(heading), 10 * np.sin(heading)], -1)
+    return {"id": f"fork-{take_left}", "tracks": {"ego": {"type": "VEHICLE", "state": {
+        "position": np.concatenate([xy, np.zeros((steps, 1))], 1), "heading": heading, "velocity": vel,
+        "valid": np.ones(steps, bool)}}}, "dynamic_map_states": {},
+        "map_features": {"1": {"type": "LANE_SURFACE_STREET", "polyline": straight, "exit_lanes": ["2", "3"]},
+                         "2": {"type": "LANE_SURFACE_STREET", "polyline": ahead, "exit_lanes": []},
+                         "3": {"type": "LANE_SURFACE_STREET", "polyline": left, "exit_lanes": []}},
+        "metadata": {"sdc_id": "ego", "ts": np.arange(steps) * 0.1, "dataset": "fork"}}
+
+
+@pytest.mark.parametrize("take_left", [True, False])
+def test_the_route_takes_the_fork_the_logged_trajectory_enters(take_left):
+    first = convert_scenario(_fork_scenario(take_left), "fork.pkl")[0]  # t0 = 16: the ego at x = 16 m
+    end = first["route"][-1]  # 95 m along the route from the ego: past the fork at 100 m - 16 m = 84 m ahead
+    if take_left:
+        # 84 m to the fork, then 11 m along the 30 m-radius bend: angle 11/30 rad; on main it went straight on.
+        angle = 11.0 / 30.0
+        assert end == pytest.approx([100.0 + 30.0 * math.sin(angle) - 16.0, 30.0 * (1 - math.cos(angle))], abs=0.05)
+    else:
+        assert abs(end[1]) < 1e-3 and end[0] == pytest.approx(95.0, abs=1e-3)
+
+
+def test_a_log_that_never_reaches_the_fork_keeps_the_straightest_exit():
+    first = convert_scenario(_fork_scenario(take_left=True, steps=91), "short.pkl")[0]  # 90 m: short of it
+    assert abs(first["route"][-1][1]) < 1e-3
+
+
+def test_without_a_lane_the_route_is_the_driven_path_extended_to_95_m():
+    scenario = _fork_scenario(take_left=False, steps=91)
+    scenario["map_features"] = {}  # no lane to match
+    first = convert_scenario(scenario, "nolane.pkl")[0]
+    # The ego drives straight along x for the whole scenario (90 m from x = 0): from t0 (x = 16 m) the path
+    # covers 74 m, then it is extended straight along its last heading: points every 5 m up to 95 m.
+    assert np.allclose(first["route"][:, 1], 0.0, atol=1e-4)
+    assert np.allclose(first["route"][:, 0], 5.0 * np.arange(20), atol=1e-3)
+    assert np.allclose(first["goal"], [100.0, 0.0], atol=1e-3)

@@ -19,13 +19,27 @@ from redlight.data.synthetic.world import (
 )
 
 
-def test_same_seed_same_samples_and_different_seed_differs():
-    a, b = make_samples(5, 3, WorldConfig()), make_samples(5, 3, WorldConfig())
-    for x, y in zip(a, b):
-        for k in x:
-            assert np.array_equal(x[k], y[k]) if isinstance(x[k], np.ndarray) else x[k] == y[k]
-    c = make_samples(6, 3, WorldConfig())
-    assert not np.array_equal(a[0]["future_delta"], c[0]["future_delta"])
+def _sample_digest(seed: int, index: int) -> str:
+    h = hashlib.sha256()
+    for s in make_samples(seed, index, WorldConfig(), counterfactual=True):
+        for k in sorted(s):
+            h.update(k.encode() + (s[k].tobytes() if isinstance(s[k], np.ndarray) else str(s[k]).encode()))
+    return h.hexdigest()
+
+
+def test_same_seed_same_bytes_in_a_fresh_interpreter_and_a_different_seed_differs():
+    import subprocess
+    import sys
+
+    here = _sample_digest(5, 3)
+    code = ("import sys; sys.path.insert(0, 'tests'); from test_world import _sample_digest; "
+            "print(_sample_digest(5, 3))")
+    env = {**__import__("os").environ, "PYTHONHASHSEED": "12345"}  # a different hash order than this process
+    other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120,
+                           cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    assert other.returncode == 0, other.stderr[-2000:]
+    assert other.stdout.strip().splitlines()[-1] == here
+    assert _sample_digest(6, 3) != here
 
 
 def _digest(root):

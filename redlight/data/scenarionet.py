@@ -87,6 +87,9 @@ LIGHT_RANGE_M = 80.0
 DATABASE_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
 """A ScenarioNet database's index files (not scenarios); skipped when walking ``--src``."""
 STOP_LINE_HALF_M = 2.0
+FORK_REACHED_M = 5.0
+"""At a fork the route follows the exit the logged path takes once the path comes within this of the fork;
+a log that never gets there leaves the straightest exit."""
 
 
 class ScenarioError(RedlightError, ValueError):
@@ -194,6 +197,24 @@ class Lanes:
         d = poly[j] - poly[k]
         return math.atan2(d[1], d[0])
 
+    @staticmethod
+    def _turn(lane: np.ndarray, exit_lane: np.ndarray) -> float:
+        """|heading change| (rad) from a lane's last segment to an exit's first 30 m."""
+        a = lane[-1] - lane[-2]
+        far = exit_lane[min(len(exit_lane) - 1, int(np.searchsorted(np.concatenate([[0.0], np.cumsum(
+            np.linalg.norm(np.diff(exit_lane, axis=0), axis=1))]), 30.0)))] - exit_lane[0]
+        return abs(math.atan2(a[0] * far[1] - a[1] * far[0], a[0] * far[0] + a[1] * far[1]))
+
+    @staticmethod
+    def _divergence(lane: np.ndarray, driven: np.ndarray, near: float = 5.0, far: float = 30.0) -> float:
+        """How far a lane's stretch from ``near`` to ``far`` metres after its start strays from the driven path:
+        the mean distance of those lane points to the nearest driven position (m). Every exit of a fork starts
+        at the fork, so their nearest points tie; their stretches beyond it tell them apart."""
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=1))])
+        stretch = lane[(along >= near) & (along <= far)]
+        stretch = stretch if len(stretch) else lane[-1:]
+        return float(np.linalg.norm(stretch[:, None] - driven[None], axis=-1).min(axis=1).mean())
+
     def route(self, start: tuple[str, int], driven: np.ndarray, length: float) -> tuple[np.ndarray, list[str]]:
         """Lane-graph path from ``start`` (world, (N, 2)) and its lane ids; forks follow ``driven``."""
         fid, i = start
@@ -204,8 +225,11 @@ class Lanes:
             if not exits:
                 break
             if len(exits) > 1 and len(driven):
-                fid = min(exits, key=lambda e: float(np.min(np.linalg.norm(
-                    self.polylines[e][:, None] - driven[None], axis=-1))))
+                fork = self.polylines[exits[0]][0]
+                if float(np.linalg.norm(driven - fork, axis=1).min()) <= FORK_REACHED_M:
+                    fid = min(exits, key=lambda e: self._divergence(self.polylines[e], driven))
+                else:  # the log never reaches the fork: carry on as straight as the map allows
+                    fid = min(exits, key=lambda e, here=self.polylines[fid]: self._turn(here, self.polylines[e]))
             else:
                 fid = exits[0]
             if fid in lanes:
