@@ -7,43 +7,19 @@ from __future__ import annotations
 import statistics
 import time
 
-import torch
-from bench_train import _batches
-from common import tiny_config, write_result
+from bench_train import _batches, _step_fn
+from common import write_result
 
 VARIANTS = [("teacher_forcing", "kinematic"), ("noisy_teacher", "kinematic"), ("rollout", "kinematic"),
             ("context_only", "kinematic"), ("rollout", "delta")]
 
 
-def _step(training: str, output: str, batches):
-    from redlight.losses import LossConfig, total_loss
-    from redlight.model.vla import VLA
-    from redlight.reweighting import ReweightingConfig
-
-    cfg = tiny_config(False)
-    cfg.decoder.training, cfg.decoder.output = training, output
-    torch.manual_seed(0)
-    model = VLA(cfg)
-    loss_cfg = LossConfig(reweighting=ReweightingConfig(weighters=[]))
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    state = {"i": 0}
-
-    def step():
-        batch = batches[state["i"] % len(batches)]
-        state["i"] += 1
-        opt.zero_grad(set_to_none=True)
-        total_loss(model(batch), batch, loss_cfg, model.cfg.decoder)["loss"].backward()
-        opt.step()
-
-    return step
-
-
 def main(pairs: int = 20) -> dict:
     batches = _batches(6)
-    reference = _step("teacher_forcing", "delta", batches)
+    reference = _step_fn(False, batches, ("teacher_forcing", "delta"))
     result = {"batch_size": 32}
     for training, output in VARIANTS:
-        variant = _step(training, output, batches)
+        variant = _step_fn(False, batches, (training, output))
         for _ in range(2):
             reference(), variant()
         t_ref, t_var = [], []

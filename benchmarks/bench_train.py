@@ -31,13 +31,18 @@ def _batches(n: int, batch_size: int = 32):
     return out
 
 
-def _step_fn(full: bool, batches):
+def _step_fn(full: bool, batches, decoder: tuple[str, str] | None = None):
+    """One training step (forward, backward, clip, AdamW) of the tiny Full or Baseline model, cycling through
+    ``batches``; ``decoder`` overrides (training mode, output)."""
     from redlight.losses import LossConfig, total_loss
     from redlight.model.vla import VLA
     from redlight.reweighting import ReweightingConfig
 
     torch.manual_seed(0)
-    model = VLA(tiny_config(full))
+    cfg = tiny_config(full)
+    if decoder is not None:
+        cfg.decoder.training, cfg.decoder.output = decoder
+    model = VLA(cfg)
     cfg = LossConfig(reweighting=ReweightingConfig(weighters=["dccl", "accl"] if full else []))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     state = {"i": 0}

@@ -1,14 +1,11 @@
 """Regression tests for the defects found by reading main (94677c7), each failing there: W&B tables of the
-current validation, SLURM arrays over seeded grids and several nodes, Ctrl-C stopping a sweep's runs,
+current validation, SLURM arrays over seeded grids and several nodes (Ctrl-C stopping a sweep's runs is in
+test_sweep.py),
 per-seed report deltas, target rules read from the manifest, logger-independent sweeps, the global batch
 without a datamodule, and one error base class for bad input."""
 
 import json
 import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -77,43 +74,7 @@ def test_slurm_tasks_expand_the_seeded_grid_and_multi_node_runs_pass_num_nodes(t
     assert not any(c.startswith("--trainer.num_nodes") for c in stage_command(sweep, sweep.runs[0], "fit", 4, 1))
 
 
-# ----- 4. Ctrl-C stops the runs, not only the runner -----------------------------------------------------------
-def _stub_sweep(tmp_path, seconds=60):
-    """A sweep whose 'fit' is a stub that writes its pid and sleeps (no training)."""
-    stub = tmp_path / "stub.py"
-    stub.write_text("import os, sys, time\n"
-                    "root = next(a.split('=', 1)[1] for a in sys.argv if a.startswith('--trainer.default_root_dir='))\n"
-                    "os.makedirs(root, exist_ok=True)\n"
-                    "open(os.path.join(root, 'pid'), 'w').write(str(os.getpid()))\n"
-                    f"time.sleep({seconds})\n")
-    spec = {"name": "stub", "method": "grid", "parameters": {"seed_everything": {"values": [0, 1]}},
-            "command": [sys.executable, str(stub), "fit", "${args}"]}
-    path = tmp_path / "stub.yaml"
-    path.write_text(yaml.safe_dump(spec))
-    return path
-
-
-@pytest.mark.slow
-def test_ctrl_c_stops_the_training_children_too(tmp_path):
-    path, runs = _stub_sweep(tmp_path), tmp_path / "runs"
-    proc = subprocess.Popen([sys.executable, "-m", "redlight", "sweep", str(path), "--runs", str(runs)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    pid_file = runs / "stub" / "seed0" / "pid"
-    deadline = time.monotonic() + 60
-    while not pid_file.is_file():
-        assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read() if proc.poll() else "no start"
-        time.sleep(0.1)
-    child = int(pid_file.read_text())
-    proc.send_signal(signal.SIGINT)  # what a terminal's Ctrl-C sends to the runner
-    out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 130, out
-    assert "interrupted by SIGINT" in out
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):  # on main the child kept running in its own session
-        os.kill(child, 0)
-    assert not (runs / "stub" / "seed1" / "pid").exists()  # and no further run started
-
-
+# ----- 4. Ctrl-C stops the runs, not only the runner: test_sweep.py (SIGTERM and SIGINT, one test) -----------
 def test_gpu_slots_are_handed_out_round_robin():
     assert slot_environment(0, ["0", "1", "2"]) == {"CUDA_VISIBLE_DEVICES": "0"}
     assert slot_environment(4, ["0", "1", "2"]) == {"CUDA_VISIBLE_DEVICES": "1"}

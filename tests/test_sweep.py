@@ -86,6 +86,7 @@ STUB = """import json, os, sys, time
 args = dict(a.split("=", 1) for a in sys.argv[1:] if a.startswith("--") and "=" in a)
 root, stage = args["--trainer.default_root_dir"], sys.argv[1]
 os.makedirs(os.path.join(root, "checkpoints"), exist_ok=True)
+open(os.path.join(root, "pid"), "w").write(str(os.getpid()))
 with open(os.path.join(root, "stages.log"), "a") as fh:
     fh.write(stage + (" resume" if "--ckpt_path" in args and stage == "fit" else "") + "\\n")
 if stage == "fit":
@@ -112,7 +113,8 @@ def stub_sweep(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigterm_keeps_finished_runs_and_a_rerun_duplicates_none(tmp_path):
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)], ids=["sigterm", "ctrl_c"])
+def test_a_signal_stops_the_runs_keeps_finished_ones_and_a_rerun_duplicates_none(tmp_path, sig, code):
     path, runs = stub_sweep(tmp_path), tmp_path / "runs"
     first, second = runs / "stub" / "seed0", runs / "stub" / "seed1"
     env = {**os.environ, "STUB_FIT_SECONDS": "60"}
@@ -124,9 +126,13 @@ def test_sigterm_keeps_finished_runs_and_a_rerun_duplicates_none(tmp_path):
         assert time.monotonic() < deadline, "the second run did not start"
         time.sleep(0.1)
     stamp = (first / "metrics.json").stat().st_mtime_ns
-    proc.send_signal(signal.SIGTERM)
+    child = int((second / "pid").read_text())
+    proc.send_signal(sig)  # SIGINT is what a terminal's Ctrl-C sends to the runner
     out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 143, out
+    assert proc.returncode == code, out
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):  # the run stopped too (on main, after Ctrl-C it kept training)
+        os.kill(child, 0)
     assert json.loads((second / "run.json").read_text())["status"] == "interrupted"
     assert not (second / "metrics.json").is_file()
     rerun = subprocess.run(sweep_cmd(path, runs), capture_output=True, text=True, timeout=60)
