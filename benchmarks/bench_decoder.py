@@ -14,7 +14,7 @@ VARIANTS = [("teacher_forcing", "kinematic"), ("noisy_teacher", "kinematic"), ("
             ("context_only", "kinematic"), ("rollout", "delta")]
 
 
-def main(pairs: int = 20) -> dict:
+def main(pairs: int = 12) -> dict:
     batches = _batches(6)
     reference = _step_fn(False, batches, ("teacher_forcing", "delta"))
     result = {"batch_size": 32}

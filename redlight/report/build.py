@@ -213,7 +213,11 @@ PROBE_ROWS = [("travel green - red @5s (m)", "probe/travel_delta@5s"),
 SEED_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),
              ("TL future-decel ADE@5s (m)", "bucket/tl/future_decel/ade@5s"),
              ("TL future-accel ADE@5s (m)", "bucket/tl/future_accel/ade@5s"),
-             *RULE_ROWS, ("TL colour acc", "aux/tl_color_acc")]
+             *RULE_ROWS, ("TL colour acc", "aux/tl_color_acc"),
+             ("probe: travel green - red @5s (m)", "probe/travel_delta@5s"),
+             ("probe: stop/go decision flips", "probe/decision_flip"),
+             ("probe: aux P(red), red frames", "probe/aux_p_red/red"),
+             ("probe: aux P(red), red frames shown green", "probe/aux_p_red/red_swapped")]
 
 
 def _across_seeds(runs: list[RunRecord]) -> list[str]:
