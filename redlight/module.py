@@ -55,8 +55,9 @@ QUALITATIVE_FRAMES = 6
 
 def per_device_batch_size(trainer) -> int:
     """The training batch per device: the datamodule's ``batch_size``, else that of a DataLoader passed to
-    ``fit(train_dataloaders=...)`` (its ``batch_size`` or its batch sampler's). Raises ConfigError when
-    neither says (the LR scaling would otherwise guess)."""
+    ``fit(train_dataloaders=...)`` (its ``batch_size``, its batch sampler's, or for a loader of pre-collated
+    batches the first batch's size). Raises ConfigError when none says (the LR scaling would otherwise
+    guess)."""
     datamodule = getattr(trainer, "datamodule", None)
     if datamodule is not None and getattr(datamodule, "batch_size", None):
         return int(datamodule.batch_size)
@@ -65,6 +66,13 @@ def per_device_batch_size(trainer) -> int:
     for source in (loader, getattr(loader, "batch_sampler", None)):
         if source is not None and getattr(source, "batch_size", None):
             return int(source.batch_size)
+    # A loader of pre-collated batches (batch_size=None): the first batch says how large batches are.
+    dataset = getattr(loader, "dataset", None)
+    if dataset is not None and hasattr(dataset, "__getitem__") and hasattr(dataset, "__len__") and len(dataset):
+        first = dataset[0]
+        delta = first.get("future_delta") if isinstance(first, dict) else None
+        if isinstance(delta, Tensor) and delta.dim() == 3:
+            return int(delta.shape[0])
     raise ConfigError("the LR scales with the global batch, but neither a datamodule nor the train dataloader "
                       "states a batch_size; pass a datamodule (data.batch_size) or a DataLoader with batch_size")
 

@@ -191,6 +191,14 @@ def test_the_global_batch_needs_a_stated_batch_size():
     loader = torch.utils.data.DataLoader(list(range(10)), batch_size=5)
     trainer = SimpleNamespace(datamodule=None, fit_loop=SimpleNamespace(_data_source=SimpleNamespace(instance=loader)))
     assert per_device_batch_size(trainer) == 5
+    batches = [{"future_delta": torch.zeros(7, 50, 2)}] * 3  # pre-collated batches, batch_size=None
+    loader = torch.utils.data.DataLoader(batches, batch_size=None)
+    trainer = SimpleNamespace(datamodule=None, fit_loop=SimpleNamespace(_data_source=SimpleNamespace(instance=loader)))
+    assert per_device_batch_size(trainer) == 7
+    unsized = torch.utils.data.DataLoader([1, 2, 3], batch_size=None)
+    trainer = SimpleNamespace(datamodule=None, fit_loop=SimpleNamespace(_data_source=SimpleNamespace(instance=unsized)))
+    with pytest.raises(ConfigError, match="batch_size"):
+        per_device_batch_size(trainer)
     with pytest.raises(ConfigError, match="batch_size"):  # on main: silently 32
         per_device_batch_size(SimpleNamespace(datamodule=None, fit_loop=None))
     # 8 per device x 4 devices (2 nodes x 2) x accumulation 2 = 64: a linear-scaled peak of 1e-3 x 64 / 32.
