@@ -9,13 +9,12 @@
 from __future__ import annotations
 
 import resource
-import statistics
 import subprocess
 import sys
 import time
 
 import torch
-from common import ROOT, bench_dataset, timeit, tiny_config, write_result
+from common import ROOT, alternating_medians, bench_dataset, timeit, tiny_config, write_result
 
 
 def _batches(n: int, batch_size: int = 32):
@@ -108,20 +107,10 @@ def main(steps: int = 40, rounds: int = 5) -> dict:
     # Interleave the two, several rounds, and keep each one's best median: machine noise (about 10% here)
     # hits both alike and drops out of the ratio.
     plain, lightning = [], []
-    for _ in range(3):
-        full(), base()  # warm-up
-    t_full, t_base = [], []
-    for _ in range(rounds * 12):  # alternate single steps: slow drifts of the machine cancel pairwise
-        t = time.perf_counter()
-        full()
-        t_full.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        base()
-        t_base.append(time.perf_counter() - t)
+    t_full, t_base = alternating_medians(full, base, rounds * 12, warmup=3)
     for _ in range(2):
         plain.append(timeit(full, repeat=steps))
         lightning.append(_lightning_step_seconds(batches, steps + 4))
-    t_full, t_base = statistics.median(t_full), statistics.median(t_base)
     plain, lightning = min(plain), min(lightning)
     from redlight.data.datamodule import DrivingDataModule
 

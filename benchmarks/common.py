@@ -27,6 +27,22 @@ def timeit(fn, repeat: int = 5, warmup: int = 1) -> float:
     return statistics.median(times)
 
 
+def alternating_medians(a, b, pairs: int, warmup: int = 2) -> tuple[float, float]:
+    """Median seconds of ``a()`` and ``b()`` timed in alternating single calls (after ``warmup`` of each), so
+    slow drifts of the machine hit both alike and cancel in their ratio."""
+    for _ in range(warmup):
+        a(), b()
+    t_a, t_b = [], []
+    for _ in range(pairs):
+        t = time.perf_counter()
+        a()
+        t_a.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        b()
+        t_b.append(time.perf_counter() - t)
+    return statistics.median(t_a), statistics.median(t_b)
+
+
 def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
