@@ -57,20 +57,17 @@ def frame_quality(batch: dict, cfg: TrackConditioning = TrackConditioning()) -> 
     distributions and the implausible share of steps."""
     out: dict[str, dict] = {}
     sources = np.asarray([source_of(s) for s in batch["sequence_id"]])
-    delta = batch["future_delta"].double().numpy()
     mask = batch["future_mask"].bool().numpy()
-    v0 = batch["v0"].double().numpy()
+    speed = np.concatenate([batch["v0"].double().numpy()[:, None],
+                            np.linalg.norm(batch["future_delta"].double().numpy(), axis=-1) / DT], axis=1)
+    accel = np.diff(speed, axis=1) / DT  # accel[:, t] needs future step t valid
+    jerk = np.diff(accel, axis=1) / DT  # jerk[:, t] needs steps t and t + 1 valid
+    jerk_ok = mask[:, 1:] & mask[:, :-1]
     for source in sorted(set(sources.tolist())):
-        accel, jerk = [], []
-        for i in np.nonzero(sources == source)[0]:
-            n = int(mask[i].sum())
-            speed = np.concatenate([[v0[i]], np.linalg.norm(delta[i, :n], axis=1) / DT])
-            a = np.diff(speed) / DT
-            accel.append(np.abs(a))
-            jerk.append(np.abs(np.diff(a) / DT))
-        accel_all = np.concatenate(accel) if accel else np.zeros(0)
-        jerk_all = np.concatenate(jerk) if jerk else np.zeros(0)
-        out[source] = {"frames": int((sources == source).sum()), "abs_accel": distribution(accel_all),
+        rows = sources == source
+        accel_all = np.abs(accel[rows][mask[rows]])
+        jerk_all = np.abs(jerk[rows][jerk_ok[rows]])
+        out[source] = {"frames": int(rows.sum()), "abs_accel": distribution(accel_all),
                        "abs_jerk": distribution(jerk_all),
                        "implausible": implausible_fraction(accel_all, jerk_all, cfg)}
     return out
