@@ -9,6 +9,8 @@ BIN := $(VENV)/bin
 RUNS ?= runs
 PARALLEL ?= 1
 SWEEP_ARGS ?=
+# Test scenarios each sweep-2x2 run drives in closed loop after its test (both modes; see the README).
+CLOSED_LOOP ?= 100
 
 .DEFAULT_GOAL := help
 .PHONY: help install test lint bench data sweep-2x2 sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
@@ -41,8 +43,8 @@ data: install ## generate (or reuse) the default synthetic dataset that training
 	$(BIN)/redlight data stats $$($(BIN)/python -c "from redlight.data.datamodule import SyntheticDataModule as S; \
 	    d = S(); d.prepare_data(); print(d.dataset_path())")
 
-sweep-2x2: install ## the main job: Baseline, BR, AUX, Full on the tiny CPU model, then the report
-	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) $(SWEEP_ARGS)
+sweep-2x2: install ## the main job: Baseline, BR, AUX, Full and the bounds on the tiny CPU model, closed loop, then the report
+	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/2x2 --print
 
 sweep-4x4: install ## reweighting {off, DCCL, ACCL, both} x aux {off, TL, SL, both}

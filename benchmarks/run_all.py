@@ -1,5 +1,6 @@
 """Run every ratio benchmark (``make bench``); results go to benchmarks/results/*.json."""
 
+import bench_closed_loop
 import bench_convert
 import bench_data
 import bench_decoder
@@ -15,4 +16,5 @@ if __name__ == "__main__":
     bench_train.main()
     bench_decoder.main()
     bench_metrics.main()
+    bench_closed_loop.main()
     gpu_step.main()

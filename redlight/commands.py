@@ -1,4 +1,4 @@
-"""The project's own verbs (argparse): data, calibrate, evaluate, sweep, report."""
+"""The project's own verbs (argparse): data, calibrate, evaluate, sweep, report, closed-loop."""
 
 from __future__ import annotations
 
@@ -153,6 +153,9 @@ def _sweep_parser(sub) -> None:
     sw.add_argument("--devices", type=int, help="devices per run (multi-GPU DDP)")
     sw.add_argument("--seeds", help="comma-separated seeds: adds a seed_everything axis to any sweep")
     sw.add_argument("--only", help="comma-separated run indices (used by SLURM array tasks)")
+    sw.add_argument("--closed-loop", type=int, default=None, metavar="N",
+                    help="after test, drive each run's best checkpoint through N test scenarios in closed loop "
+                         "(both the full loop and --lateral lane)")
     sw.add_argument("--slurm", action="store_true", help="write runs/<sweep>/sweep.sbatch instead of running")
     sw.add_argument("--slurm-gpus", type=int, default=1, help="GPUs per run per node under SLURM")
     sw.add_argument("--slurm-nodes", type=int, default=1, help="nodes per run under SLURM")
@@ -171,7 +174,7 @@ def _run_sweep(args) -> int:
 
     from redlight.sweep import dry_run, load_sweep, run_sweep, write_slurm
 
-    sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds))
+    sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds), closed_loop=args.closed_loop)
     if args.dry_run:
         dry_run(sweep, args.devices)
         return 0
@@ -201,9 +204,21 @@ def _run_report(args) -> int:
     return 0
 
 
-PARSERS = [_data_parser, _calibrate_parser, _evaluate_parser, _sweep_parser, _report_parser]
+def _closed_loop_parser(sub) -> None:
+    from redlight.closedloop.command import add_parser
+
+    add_parser(sub)
+
+
+def _run_closed_loop(args) -> int:
+    from redlight.closedloop.command import run
+
+    return run(args)
+
+
+PARSERS = [_data_parser, _calibrate_parser, _evaluate_parser, _sweep_parser, _report_parser, _closed_loop_parser]
 RUNNERS = {"data": _run_data, "calibrate": _run_calibrate, "evaluate": _run_evaluate, "sweep": _run_sweep,
-           "report": _run_report}
+           "report": _run_report, "closed-loop": _run_closed_loop}
 
 
 def build_parser() -> argparse.ArgumentParser:

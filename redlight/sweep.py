@@ -80,6 +80,29 @@ class Sweep:
     parameters: dict[str, list]
     runs: list[Run] = field(default_factory=list)
     seeds: list[int] | None = None
+    closed_loop: int | None = None
+    """Scenarios each run drives in closed loop after its test (``--closed-loop N``); None = no closed loop."""
+
+
+CLOSED_LOOP_MODES = (("policy", "closed_loop"), ("lane", "closed_loop_lane"))
+"""The closed-loop runs after test: (``--lateral`` mode, output folder in the run folder)."""
+
+
+def closed_loop_command(sweep: Sweep, run: Run, modes: list[str]) -> list[str]:
+    """``redlight closed-loop`` on the run's fit config and best checkpoint, on the test split, for the
+    ``--lateral`` modes still missing (one process; each mode writes its folder in the run folder)."""
+    ckpt = run.best_checkpoint if run.best_checkpoint.is_file() else run.last_checkpoint
+    return [sys.executable, "-m", "redlight", "closed-loop", "--config", str(run.folder / "config.yaml"),
+            "--ckpt_path", str(ckpt), "--split", "test", "--scenarios", str(sweep.closed_loop),
+            "--lateral", *modes, "--out", str(run.folder)]
+
+
+def run_complete(sweep: Sweep, run: Run) -> bool:
+    """Tested, and driven in closed loop when the sweep asks for it."""
+    if not run.finished:
+        return False
+    return sweep.closed_loop is None or all((run.folder / folder / "closed_loop.json").is_file()
+                                            for _, folder in CLOSED_LOOP_MODES)
 
 
 def _value_label(value) -> str:
@@ -115,8 +138,11 @@ def format_arg(key: str, value) -> str:
     return f"--{key}={text}"
 
 
-def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int] | None = None) -> Sweep:
-    """Parse and expand a sweep YAML. ``seeds`` adds (or replaces) a ``seed_everything`` axis."""
+def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int] | None = None,
+               closed_loop: int | None = None) -> Sweep:
+    """Parse and expand a sweep YAML. ``seeds`` adds (or replaces) a ``seed_everything`` axis; ``closed_loop``
+    (scenarios) adds the closed-loop stages after test. It is a flag, not a YAML key: W&B validates sweep
+    YAMLs against its schema, which allows no additional top-level keys."""
     path = Path(path)
     try:
         spec = yaml.safe_load(path.read_text())
@@ -143,8 +169,10 @@ def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int
     if seeds is not None:
         axes["seed_everything"] = list(seeds)
     name = str(spec.get("name") or path.stem)
+    if closed_loop is not None and closed_loop < 1:
+        raise SweepError(f"{path}: --closed-loop needs a positive number of scenarios, got {closed_loop}")
     sweep = Sweep(name=name, path=path, command=[str(c) for c in command], parameters=axes,
-                  seeds=list(seeds) if seeds is not None else None)
+                  seeds=list(seeds) if seeds is not None else None, closed_loop=closed_loop)
     root = Path(runs_root) / name
     keys = list(axes)
     seen = set()
@@ -237,9 +265,12 @@ def _run_stage(cmd: list[str], log: Path, env: dict, children: list) -> int:
 
 def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children: list, stopping,
                 num_nodes: int | None = None) -> str:
-    """Fit (resuming if possible), then test on the best checkpoint. Returns the final status."""
-    if run.finished:
+    """Fit (resuming if possible), then test on the best checkpoint, then (``sweep.closed_loop``) drive it in
+    closed loop. Returns the final status."""
+    if run_complete(sweep, run):
         return "finished"
+    if run.finished:
+        return _closed_loop_stages(sweep, run, env, children, stopping, [], [])
     run.folder.mkdir(parents=True, exist_ok=True)
     fit_cmd = stage_command(sweep, run, "fit", devices, num_nodes)
     _write_status(run, "running", fit_command=fit_cmd)
@@ -258,7 +289,25 @@ def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children
     if code != 0 or not run.finished:
         _write_status(run, "failed", stage="test", returncode=code, log=str(run.folder / "test.log"))
         return "failed"
-    _write_status(run, "finished", fit_command=fit_cmd, test_command=test_cmd)
+    return _closed_loop_stages(sweep, run, env, children, stopping, fit_cmd, test_cmd)
+
+
+def _closed_loop_stages(sweep: Sweep, run: Run, env: dict, children: list, stopping, fit_cmd, test_cmd) -> str:
+    missing = [lateral for lateral, folder in CLOSED_LOOP_MODES if sweep.closed_loop
+               and not (run.folder / folder / "closed_loop.json").is_file()]
+    extra = {}
+    if missing:
+        cmd = closed_loop_command(sweep, run, missing)
+        extra["closed_loop_command"] = cmd
+        stage_env = {**env, **run_environment(sweep, run, "closed-loop")}
+        code = _run_stage(cmd, run.folder / "closed_loop.log", stage_env, children)
+        if stopping():
+            _write_status(run, "interrupted")
+            return "interrupted"
+        if code != 0:
+            _write_status(run, "failed", stage="closed-loop", returncode=code, log=str(run.folder / "closed_loop.log"))
+            return "failed"
+    _write_status(run, "finished", **({"fit_command": fit_cmd, "test_command": test_cmd} if fit_cmd else {}), **extra)
     return "finished"
 
 
@@ -290,9 +339,9 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     results: dict[str, str] = {}
     try:
-        pending = [r for r in runs if not r.finished]
+        pending = [r for r in runs if not run_complete(sweep, r)]
         for r in runs:
-            if r.finished:
+            if run_complete(sweep, r):
                 results[r.name] = "finished"
                 print(f"[skip] {r.name}: finished", file=out, flush=True)
         active: list = []
@@ -347,6 +396,8 @@ def dry_run(sweep: Sweep, devices: int | None = None, out=sys.stdout) -> None:
         for stage in ("fit", "test"):
             env = " ".join(f"{k}={shlex.quote(v)}" for k, v in run_environment(sweep, run, stage).items())
             print(f"{env} {shlex.join(stage_command(sweep, run, stage, devices))}", file=out)
+        if sweep.closed_loop:
+            print(shlex.join(closed_loop_command(sweep, run, [m for m, _ in CLOSED_LOOP_MODES])), file=out)
 
 
 def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 1, time_limit: str = "24:00:00",
@@ -366,6 +417,8 @@ def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 
            str(sweep.runs[0].folder.parent.parent), "--only", "${SLURM_ARRAY_TASK_ID}"]
     if sweep.seeds is not None:  # the array spans the seeded grid: each task must expand the same one
         cmd += ["--seeds", ",".join(str(s) for s in sweep.seeds)]
+    if sweep.closed_loop:
+        cmd += ["--closed-loop", str(sweep.closed_loop)]
     if devices:
         cmd += ["--devices", str(devices)]
     if nodes > 1:

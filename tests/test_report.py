@@ -93,3 +93,23 @@ def test_paper_only_sweeps_have_no_weighter_table(tmp_path):
     fake_run(tmp_path, "baseline-seed0", [], False)
     fake_run(tmp_path, "full-seed0", ["dccl", "accl"], True)
     assert "Weighter study" not in build_report(tmp_path)[2]
+
+
+def test_closed_loop_section_table_figure_strip_and_seed_spread(tmp_path):
+    from redlight.closedloop import ConstantVelocityPolicy, ExpertReplayPolicy, Scenario, run_closed_loop
+    from redlight.data.synthetic.world import WorldConfig, simulate_sequence
+
+    world = WorldConfig()
+    cases = [Scenario(f"synth-0-{i:06d}", 0, i, simulate_sequence(0, i, world), world) for i in range(8)]
+    for name, policy in (("full-seed0", ExpertReplayPolicy()), ("full-seed1", ConstantVelocityPolicy()),
+                         ("baseline-seed0", ConstantVelocityPolicy())):
+        fake_run(tmp_path, name, ["dccl", "accl"] if name.startswith("full") else [], name.startswith("full"))
+        run_closed_loop(policy, cases).save(tmp_path / name / "closed_loop")
+    _, page, text = build_report(tmp_path)
+    assert "## Closed loop (full closed loop" in text and "closed_loop_lane" not in text
+    row = next(line for line in text.splitlines() if line.startswith("| red-light violations / red approach |"))
+    assert row.count("(") >= 3  # a value with its n per run
+    assert "| open loop: red-light overshoot | " in text
+    assert any(line.startswith("| driving score |") and "±" in line for line in text.splitlines())
+    assert (tmp_path / "report" / "closed_loop_violations.png").is_file()
+    assert (tmp_path / "report" / "closed_loop_strip_full-seed0.png").is_file()

@@ -160,3 +160,41 @@ def test_failed_runs_are_listed_and_the_sweep_exits_non_zero(tiny_dataset, tmp_p
     result = subprocess.run(sweep_cmd(path, tmp_path / "runs"), capture_output=True, text=True, timeout=300)
     assert result.returncode == 1
     assert "failed runs:" in result.stdout and "fit.log" in result.stdout
+
+
+CLOSED_LOOP_STUB = """import json, os, sys
+args = sys.argv[1:]
+root = args[args.index("--out") + 1]
+modes = args[args.index("--lateral") + 1 : args.index("--out")]
+with open(os.path.join(root, "stages.log"), "a") as fh:
+    fh.write("closed-loop " + " ".join(modes) + " " + args[args.index("--scenarios") + 1] + "\\n")
+for mode in modes:
+    out = os.path.join(root, {"policy": "closed_loop", "lane": "closed_loop_lane"}[mode])
+    os.makedirs(out, exist_ok=True)
+    json.dump({"summary": {}}, open(os.path.join(out, "closed_loop.json"), "w"))
+"""
+
+
+def test_closed_loop_runs_after_test_in_both_modes_and_resumes(tmp_path, monkeypatch):
+    import redlight.sweep as sweep_module
+
+    script = tmp_path / "cl_stub.py"
+    script.write_text(CLOSED_LOOP_STUB)
+    real = sweep_module.closed_loop_command
+    monkeypatch.setattr(sweep_module, "closed_loop_command",
+                        lambda sweep, run, modes: [sys.executable, str(script), *real(sweep, run, modes)[4:]])
+    path, runs = stub_sweep(tmp_path), tmp_path / "runs"
+    sweep = load_sweep(path, runs, closed_loop=7)
+    assert sweep_module.run_sweep(sweep, out=open(os.devnull, "w")) == 0
+    seed0 = runs / "stub" / "seed0"
+    assert (seed0 / "stages.log").read_text().split("\n")[:-1] == ["fit", "test", "closed-loop policy lane 7"]
+    assert (seed0 / "closed_loop_lane" / "closed_loop.json").is_file()
+    # A run tested before closed loop was asked for (or interrupted in it) only drives what is missing.
+    (seed0 / "closed_loop_lane" / "closed_loop.json").unlink()
+    assert sweep_module.run_sweep(load_sweep(path, runs, closed_loop=7), out=open(os.devnull, "w")) == 0
+    assert (seed0 / "stages.log").read_text().split("\n")[-2] == "closed-loop lane 7"
+    assert (seed0 / "stages.log").read_text().count("fit") == 1
+    # Without --closed-loop a tested run is finished.
+    assert sweep_module.run_complete(load_sweep(path, runs), sweep.runs[0])
+    with pytest.raises(sweep_module.SweepError, match="closed-loop"):
+        load_sweep(path, runs, closed_loop=0)

@@ -112,3 +112,16 @@ def paired_bootstrap(
         out[spec.key] = {"delta": float(point[k]), "low": float(low[k]), "high": float(high[k]),
                          "p_b_better": share}
     return out
+
+
+def ratio_intervals(sums: Tensor, counts: Tensor, cfg: BootstrapConfig = BootstrapConfig()):
+    """Ratios of sums Σ_g S_g / Σ_g C_g with sequence-bootstrap CIs, from per-group sums ``sums`` (G, M) and
+    denominators ``counts`` (G, M) (one row per sequence). Returns (point, low, high), each (M,) float64;
+    NaN where the denominator is 0."""
+    sums, counts = sums.double().cpu(), counts.double().cpu()
+    if sums.shape[0] == 0:
+        nan = torch.full((sums.shape[1],), float("nan"), dtype=torch.float64)
+        return nan, nan.clone(), nan.clone()
+    point = _estimates(torch.ones(1, sums.shape[0], dtype=torch.float64), sums, counts)[0]
+    low, high = _quantiles(_estimates(_resample_counts(sums.shape[0], cfg), sums, counts), cfg.level)
+    return point, low, high

@@ -1,7 +1,8 @@
 """``redlight report runs/<sweep>``: ``report/report.md`` and one self-contained ``report/report.html``.
 
 Everything comes from the run folders: ``metrics.json`` (test on the best checkpoint, with CIs),
-``config.yaml`` (the resolved LightningCLI config) and ``qualitative.npz`` (overlay frames).
+``config.yaml`` (the resolved LightningCLI config), ``qualitative.npz`` (overlay frames) and, when the runs
+were driven in closed loop, ``closed_loop*/closed_loop.json`` and their traces.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from redlight.errors import InputNotFoundError
 from redlight.metrics.functional.coverage import FRACTIONS, GROUPS
 from redlight.metrics.functional.displacement import BUCKETS
 from redlight.report import figures
+from redlight.report.closed_loop import closed_loop_section
 from redlight.report.tables import (
     AUX_ROWS,
     DISPLACEMENT_ROWS,
@@ -184,6 +186,7 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
                                     columns, labels))
         md += _across_seeds(done)
         md += _figures(done, base, out)
+        md += closed_loop_section(done, out)
     text = "\n".join(md) + "\n"
     md_path = out / "report.md"
     atomic_write_bytes(md_path, text.encode())

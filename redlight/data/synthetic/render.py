@@ -144,18 +144,30 @@ def lamp_in_view(seq: Sequence, t: int, index: int, config: WorldConfig) -> bool
 
 
 def render_frame(seq: Sequence, t: int, config: WorldConfig, swap: int | None = None) -> np.ndarray:
-    """Render the ego camera at step t. Returns (3, H, W) uint8.
+    """Render the ego camera at step t of the log. Returns (3, H, W) uint8.
 
     Args:
         swap: index of an intersection whose light is drawn with its colour swapped (``SWAPPED``).
+    """
+    s_ego = seq.ego_s[t]
+    origin, heading, _ = seq.road.at(s_ego)
+    others = [other_s[t] for other_s, valid in zip(seq.others_s, seq.others_valid) if valid[t]]
+    return render_view(seq, config, t * DT, s_ego, origin, heading, others, swap)
+
+
+def render_view(seq: Sequence, config: WorldConfig, time_s: float, s_ego: float, origin: np.ndarray,
+                heading: float, others: list[float], swap: int | None = None) -> np.ndarray:
+    """Render the ego camera from any pose: world position ``origin`` (2,) m and ``heading`` rad, which
+    projects onto the road at arc length ``s_ego`` (m), at time ``time_s`` (s, the lights' phases), with
+    other vehicles at arc lengths ``others`` (m, their fronts, on the centreline). Returns (3, H, W) uint8.
+
+    ``render_frame`` is this at the logged pose; the closed loop calls it at the ego's driven pose.
     """
     height, width = config.image_height, config.image_width
     f, cx, cy, horizon, forward, lateral = _camera(height, width)
     min_lamp_px = max(1, width // 64)
     img = np.empty((height, width, 3), np.uint8)
     img[:horizon] = SKY
-    s_ego = seq.ego_s[t]
-    origin, heading, _ = seq.road.at(s_ego)
 
     centre_s = s_ego + np.arange(-5.0, 130.0, 1.0)
     centre = _to_ego(seq.road.at(centre_s)[0], origin, heading)
@@ -170,7 +182,7 @@ def render_frame(seq: Sequence, t: int, config: WorldConfig, swap: int | None = 
     ground[np.abs(np.abs(off) - ROAD_HALF_WIDTH_M) < 0.15] = PAINT
 
     gx = np.broadcast_to(forward[:, None], lateral.shape)
-    time = t * DT
+    time = time_s
     lights = []
     for index, inter in enumerate(seq.intersections):
         to_line = inter.s_line - s_ego
@@ -199,10 +211,8 @@ def render_frame(seq: Sequence, t: int, config: WorldConfig, swap: int | None = 
                 lights.append((cross, cross_phase))
     img[horizon:] = ground
 
-    for other_s, valid in zip(seq.others_s, seq.others_valid):
-        if not valid[t]:
-            continue
-        p = _to_ego(seq.road.at(other_s[t])[0][None], origin, heading)[0]
+    for other_s in others:
+        p = _to_ego(seq.road.at(other_s)[0][None], origin, heading)[0]
         if not 2.0 < p[0] < 110.0:
             continue
         u0, v0 = _project(p[0], p[1] + 0.9, 1.5, f, cx, cy)

@@ -37,6 +37,9 @@ IMAGE_STRIDE = 4
 PHASE_GREEN, PHASE_AMBER, PHASE_RED = 0, 1, 2
 """A signal's phases. ``tl_state`` maps amber to red (the adapter's CAUTION -> red)."""
 PHASE_TO_TL = {PHASE_GREEN: TL_GREEN, PHASE_AMBER: TL_RED, PHASE_RED: TL_RED}
+VEHICLE_LENGTH_M = 4.5
+"""Every vehicle's length; arc lengths locate vehicle fronts, so a bumper gap is ``s_lead - s - 4.5``."""
+VEHICLE_WIDTH_M = 1.8
 VISIBILITY_RANGE_M = 60.0
 """The lamp-visibility figure counts frames whose resolved ego-relevant light is at most this far (m)."""
 
@@ -200,8 +203,27 @@ class Driver:
 
 
 @dataclass
+class AgentSpec:
+    """How one other vehicle of a sequence behaves, so the closed loop can drive it again around a different
+    ego. ``kind`` "idm": a ``LongitudinalController`` driver starting at ``s0`` (m) with ``v0`` (m/s) at step
+    0. ``kind`` "cut_in": appears at step ``appear_step`` ``gap`` metres (bumper gap) ahead of the ego,
+    ``dv`` m/s slower than the ego (at least 2 m/s), and keeps that speed (in closed loop: the gap ahead of
+    the driven ego, at the logged speed)."""
+
+    kind: str
+    driver: Driver | None = None
+    s0: float = 0.0
+    v0: float = 0.0
+    hard_brake: tuple[int, int, float] | None = None
+    appear_step: int = 0
+    gap: float = 0.0
+    dv: float = 0.0
+
+
+@dataclass
 class Sequence:
-    """A simulated sequence: the road, its intersections, and arc length/speed/accel of ego and others."""
+    """A simulated sequence: the road, its intersections, and arc length/speed/accel of ego and others
+    (``agents[i]`` says how ``others_s[i]`` was made; ``ego_driver`` is the expert's driver)."""
 
     road: Road
     intersections: list[Intersection]
@@ -210,6 +232,8 @@ class Sequence:
     ego_a: np.ndarray
     others_s: list[np.ndarray]
     others_valid: list[np.ndarray]
+    agents: list[AgentSpec] = field(default_factory=list)
+    ego_driver: Driver | None = None
 
 
 def _road_curvature(rng: np.random.Generator, length: float, ds: float = 0.5) -> np.ndarray:
@@ -239,6 +263,65 @@ def _idm(v: float, v_des: float, gap: float, dv: float, d: Driver) -> float:
     return d.a_max * (1.0 - (v / max(v_des, 0.1)) ** 4 - (s_star / max(gap, 0.1)) ** 2)
 
 
+class LongitudinalController:
+    """The world's driver for one vehicle: IDM towards the desired speed, stop/go decisions at each light
+    (kept from step to step: that is its state), a reaction delay at green, and an optional forced hard brake.
+
+    The world's expert and lead vehicles are integrated with it (``_simulate_agent``), and the closed loop
+    (``redlight.closedloop``) drives its lead vehicles with it, one step at a time.
+    """
+
+    def __init__(self, road: Road, lights: list[Intersection], driver: Driver,
+                 hard_brake: tuple[int, int, float] | None = None):
+        self.road, self.lights, self.driver, self.hard_brake = road, lights, driver, hard_brake
+        self.going: set[int] = set()  # red lights the vehicle was too close to stop for: it crosses
+        self.stopping: set[int] = set()  # red lights the vehicle decided to stop at: it keeps stopping
+
+    def accel(self, t: int, s: float, v: float, leaders: list[tuple[float, float]]) -> float:
+        """Acceleration (m/s²) at step t for a vehicle at arc length s (m, its front) and speed v (m/s).
+
+        Args:
+            leaders: (bumper gap in m, speed in m/s) of each vehicle ahead that is present at step t; a speed
+                of None (unknown) keeps the speed of the previous candidate obstacle.
+        """
+        driver, time = self.driver, t * DT
+        v_des = min(self.road.speed_limit * driver.speed_factor,
+                    self.road.curve_speed(s, driver.a_lat, driver.b_comf))
+        gap, lead_v = 1e9, v_des
+        for idx, inter in enumerate(self.lights):
+            to_line = inter.s_line - s
+            if to_line < -0.5 or to_line > 150.0:
+                continue
+            phase = inter.phase(time)
+            if phase is not None and phase != PHASE_GREEN:
+                if idx not in self.going and idx not in self.stopping:
+                    required = v * v / (2.0 * max(to_line - 1.0, 0.1))
+                    # Amber: stop only when it is comfortable; red: stop unless it is physically too late.
+                    limit = driver.b_comf if phase == PHASE_AMBER else 3.2
+                    too_late = (to_line < 0.5 and v > 1.0) or (required > limit and v > 3.0)
+                    (self.going if too_late else self.stopping).add(idx)
+                if idx in self.stopping and to_line < gap:
+                    gap, lead_v = to_line, 0.0
+            elif idx in self.stopping and inter.phase(time - driver.reaction_s) != PHASE_GREEN:
+                # Green, but the driver has not reacted yet: it keeps holding (or stopping) at the line.
+                if to_line < gap:
+                    gap, lead_v = to_line, 0.0
+            else:
+                self.going.discard(idx)
+                self.stopping.discard(idx)
+            break
+        for lead_gap, speed in leaders:
+            if 0.0 < lead_gap < gap:
+                gap, lead_v = lead_gap, lead_v if speed is None else speed
+        a = _idm(v, v_des, gap, v - lead_v, driver)
+        if self.hard_brake is not None and self.hard_brake[0] <= t < self.hard_brake[1]:
+            a = self.hard_brake[2]
+        a = float(np.clip(a, -8.0, driver.a_max))
+        if v + a * DT < 0.0:
+            a = -v / DT
+        return a
+
+
 def _simulate_agent(
     road: Road,
     lights: list[Intersection],
@@ -249,48 +332,21 @@ def _simulate_agent(
     leaders: list[tuple[np.ndarray, np.ndarray]],
     hard_brake: tuple[int, int, float] | None = None,
 ):
-    """Integrate one vehicle along the road. Returns arc length, speed and accel per step, shape (steps,)."""
+    """Integrate one vehicle along the road. Returns arc length, speed and accel per step, shape (steps,).
+
+    A leader's speed is its logged forward difference (the world knows the whole log; on the last step there
+    is none, and the controller keeps the previous candidate's)."""
     s_arr, v_arr, a_arr = np.zeros(steps), np.zeros(steps), np.zeros(steps)
+    controller = LongitudinalController(road, lights, driver, hard_brake)
     s, v = s_init, v_init
-    going: set[int] = set()  # red lights the agent was too close to stop for: it crosses
-    stopping: set[int] = set()  # red lights the agent decided to stop at: it keeps stopping
     for t in range(steps):
-        time = t * DT
-        v_des = min(road.speed_limit * driver.speed_factor, road.curve_speed(s, driver.a_lat, driver.b_comf))
-        gap, lead_v = 1e9, v_des
-        for idx, inter in enumerate(lights):
-            to_line = inter.s_line - s
-            if to_line < -0.5 or to_line > 150.0:
-                continue
-            phase = inter.phase(time)
-            if phase is not None and phase != PHASE_GREEN:
-                if idx not in going and idx not in stopping:
-                    required = v * v / (2.0 * max(to_line - 1.0, 0.1))
-                    # Amber: stop only when it is comfortable; red: stop unless it is physically too late.
-                    limit = driver.b_comf if phase == PHASE_AMBER else 3.2
-                    too_late = (to_line < 0.5 and v > 1.0) or (required > limit and v > 3.0)
-                    (going if too_late else stopping).add(idx)
-                if idx in stopping and to_line < gap:
-                    gap, lead_v = to_line, 0.0
-            elif idx in stopping and inter.phase(time - driver.reaction_s) != PHASE_GREEN:
-                # Green, but the driver has not reacted yet: it keeps holding (or stopping) at the line.
-                if to_line < gap:
-                    gap, lead_v = to_line, 0.0
-            else:
-                going.discard(idx)
-                stopping.discard(idx)
-            break
+        ahead = []
         for lead_s, lead_valid in leaders:
-            if lead_valid[t] and 0.0 < lead_s[t] - s - 4.5 < gap:
-                gap = lead_s[t] - s - 4.5
+            if lead_valid[t]:
                 nxt = min(t + 1, steps - 1)
-                lead_v = (lead_s[nxt] - lead_s[t]) / DT if nxt > t else lead_v
-        a = _idm(v, v_des, gap, v - lead_v, driver)
-        if hard_brake is not None and hard_brake[0] <= t < hard_brake[1]:
-            a = hard_brake[2]
-        a = float(np.clip(a, -8.0, driver.a_max))
-        if v + a * DT < 0.0:
-            a = -v / DT
+                ahead.append((lead_s[t] - s - VEHICLE_LENGTH_M,
+                              (lead_s[nxt] - lead_s[t]) / DT if nxt > t else None))
+        a = controller.accel(t, s, v, ahead)
         s_arr[t], v_arr[t], a_arr[t] = s, v, a
         v_next = v + a * DT
         s += 0.5 * (v + v_next) * DT
@@ -361,15 +417,17 @@ def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
     v_init = 0.0 if start_at_red else speed_limit * rng.uniform(0.5, 1.0)
 
     leaders: list[tuple[np.ndarray, np.ndarray]] = []
+    agents: list[AgentSpec] = []
     if rng.random() < config.lead_fraction and not start_at_red:
         brake = None
         if rng.random() < config.lead_hard_brake_prob:
             t_b = int(rng.integers(20, steps - 40))
             brake = (t_b, t_b + int(rng.integers(8, 20)), -rng.uniform(5.0, 7.0))
         lead_driver = _driver(rng, config.sporty_driver_fraction, config.reaction_range_s)
-        lead_s, _, _ = _simulate_agent(road, intersections, s_ego0 + rng.uniform(18.0, 45.0), v_init, lead_driver,
-                                       steps, [], brake)
+        lead_s0 = s_ego0 + rng.uniform(18.0, 45.0)
+        lead_s, _, _ = _simulate_agent(road, intersections, lead_s0, v_init, lead_driver, steps, [], brake)
         leaders.append((lead_s, np.ones(steps, dtype=bool)))
+        agents.append(AgentSpec("idm", driver=lead_driver, s0=lead_s0, v0=v_init, hard_brake=brake))
     cut_in = None
     if rng.random() < config.cut_in_prob and not start_at_red:
         cut_in = (int(rng.integers(25, steps - 50)), rng.uniform(6.0, 12.0), rng.uniform(1.5, 4.0))
@@ -386,6 +444,7 @@ def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
         cut_s[t_c:] = pre_s[t_c] + gap + 4.5 + v_c * DT * np.arange(steps - t_c)
         cut_valid[t_c:] = True
         leaders.append((cut_s, cut_valid))
+        agents.append(AgentSpec("cut_in", appear_step=t_c, gap=gap, dv=dv))
         ego_s, ego_v, ego_a = _simulate_agent(road, intersections, s_ego0, v_init, ego_driver, steps, leaders)
     return Sequence(
         road=road,
@@ -395,6 +454,8 @@ def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
         ego_a=ego_a,
         others_s=[s for s, _ in leaders],
         others_valid=[v for _, v in leaders],
+        agents=agents,
+        ego_driver=ego_driver,
     )
 
 
@@ -429,19 +490,28 @@ def stop_line_segments(seq: Sequence, inter: Intersection, rng: np.random.Genera
 
 def perceive(seq: Sequence, t: int, rng: np.random.Generator, config: WorldConfig):
     """Perception outputs at step t: lights (state, relevance) and road lines in the ego frame, with noise."""
-    s_ego = seq.ego_s[t]
-    origin, heading, _ = seq.road.at(s_ego)
+    origin, heading, _ = seq.road.at(seq.ego_s[t])
+    return perceive_at(seq, float(seq.ego_s[t]), origin, heading, t * DT, rng, config)
+
+
+def perceive_at(seq: Sequence, s_ego: float, origin: np.ndarray, heading: float, time_s: float,
+                rng: np.random.Generator | None, config: WorldConfig):
+    """Perception outputs for an ego anywhere: at arc length ``s_ego`` (m, where it projects onto the road),
+    world pose ``origin`` (2,) m and ``heading`` rad, at ``time_s`` seconds. ``rng`` None = noise-free.
+
+    Returns (lights, lines) as ``perceive``; distances to lights are along the road, lines in the ego frame.
+    """
     lights: list[LightObservation] = []
     lines: list[RoadLine] = []
     for inter in seq.intersections:
         to_line = inter.s_line - s_ego
         if -3.0 <= to_line <= config.light_range_m:
-            state = inter.state(t * DT)
-            if state != TL_NONE and rng.random() < config.color_flip_prob:
+            state = inter.state(time_s)
+            if state != TL_NONE and rng is not None and rng.random() < config.color_flip_prob:
                 state = TL_RED if state == TL_GREEN else TL_GREEN
             lights.append(LightObservation(state=state, ego_relevant=True, distance=to_line))
             if inter.cross_light:
-                lights.append(LightObservation(state=inter.cross_state(t * DT), ego_relevant=False, distance=to_line))
+                lights.append(LightObservation(state=inter.cross_state(time_s), ego_relevant=False, distance=to_line))
         if -10.0 <= to_line <= config.line_range_m:
             for line in stop_line_segments(seq, inter, rng, config):
                 lines.append(RoadLine(_to_ego(line.points, origin, heading), line.kind))

@@ -1,0 +1,239 @@
+"""The closed loop: scenarios stepped together at 10 Hz, the policy called every ``replan_s`` on a batch of
+observations from the driven poses, the tracker following its plans in between, and each drive scored.
+
+Deterministic: the world, the other vehicles and the tracker have no randomness (perception noise, when
+asked for, is seeded by scenario and step), so a deterministic policy gives the same bytes on every run.
+A plan with NaN or inf, a drive off the road or a collision ends that scenario with the failure recorded;
+the run itself never stops for them.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from redlight.atomic import atomic_write_bytes, atomic_write_json
+from redlight.closedloop.config import ClosedLoopConfig
+from redlight.closedloop.drive import ENDED_OK, Drive
+from redlight.closedloop.metrics import DriveTrace, drive_metrics, summarize_drives
+from redlight.closedloop.observation import build_batch, plan_to_world
+from redlight.closedloop.scenario import Scenario
+from redlight.closedloop.tracker import (
+    integrate,
+    lateral_command,
+    longitudinal_command,
+    lookahead,
+    plan_profile,
+    pursuit,
+)
+from redlight.data.synthetic.world import VEHICLE_LENGTH_M
+from redlight.errors import ConfigError
+from redlight.kinematics import DT
+from redlight.metrics.results import json_safe
+
+Policy = Callable[[dict], object]
+
+
+@dataclass
+class ClosedLoopResult:
+    """Per-scenario rows (events and metrics), the aggregate with CIs, and the drives' traces.
+
+    ``traces[scenario_id]`` holds the driven state per step (``step``, ``xy``, ``heading``, ``v``, ``a``,
+    ``s``, ``offset``, ``others_s``) and the policy's ``p_red`` at each replan (NaN without an AUX head).
+    """
+
+    scenarios: list[dict]
+    summary: dict
+    traces: dict[str, dict[str, np.ndarray]]
+    sim_seconds: float
+    wall_seconds: float
+    config: dict = field(default_factory=dict)
+    frames: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    world: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        """Everything but the traces, as strict JSON (NaN -> null)."""
+        return json_safe({"summary": self.summary, "scenarios": self.scenarios, "sim_seconds": self.sim_seconds,
+                          "wall_seconds": self.wall_seconds, "config": self.config, "world": self.world})
+
+    def save(self, out: str | Path) -> Path:
+        """Write ``closed_loop.json`` and ``closed_loop_traces.npz`` into ``out`` (atomically); return the JSON."""
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / "closed_loop.json", self.to_json())
+        arrays = {f"{sid}/{k}": v for sid, tr in self.traces.items() for k, v in tr.items()}
+        for sid, frames in self.frames.items():
+            for step, frame in frames.items():
+                arrays[f"{sid}/frame_{step:03d}"] = frame
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        atomic_write_bytes(out / "closed_loop_traces.npz", buf.getvalue())
+        return out / "closed_loop.json"
+
+
+def _plan_array(out, rows: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The policy's plan as float64 (rows, K, 2) and its red probability (rows,) if it has one."""
+    p_red = None
+    if isinstance(out, dict):
+        if "future_delta" not in out:
+            raise ConfigError("closed loop: the policy returned a dict without 'future_delta'")
+        logit = out.get("tl_color_logit")
+        if logit is not None:
+            logit = torch.as_tensor(logit).float()
+            p_red = torch.sigmoid(logit.reshape(rows, -1)[:, -1]).numpy() if logit.numel() == rows else \
+                torch.softmax(logit.reshape(rows, -1), dim=-1)[:, -1].numpy()
+        out = out["future_delta"]
+    plan = torch.as_tensor(out).detach().double().cpu().numpy() if not isinstance(out, np.ndarray) else out
+    plan = np.asarray(plan, dtype=np.float64)
+    if plan.ndim != 3 or plan.shape[0] != rows or plan.shape[2] != 2 or plan.shape[1] < 2:
+        raise ConfigError(f"closed loop: the policy returned a plan of shape {plan.shape}; expected "
+                          f"({rows}, K >= 2, 2) per-step ego-frame displacements (m)")
+    return plan, p_red
+
+
+def _collided(drive: Drive, t: int, lateral_limit: float) -> bool:
+    s, off = drive.s[t], drive.offset[t]
+    for other in drive.others_s[:, t]:
+        if not np.isnan(other) and s > other - VEHICLE_LENGTH_M and s - VEHICLE_LENGTH_M < other \
+                and abs(off) < lateral_limit:
+            return True
+    return False
+
+
+def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig, with_images: bool,
+               keep_frames: set[str]):
+    end_default = min(len(sc.seq.ego_s) for sc in scenarios) - 1
+    end = end_default if cfg.end_step is None else cfg.end_step
+    drives = [Drive(sc, cfg.start_step, min(end, len(sc.seq.ego_s) - 1), with_images) for sc in scenarios]
+    replan_every = max(1, int(round(cfg.replan_s / DT)))
+    b = len(drives)
+    k_max = 1
+    points = np.zeros((b, 2, 2))
+    arc = np.zeros((b, 2))
+    speed = np.zeros((b, 2))
+    travelled = np.zeros(b)
+    p_red = {d.scenario.scenario_id: [] for d in drives}
+    noise_seed = cfg.bootstrap.seed if cfg.perception_noise else None
+    for t in range(cfg.start_step, max(d.end_step for d in drives)):
+        active = [i for i, d in enumerate(drives) if d.active and d.last_step == t]
+        if not active:
+            break
+        tau = (t - cfg.start_step) % replan_every
+        if tau == 0:
+            batch = build_batch([drives[i] for i in active], t, with_images, noise_seed)
+            plan, red = _plan_array(policy(batch), len(active))
+            world = plan_to_world(np.nan_to_num(plan), batch["closed_loop"]["pose"])
+            if plan.shape[1] + 1 != k_max + 1:
+                k_max = plan.shape[1]
+                points, arc, speed = (np.zeros((b, k_max + 1, 2)), np.zeros((b, k_max + 1)),
+                                      np.zeros((b, k_max + 1)))
+            arc_new, speed_new = plan_profile(world)
+            for row, i in enumerate(active):
+                drive = drives[i]
+                p_red[drive.scenario.scenario_id].append((t, np.nan if red is None else float(red[row])))
+                if not np.isfinite(plan[row]).all():
+                    drive.finish(t, "invalid_plan")
+                    continue
+                points[i], arc[i], speed[i], travelled[i] = world[row], arc_new[row], speed_new[row], 0.0
+            active = [i for i in active if drives[i].active]
+            if not active:
+                continue
+        idx = np.array(active)
+        xy = np.stack([drives[i].xy[t] for i in active])
+        heading = np.array([drives[i].heading[t] for i in active])
+        v = np.array([drives[i].v[t] for i in active])
+        a_prev = np.array([drives[i].a[t - 1] for i in active])
+        a = longitudinal_command(cfg.tracker, v, a_prev, travelled[idx], arc[idx], speed[idx], tau)
+        if cfg.lateral == "lane":
+            ahead = lookahead(cfg.tracker, v)
+            target = np.stack([drives[i].seq.road.at(drives[i].s[t] + ahead[row])[0] for row, i in enumerate(active)])
+            kappa = pursuit(cfg.tracker, xy, heading, v, target)
+        else:
+            kappa = lateral_command(cfg.tracker, xy, heading, v, points[idx], arc[idx])
+        xy_next, heading_next, v_next = integrate(xy, heading, v, a, kappa)
+        travelled[idx] += 0.5 * (v + v_next) * DT
+        for row, i in enumerate(active):
+            drive = drives[i]
+            drive.record(t + 1, xy_next[row], float(heading_next[row]), float(v_next[row]), float(a[row]),
+                         float(kappa[row]))
+            drive.step_others(t)
+            if abs(drive.offset[t + 1]) > cfg.metrics.off_road_m:
+                drive.finish(t + 1, "off_road")
+            elif _collided(drive, t + 1, cfg.metrics.collision_lateral_m):
+                drive.finish(t + 1, "collision")
+            elif drive.s[t + 1] > len(drive.seq.road.kappa) * drive.seq.road.ds - 30.0:
+                drive.finish(t + 1, "end_of_road")
+    rows, traces, frames = [], {}, {}
+    for drive in drives:
+        rows.append(_score(drive, cfg, p_red[drive.scenario.scenario_id], traces))
+        if drive.scenario.scenario_id in keep_frames and with_images:
+            frames[drive.scenario.scenario_id] = dict(sorted(drive.frames.items()))
+    return rows, traces, frames
+
+
+def _score(drive: Drive, cfg: ClosedLoopConfig, p_red: list, traces: dict) -> dict:
+    seq, lo, hi = drive.seq, drive.start, drive.last_step
+    span = slice(lo, hi + 1)
+    trace = DriveTrace(
+        s=drive.s[span], offset=drive.offset[span], v=drive.v[span], a=drive.a[span], kappa=drive.kappa[span],
+        others_s=drive.others_s[:, span], others_v=drive.others_v[:, span],
+        expert_s=seq.ego_s[lo : (cfg.end_step or len(seq.ego_s) - 1) + 1],
+        expert_v=seq.ego_v[lo : (cfg.end_step or len(seq.ego_s) - 1) + 1],
+        start=lo, lights=seq.intersections, failure=drive.failure, collided=drive.failure == "collision",
+    )
+    metrics = drive_metrics(trace, cfg.metrics)
+    sid = drive.scenario.scenario_id
+    traces[sid] = {"step": np.arange(lo, hi + 1), "xy": drive.xy[span], "heading": drive.heading[span],
+                   "v": drive.v[span], "a": drive.a[span], "s": drive.s[span], "offset": drive.offset[span],
+                   "others_s": drive.others_s[:, span],
+                   "replan_step": np.array([p[0] for p in p_red], dtype=np.int64),
+                   "p_red": np.array([p[1] for p in p_red], dtype=np.float64)}
+    events = metrics.pop("events")
+    return {"scenario_id": sid, "ended": drive.failure or ENDED_OK, "sim_seconds": (hi - lo) * DT,
+            **events, "metrics": {k: list(v) for k, v in metrics.items()}}
+
+
+def policy_needs_images(policy: Policy, scenarios: list[Scenario]) -> bool:
+    """Whether frames must be rendered: the policy's ``needs_images`` attribute if it has one, else whether
+    the world renders a camera."""
+    renders = all(sc.world.render_images for sc in scenarios)
+    return bool(getattr(policy, "needs_images", renders)) and renders
+
+
+def run_closed_loop(policy: Policy, scenarios: list[Scenario], config: ClosedLoopConfig = ClosedLoopConfig(),  # noqa: B008
+                    keep_frames: int = 1) -> ClosedLoopResult:
+    """Drive ``policy`` through ``scenarios`` (in batches of ``config.batch_size``) and score every drive.
+
+    Args:
+        policy: any callable ``policy(batch) -> plan`` (see ``redlight.closedloop.policies``).
+        keep_frames: keep the camera frames of this many scenarios (the first ones with a red approach, for
+            the report's strip).
+    """
+    if not scenarios:
+        raise ConfigError("closed loop: no scenarios to run")
+    with_images = policy_needs_images(policy, scenarios)
+    wall = time.perf_counter()
+    rows, traces, frames = [], {}, {}
+    for lo in range(0, len(scenarios), config.batch_size):
+        chunk = scenarios[lo : lo + config.batch_size]
+        wanted = {sc.scenario_id for sc in chunk} if len(frames) < keep_frames else set()
+        r, tr, fr = _run_batch(policy, chunk, config, with_images, wanted)
+        rows += r
+        traces.update(tr)
+        for row in r:
+            sid = row["scenario_id"]
+            if sid in fr and len(frames) < keep_frames and row["red_approaches"] > 0:
+                frames[sid] = fr[sid]
+    summary = summarize_drives([{k: tuple(v) for k, v in row["metrics"].items()} for row in rows],
+                               config.bootstrap)
+    summary["scenarios"] = {"value": len(rows), "n": len(rows)}
+    summary["ended"] = {k: sum(r["ended"] == k for r in rows) for k in sorted({r["ended"] for r in rows})}
+    sim = float(sum(r["sim_seconds"] for r in rows))
+    return ClosedLoopResult(rows, summary, traces, sim, time.perf_counter() - wall, asdict(config), frames,
+                            asdict(scenarios[0].world))

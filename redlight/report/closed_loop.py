@@ -1,0 +1,229 @@
+"""The report's closed-loop part: a table per run (value [95% CI] (n)), closed-loop next to open-loop, the
+violations-vs-progress figure per condition, and one scenario's strip (the driven path in BEV, the light's
+colour over time with the ego's speed, and camera frames the policy saw).
+
+Reads ``<run>/closed_loop/closed_loop.json`` and ``closed_loop_traces.npz`` (``redlight closed-loop``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import statistics
+from pathlib import Path
+
+import numpy as np
+
+from redlight.closedloop.metrics import METRICS
+from redlight.report import figures
+
+ROWS = [("driving score (CARLA-style)", "driving_score"), ("route completion", "route_completion"),
+        ("red-light violations / red approach", "red_violation_rate"),
+        ("red-light violations / 100 km", "red_violations_per_100km"),
+        ("amber crossings / scenario", "amber_crossings"),
+        ("stopping-distance error at red (m)", "stop_distance_error_m"),
+        ("green-launch delay (s)", "green_launch_delay_s"), ("  expert's green-launch delay (s)",
+                                                             "expert_green_launch_delay_s"),
+        ("green launches that never came", "green_launch_stalled"),
+        ("false stops at green / green approach", "false_stop_rate_at_green"),
+        ("stops without a reason / scenario", "false_stops"), ("collisions / scenario", "collision_rate"),
+        ("min time-to-collision (s)", "min_ttc_s"), ("progress / expert's", "progress_ratio"),
+        ("lane deviation mean (m)", "lane_deviation_m"), ("lane deviation max (m)", "lane_deviation_max_m"),
+        ("jerk RMS (m/s³)", "jerk_rms"), ("max deceleration (m/s²)", "max_decel"),
+        ("max lateral acceleration (m/s²)", "max_lateral_accel"),
+        ("ended early (off road or invalid plan)", "failure_rate")]
+SEED_ROWS = [("driving score", "driving_score"), ("red violations / red approach", "red_violation_rate"),
+             ("false stops at green", "false_stop_rate_at_green"), ("collisions / scenario", "collision_rate"),
+             ("progress / expert's", "progress_ratio")]
+OPEN_LOOP_ROWS = [("open loop: red-light overshoot", "test/rule/red_overshoot"),
+                  ("open loop: green false stop", "test/rule/green_false_stop")]
+assert {k for _, k in ROWS} == {k for k, _ in METRICS}, "every closed-loop metric has a report row"
+
+
+def fmt(entry: dict | None) -> str:
+    if not entry or entry.get("value") is None or not math.isfinite(entry["value"]):
+        return "n/a"
+    low, high = entry.get("low"), entry.get("high")
+    ci = f" [{low:.3f}, {high:.3f}]" if low is not None and high is not None and math.isfinite(low) else ""
+    return f"{entry['value']:.3f}{ci} ({entry.get('n', '?')})"
+
+
+def closed_loop_table(summaries: dict[str, dict], open_loop: dict[str, dict] | None = None) -> str:
+    """Markdown: one column per run, one row per metric; ``open_loop`` (run -> metrics.json) adds the
+    open-loop rule rows underneath for comparison."""
+    names = list(summaries)
+    lines = ["| metric | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
+    for label, key in ROWS:
+        lines.append(f"| {label} | " + " | ".join(fmt(summaries[n].get(key)) for n in names) + " |")
+    ended = {n: summaries[n].get("ended", {}) for n in names}
+    lines.append("| scenarios: how they ended | "
+                 + " | ".join(", ".join(f"{k} {v}" for k, v in ended[n].items()) or "n/a" for n in names) + " |")
+    if open_loop:
+        for label, key in OPEN_LOOP_ROWS:
+            cells = []
+            for n in names:
+                e = (open_loop.get(n) or {}).get(key)
+                cells.append("n/a" if not e else (f"{e['value']:.3f}" if e.get("value") is not None else "n/a"))
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+MODES = (("closed_loop", "full closed loop: the tracker follows the policy's path and speed"),
+         ("closed_loop_lane", "lane-following: the tracker keeps the lane, the policy sets only the speed"))
+"""The closed-loop output folders of a run and what each measures."""
+
+
+def load(run_folder: Path, folder: str = "closed_loop") -> dict | None:
+    path = run_folder / folder / "closed_loop.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _condition(name: str) -> str:
+    return re.sub(r"-seed\d+", "", name)
+
+
+def _spread(entry: dict) -> list[list[float]]:
+    """Error-bar lengths below and above a value from its CI (zero where the CI is missing)."""
+    value = entry["value"]
+    low = entry.get("low") if entry.get("low") is not None else value
+    high = entry.get("high") if entry.get("high") is not None else value
+    return [[max(0.0, value - low)], [max(0.0, high - value)]]
+
+
+def violations_progress_figure(summaries: dict[str, dict], path: Path) -> Path:
+    """Red-light violations per red approach against progress (fraction of the expert's), one point per run
+    with both 95% CIs, coloured by condition."""
+    fig, ax = figures.plt.subplots(figsize=(6.0, 4.4))
+    colors = {}
+    for name, summary in summaries.items():
+        cond = _condition(name)
+        color = colors.setdefault(cond, f"C{len(colors)}")
+        x, y = summary.get("progress_ratio") or {}, summary.get("red_violation_rate") or {}
+        if x.get("value") is None or y.get("value") is None:
+            continue
+        ax.errorbar([x["value"]], [y["value"]], xerr=_spread(x), yerr=_spread(y), fmt="o", color=color, capsize=3,
+                    label=cond if cond not in ax.get_legend_handles_labels()[1] else None)
+    ax.set_xlabel("progress / expert's progress (closed loop)")
+    ax.set_ylabel("red-light violations per red approach")
+    ax.set_title("Closed loop: red-light violations vs progress (95% CIs)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return figures.save(fig, path)
+
+
+def strip_figure(traces_path: Path, run_name: str, path: Path) -> Path | None:
+    """One scenario's strip from a run's traces: the first scenario whose camera frames were kept."""
+    with np.load(traces_path, allow_pickle=False) as data:
+        keys = data.files
+        framed = sorted({k.split("/")[0] for k in keys if "/frame_" in k})
+        if not framed:
+            return None
+        sid = framed[0]
+        tr = {k.split("/", 1)[1]: data[k] for k in keys if k.startswith(sid + "/")}
+    from redlight.closedloop.scenario import world_config_from_manifest
+    from redlight.data.synthetic.world import PHASE_AMBER, PHASE_GREEN, PHASE_RED, WorldConfig, simulate_sequence
+
+    _, seed, index = sid.split("-")  # sequence ids are synth-<seed>-<index>
+    world = json.loads((traces_path.parent / "closed_loop.json").read_text()).get("world")
+    seq = simulate_sequence(int(seed), int(index), world_config_from_manifest(world) if world else WorldConfig())
+    steps = tr["step"]
+    frame_steps = sorted(int(k.removeprefix("frame_")) for k in tr if k.startswith("frame_")
+                         and int(k.removeprefix("frame_")) >= int(steps[0]))
+    shown = [frame_steps[i] for i in np.linspace(0, len(frame_steps) - 1, min(4, len(frame_steps))).astype(int)]
+    fig = figures.plt.figure(figsize=(14, 6.4))
+    grid = fig.add_gridspec(2, 4, height_ratios=[1.2, 1.0])
+    bev = fig.add_subplot(grid[0, :2])
+    xy = tr["xy"]
+    log_xy = seq.road.at(seq.ego_s[steps])[0]
+    bev.plot(log_xy[:, 0], log_xy[:, 1], "k--", lw=1, label="expert (log)")
+    bev.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=2, label="driven")
+    for inter in seq.intersections:
+        if seq.ego_s[steps[0]] - 5 < inter.s_line < float(np.nanmax(tr['s'])) + 40:
+            p = seq.road.at(inter.s_line)[0]
+            bev.plot(p[0], p[1], "s", color="0.3", ms=8)
+    bev.set_aspect("equal", adjustable="datalim")
+    bev.set_title(f"{run_name}: {sid}, driven path (BEV, m)")
+    bev.legend(fontsize=8)
+    ax = fig.add_subplot(grid[0, 2:])
+    t = steps * 0.1
+    ax.plot(t, tr["v"], color="tab:blue", label="driven speed")
+    ax.plot(t, seq.ego_v[steps], "k--", lw=1, label="expert speed")
+    ahead = [i for i in seq.intersections if not i.dark and seq.ego_s[steps[0]] - 5 < i.s_line]
+    if ahead:
+        inter = ahead[0]
+        colors = {PHASE_GREEN: "tab:green", PHASE_AMBER: "orange", PHASE_RED: "tab:red"}
+        phases = [inter.phase(k * 0.1) for k in steps]
+        top = max(float(np.nanmax(tr["v"])), 1.0) * 1.1
+        for k in range(len(steps) - 1):
+            ax.axvspan(t[k], t[k + 1], ymin=0.95, ymax=1.0, color=colors.get(phases[k], "0.6"), lw=0)
+        ax.set_ylim(0, top)
+        dist = inter.s_line - tr["s"]
+        ax2 = ax.twinx()
+        ax2.plot(t, dist, color="0.5", lw=1, label="distance to the line (m)")
+        ax2.set_ylabel("distance to the next stop line (m)")
+    if "p_red" in tr and np.isfinite(tr["p_red"]).any():
+        ax.plot(tr["replan_step"] * 0.1, tr["p_red"] * max(float(np.nanmax(tr["v"])), 1.0), ".", color="tab:red",
+                label="aux P(red) (scaled)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("speed (m/s)")
+    ax.set_title("light of the next intersection (top band), speed")
+    ax.legend(fontsize=8, loc="lower left")
+    with np.load(traces_path, allow_pickle=False) as data:
+        for col, step in enumerate(shown):
+            axf = fig.add_subplot(grid[1, col])
+            axf.imshow(data[f"{sid}/frame_{step:03d}"].transpose(1, 2, 0))
+            axf.set_title(f"camera at t = {step * 0.1:.1f} s", fontsize=9)
+            axf.axis("off")
+    return figures.save(fig, path)
+
+
+def closed_loop_section(runs, out: Path) -> list[str]:
+    """The report's closed-loop section for the runs (``RunRecord``s) that have closed-loop results, one
+    part per mode (``MODES``)."""
+    md: list[str] = []
+    for folder, meaning in MODES:
+        results = {r.name: load(r.folder, folder) for r in runs}
+        results = {k: v for k, v in results.items() if v}
+        if not results:
+            continue
+        summaries = {k: v["summary"] for k, v in results.items()}
+        first = next(iter(results.values()))
+        md += [f"## Closed loop ({meaning})", "",
+               f"Each run drove {first['summary'].get('scenarios', {}).get('value', '?')} test scenarios (world "
+               "sequences) from their logged start, replanning every "
+               f"{first.get('config', {}).get('replan_s', 0.5)} s; values are `value [95% CI] (n)` with a "
+               "scenario-level bootstrap. The open-loop rule rates of the same checkpoints are underneath.", "",
+               closed_loop_table(summaries, {r.name: r.metrics for r in runs}), ""]
+        md += _across_seeds(summaries)
+        figure = f"{folder}_violations.png"
+        violations_progress_figure(summaries, out / figure)
+        md += [f"![{folder}: violations vs progress]({figure})", ""]
+        for r in runs:
+            traces = r.folder / folder / "closed_loop_traces.npz"
+            if r.name in results and traces.is_file() and r.is_full:
+                name = f"{folder}_strip_{r.name}.png"
+                if strip_figure(traces, r.name, out / name):
+                    md += [f"### One scenario: {r.name}", "", f"![closed-loop strip]({name})", ""]
+                break
+    return md
+
+
+def _across_seeds(summaries: dict[str, dict]) -> list[str]:
+    groups: dict[str, list[dict]] = {}
+    for name, s in summaries.items():
+        groups.setdefault(_condition(name), []).append(s)
+    if not any(len(g) > 1 for g in groups.values()):
+        return []
+    md = ["Across seeds (mean ± std; k seeds):", "",
+          "| metric | " + " | ".join(f"{c} (k={len(g)})" for c, g in groups.items()) + " |",
+          "|" + "---|" * (len(groups) + 1)]
+    for label, key in SEED_ROWS:
+        cells = []
+        for g in groups.values():
+            vals = [s[key]["value"] for s in g if s.get(key) and s[key].get("value") is not None
+                    and math.isfinite(s[key]["value"])]
+            cells.append("n/a" if not vals else f"{vals[0]:.3f}" if len(vals) == 1
+                         else f"{statistics.mean(vals):.3f} ± {statistics.stdev(vals):.3f}")
+        md.append(f"| {label} | " + " | ".join(cells) + " |")
+    return md + [""]
