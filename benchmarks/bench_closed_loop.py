@@ -14,7 +14,7 @@ from common import bench_dataset, write_result
 def main(scenarios: int = 64, batch_size: int = 64, ckpt: str | None = None) -> dict:
     """``ckpt``: a trained checkpoint to drive (a random model leaves the road within seconds in the full loop,
     so without one the lane-following mode, which drives every scenario to its end, is the headline)."""
-    from redlight.closedloop import ClosedLoopConfig, ExpertReplayPolicy, ModulePolicy, load_scenarios, run_closed_loop
+    from redlight.closed_loop import ClosedLoopConfig, ExpertReplayPolicy, ModulePolicy, load_scenarios, run_closed_loop
     from redlight.data.datamodule import DrivingDataModule
     from redlight.model.vla import VLA, VLAConfig
 

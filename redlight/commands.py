@@ -205,13 +205,13 @@ def _run_report(args) -> int:
 
 
 def _closed_loop_parser(sub) -> None:
-    from redlight.closedloop.command import add_parser
+    from redlight.closed_loop.command import add_parser
 
     add_parser(sub)
 
 
 def _run_closed_loop(args) -> int:
-    from redlight.closedloop.command import run
+    from redlight.closed_loop.command import run
 
     return run(args)
 

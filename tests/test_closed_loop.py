@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from redlight.closedloop import (
+from redlight.closed_loop import (
     AlwaysStopPolicy,
     ClosedLoopConfig,
     ConstantVelocityPolicy,
@@ -18,9 +18,9 @@ from redlight.closedloop import (
     Scenario,
     run_closed_loop,
 )
-from redlight.closedloop.drive import Drive
-from redlight.closedloop.metrics import DriveTrace, drive_metrics, summarize_drives
-from redlight.closedloop.observation import build_batch
+from redlight.closed_loop.drive import Drive
+from redlight.closed_loop.metrics import DriveTrace, drive_metrics, summarize_drives
+from redlight.closed_loop.observation import build_batch
 from redlight.data.synthetic.generate import make_samples_with_visibility
 from redlight.data.synthetic.render import render_frame, render_view
 from redlight.data.synthetic.world import (
@@ -58,6 +58,24 @@ def test_open_loop_renderings_are_byte_identical_to_mains():
             if idx % 3 == 0 and seq.intersections:
                 digest.update(render_frame(seq, t, WORLD, swap=0).tobytes())
     assert digest.hexdigest() == MAIN_RENDER_DIGEST
+
+
+MAIN_WORLD_DIGEST = "19e7bd2e95df176b34ca82d658c42a319ae1e6d05f9148e39ec5ebf28df6624d"
+"""sha256 of 60 sequences' ego and other-vehicle arrays and their cut frames, computed with main's world
+(before the IDM driver became the closed loop's ``LongitudinalController``)."""
+
+
+def test_the_world_is_byte_identical_to_mains_after_sharing_its_driver_with_the_closed_loop():
+    digest = hashlib.sha256()
+    for idx in range(60):
+        seq = simulate_sequence(0, idx, WORLD)
+        for array in (seq.ego_s, seq.ego_v, seq.ego_a, *seq.others_s):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        for _, sample in cut_frames(seq, np.random.default_rng([0, idx, 1]), "x", WORLD):
+            for key in sorted(sample):
+                if key not in ("sample_id", "sequence_id"):
+                    digest.update(np.asarray(sample[key]).tobytes())
+    assert digest.hexdigest() == MAIN_WORLD_DIGEST
 
 
 def test_render_view_at_the_logged_pose_is_render_frame_and_an_offset_pose_moves_the_lane():
@@ -265,7 +283,7 @@ def test_ratio_intervals_known_answer_and_the_metric_matches_its_functional_twin
     assert float(point[0]) == 2.0 and 1.0 <= float(low[0]) <= 2.0 <= float(high[0]) <= 3.0
     rows = [{k: tuple(v) for k, v in r["metrics"].items()}
             for r in run_closed_loop(ExpertReplayPolicy(), scenarios(4)).scenarios]
-    from redlight.closedloop.metrics import ClosedLoopMetric
+    from redlight.closed_loop.metrics import ClosedLoopMetric
 
     metric = ClosedLoopMetric()
     metric.update(rows[:2])
@@ -274,7 +292,7 @@ def test_ratio_intervals_known_answer_and_the_metric_matches_its_functional_twin
 
 
 def test_unknown_split_and_scenario_ids_are_named(tiny_dataset):
-    from redlight.closedloop.scenario import load_scenarios
+    from redlight.closed_loop.scenario import load_scenarios
     from redlight.errors import ConfigKeyError
 
     with pytest.raises(ConfigKeyError, match="'nope'"):
@@ -350,3 +368,20 @@ def test_the_command_names_bad_input(tiny_dataset, tiny_camera_less_dataset, tmp
     blind = write_checkpoint(tmp_path / "blind.ckpt", vision=False)
     assert run_project_verb(["closed-loop", "--config", str(config), "--ckpt_path", str(blind), "--scenarios", "1",
                              "--out", str(tmp_path / "b"), "--resamples", "20"]) == 0
+
+
+def test_wandb_logging_follows_the_run_configs_logger(tmp_path):
+    import yaml
+
+    from redlight.closed_loop.command import wandb_settings
+
+    def config(name, logger):
+        path = tmp_path / name
+        path.write_text(yaml.safe_dump({"trainer": {"logger": logger}}))
+        return str(path)
+
+    wandb = config("w.yaml", {"class_path": "redlight.loggers.RedLightWandbLogger", "init_args": {"project": "p"}})
+    csv = config("c.yaml", {"class_path": "lightning.pytorch.loggers.CSVLogger", "init_args": {"save_dir": "x"}})
+    assert wandb_settings([wandb]) == {"project": "p"}
+    assert wandb_settings([csv]) is None and wandb_settings([wandb, csv]) is None  # the last config wins
+    assert wandb_settings([wandb, config("off.yaml", False)]) is None

@@ -96,7 +96,7 @@ def test_paper_only_sweeps_have_no_weighter_table(tmp_path):
 
 
 def test_closed_loop_section_table_figure_strip_and_seed_spread(tmp_path):
-    from redlight.closedloop import ConstantVelocityPolicy, ExpertReplayPolicy, Scenario, run_closed_loop
+    from redlight.closed_loop import ConstantVelocityPolicy, ExpertReplayPolicy, Scenario, run_closed_loop
     from redlight.data.synthetic.world import WorldConfig, simulate_sequence
 
     world = WorldConfig()

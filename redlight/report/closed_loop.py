@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from redlight.closedloop.metrics import METRICS
+from redlight.closed_loop.metrics import METRICS
 from redlight.report import figures
 
 ROWS = [("driving score (CARLA-style)", "driving_score"), ("route completion", "route_completion"),
@@ -121,7 +121,7 @@ def strip_figure(traces_path: Path, run_name: str, path: Path) -> Path | None:
             return None
         sid = framed[0]
         tr = {k.split("/", 1)[1]: data[k] for k in keys if k.startswith(sid + "/")}
-    from redlight.closedloop.scenario import world_config_from_manifest
+    from redlight.closed_loop.scenario import world_config_from_manifest
     from redlight.data.synthetic.world import PHASE_AMBER, PHASE_GREEN, PHASE_RED, WorldConfig, simulate_sequence
 
     _, seed, index = sid.split("-")  # sequence ids are synth-<seed>-<index>
@@ -154,7 +154,7 @@ def strip_figure(traces_path: Path, run_name: str, path: Path) -> Path | None:
         inter = ahead[0]
         colors = {PHASE_GREEN: "tab:green", PHASE_AMBER: "orange", PHASE_RED: "tab:red"}
         phases = [inter.phase(k * 0.1) for k in steps]
-        top = max(float(np.nanmax(tr["v"])), 1.0) * 1.1
+        top = max(float(np.nanmax(tr["v"])), float(np.max(seq.ego_v[steps])), 1.0) * 1.1
         for k in range(len(steps) - 1):
             ax.axvspan(t[k], t[k + 1], ymin=0.95, ymax=1.0, color=colors.get(phases[k], "0.6"), lw=0)
         ax.set_ylim(0, top)
@@ -163,8 +163,9 @@ def strip_figure(traces_path: Path, run_name: str, path: Path) -> Path | None:
         ax2.plot(t, dist, color="0.5", lw=1, label="distance to the line (m)")
         ax2.set_ylabel("distance to the next stop line (m)")
     if "p_red" in tr and np.isfinite(tr["p_red"]).any():
-        ax.plot(tr["replan_step"] * 0.1, tr["p_red"] * max(float(np.nanmax(tr["v"])), 1.0), ".", color="tab:red",
-                label="aux P(red) (scaled)")
+        scale = ax.get_ylim()[1]
+        ax.plot(tr["replan_step"] * 0.1, tr["p_red"] * scale, ".", color="tab:red",
+                label=f"aux P(red) (x {scale:.1f})")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("speed (m/s)")
     ax.set_title("light of the next intersection (top band), speed")

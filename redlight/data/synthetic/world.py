@@ -268,7 +268,7 @@ class LongitudinalController:
     (kept from step to step: that is its state), a reaction delay at green, and an optional forced hard brake.
 
     The world's expert and lead vehicles are integrated with it (``_simulate_agent``), and the closed loop
-    (``redlight.closedloop``) drives its lead vehicles with it, one step at a time.
+    (``redlight.closed_loop``) drives its lead vehicles with it, one step at a time.
     """
 
     def __init__(self, road: Road, lights: list[Intersection], driver: Driver,

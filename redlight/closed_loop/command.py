@@ -67,7 +67,7 @@ def wandb_settings(configs: list[str]) -> dict | None:
     for path in configs:
         logger = ((yaml.safe_load(Path(path).read_text()) or {}).get("trainer") or {}).get("logger")
         if isinstance(logger, dict) and "class_path" in logger:
-            found = logger.get("init_args") or {} if "Wandb" in str(logger["class_path"]) else None
+            found = (logger.get("init_args") or {}) if "Wandb" in str(logger["class_path"]) else None
         elif logger is False:
             found = None
     return found
@@ -112,10 +112,10 @@ def check_camera(vla_config, datamodule, world, source: str) -> None:
 def run(args) -> int:
     import torch
 
-    from redlight.closedloop.config import ClosedLoopConfig
-    from redlight.closedloop.policies import ModulePolicy
-    from redlight.closedloop.runner import run_closed_loop
-    from redlight.closedloop.scenario import load_scenarios
+    from redlight.closed_loop.config import ClosedLoopConfig
+    from redlight.closed_loop.policies import ModulePolicy
+    from redlight.closed_loop.runner import run_closed_loop
+    from redlight.closed_loop.scenario import load_scenarios
     from redlight.metrics.bootstrap import BootstrapConfig
     from redlight.module import RedLightModule
     from redlight.report.closed_loop import closed_loop_table

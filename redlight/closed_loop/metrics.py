@@ -47,7 +47,7 @@ import torch
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
-from redlight.closedloop.config import ClosedLoopMetricConfig
+from redlight.closed_loop.config import ClosedLoopMetricConfig
 from redlight.data.synthetic.world import PHASE_AMBER, PHASE_GREEN, PHASE_RED, VEHICLE_LENGTH_M
 from redlight.kinematics import DT
 from redlight.metrics.bootstrap import BootstrapConfig, ratio_intervals

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from redlight.closedloop.scenario import Scenario
+from redlight.closed_loop.scenario import Scenario
 from redlight.data.synthetic.render import render_view
 from redlight.data.synthetic.world import VEHICLE_LENGTH_M, LongitudinalController
 from redlight.kinematics import DT

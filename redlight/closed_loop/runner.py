@@ -19,12 +19,12 @@ import numpy as np
 import torch
 
 from redlight.atomic import atomic_write_bytes, atomic_write_json
-from redlight.closedloop.config import ClosedLoopConfig
-from redlight.closedloop.drive import ENDED_OK, Drive
-from redlight.closedloop.metrics import DriveTrace, drive_metrics, summarize_drives
-from redlight.closedloop.observation import build_batch, plan_to_world
-from redlight.closedloop.scenario import Scenario
-from redlight.closedloop.tracker import (
+from redlight.closed_loop.config import ClosedLoopConfig
+from redlight.closed_loop.drive import ENDED_OK, Drive
+from redlight.closed_loop.metrics import DriveTrace, drive_metrics, summarize_drives
+from redlight.closed_loop.observation import build_batch, plan_to_world
+from redlight.closed_loop.scenario import Scenario
+from redlight.closed_loop.tracker import (
     integrate,
     lateral_command,
     longitudinal_command,
@@ -83,11 +83,9 @@ def _plan_array(out, rows: int) -> tuple[np.ndarray, np.ndarray | None]:
     if isinstance(out, dict):
         if "future_delta" not in out:
             raise ConfigError("closed loop: the policy returned a dict without 'future_delta'")
-        logit = out.get("tl_color_logit")
+        logit = out.get("tl_color_logit")  # (B,) red-vs-green logit of an AUX head
         if logit is not None:
-            logit = torch.as_tensor(logit).float()
-            p_red = torch.sigmoid(logit.reshape(rows, -1)[:, -1]).numpy() if logit.numel() == rows else \
-                torch.softmax(logit.reshape(rows, -1), dim=-1)[:, -1].numpy()
+            p_red = torch.sigmoid(torch.as_tensor(logit).float().reshape(rows)).numpy()
         out = out["future_delta"]
     plan = torch.as_tensor(out).detach().double().cpu().numpy() if not isinstance(out, np.ndarray) else out
     plan = np.asarray(plan, dtype=np.float64)
@@ -119,7 +117,7 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
     speed = np.zeros((b, 2))
     travelled = np.zeros(b)
     p_red = {d.scenario.scenario_id: [] for d in drives}
-    noise_seed = cfg.bootstrap.seed if cfg.perception_noise else None
+    noise_seed = cfg.noise_seed if cfg.perception_noise else None
     for t in range(cfg.start_step, max(d.end_step for d in drives)):
         active = [i for i, d in enumerate(drives) if d.active and d.last_step == t]
         if not active:
@@ -211,7 +209,7 @@ def run_closed_loop(policy: Policy, scenarios: list[Scenario], config: ClosedLoo
     """Drive ``policy`` through ``scenarios`` (in batches of ``config.batch_size``) and score every drive.
 
     Args:
-        policy: any callable ``policy(batch) -> plan`` (see ``redlight.closedloop.policies``).
+        policy: any callable ``policy(batch) -> plan`` (see ``redlight.closed_loop.policies``).
         keep_frames: keep the camera frames of this many scenarios (the first ones with a red approach, for
             the report's strip).
     """

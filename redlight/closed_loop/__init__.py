@@ -4,10 +4,10 @@ driven pose, lead vehicles and lights carry on around it, and the drive is score
 Entry points: ``run_closed_loop`` (any policy callable) and ``redlight closed-loop`` (a checkpoint).
 """
 
-from redlight.closedloop.config import ClosedLoopConfig
-from redlight.closedloop.policies import AlwaysStopPolicy, ConstantVelocityPolicy, ExpertReplayPolicy, ModulePolicy
-from redlight.closedloop.runner import ClosedLoopResult, run_closed_loop
-from redlight.closedloop.scenario import Scenario, load_scenarios
+from redlight.closed_loop.config import ClosedLoopConfig
+from redlight.closed_loop.policies import AlwaysStopPolicy, ConstantVelocityPolicy, ExpertReplayPolicy, ModulePolicy
+from redlight.closed_loop.runner import ClosedLoopResult, run_closed_loop
+from redlight.closed_loop.scenario import Scenario, load_scenarios
 
 __all__ = ["AlwaysStopPolicy", "ClosedLoopConfig", "ClosedLoopResult", "ConstantVelocityPolicy",
            "ExpertReplayPolicy", "ModulePolicy", "Scenario", "load_scenarios", "run_closed_loop"]

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from redlight.closedloop.config import TrackerConfig
+from redlight.closed_loop.config import TrackerConfig
 from redlight.kinematics import DT
 
 

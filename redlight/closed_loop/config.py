@@ -89,6 +89,7 @@ class ClosedLoopConfig:
         end_step: the last simulated step (None: the sequence's last step).
         batch_size: scenarios simulated together (rendering and policy calls are batched over them).
         perception_noise: give the observation perception's noise (the oracle bound reads it); off = exact.
+        noise_seed: seeds that noise (with the scenario index and the step).
         lateral: ``policy``: the tracker follows the plan's path (full closed loop). ``lane``: it follows the
             lane centre and only the plan's speed profile is the policy's, which isolates stop/go behaviour
             (lights, leads) from lateral skill: the world's expert never leaves the lane centre, so no
@@ -103,6 +104,7 @@ class ClosedLoopConfig:
     end_step: int | None = None
     batch_size: int = 64
     perception_noise: bool = False
+    noise_seed: int = 0
     lateral: Literal["policy", "lane"] = "policy"
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     metrics: ClosedLoopMetricConfig = field(default_factory=ClosedLoopMetricConfig)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from redlight.closedloop.drive import Drive
+from redlight.closed_loop.drive import Drive
 from redlight.data.schema import HISTORY_STEPS, IMAGE_FRAMES, ROUTE_POINTS, ROUTE_SPACING_M
 from redlight.data.synthetic.world import IMAGE_STRIDE, _rotate_to_ego, _to_ego, perceive_at
 from redlight.data.targets import perception_targets
