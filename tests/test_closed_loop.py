@@ -385,3 +385,16 @@ def test_wandb_logging_follows_the_run_configs_logger(tmp_path):
     assert wandb_settings([wandb]) == {"project": "p"}
     assert wandb_settings([csv]) is None and wandb_settings([wandb, csv]) is None  # the last config wins
     assert wandb_settings([wandb, config("off.yaml", False)]) is None
+
+
+def test_real_logs_and_other_world_versions_are_refused(tiny_dataset, tmp_path):
+    from redlight.closed_loop.scenario import load_scenarios
+
+    manifest = json.loads((tiny_dataset / "manifest.json").read_text())
+    for name, change in (("real", {"name": "scenarionet"}), ("old", {"world_version": 2})):
+        folder = tmp_path / name
+        folder.mkdir()
+        generator = {**manifest["generator"], **change}
+        (folder / "manifest.json").write_text(json.dumps({**manifest, "generator": generator}))
+        with pytest.raises(ConfigError, match="synthetic-world dataset" if name == "real" else "world version 2"):
+            load_scenarios(folder, "test")

@@ -104,6 +104,7 @@ def test_closed_loop_section_table_figure_strip_and_seed_spread(tmp_path):
     for name, policy in (("full-seed0", ExpertReplayPolicy()), ("full-seed1", ConstantVelocityPolicy()),
                          ("baseline-seed0", ConstantVelocityPolicy())):
         fake_run(tmp_path, name, ["dccl", "accl"] if name.startswith("full") else [], name.startswith("full"))
+        policy.needs_images = True  # render, so the strip has camera frames
         run_closed_loop(policy, cases).save(tmp_path / name / "closed_loop")
     _, page, text = build_report(tmp_path)
     assert "## Closed loop (full closed loop" in text and "closed_loop_lane" not in text

@@ -23,6 +23,8 @@ class ExpertReplayPolicy:
     tracker also steers back onto the logged path). Past the log's end it continues at its last velocity.
     Privileged: it reads the scenario's log, not the observation."""
 
+    needs_images = False  # the runner renders no frames for it (set True on an instance to keep a strip's)
+
     def __call__(self, batch: dict) -> np.ndarray:
         info = batch["closed_loop"]
         t, out = info["step"], []
@@ -38,6 +40,8 @@ class ExpertReplayPolicy:
 
 class ConstantVelocityPolicy:
     """Keeps the current speed along the route: it sees no light and no lead."""
+
+    needs_images = False
 
     def __call__(self, batch: dict) -> np.ndarray:
         route = batch["route"].double().numpy()  # (B, 20, 2), the first point where the ego projects
@@ -58,6 +62,8 @@ class ConstantVelocityPolicy:
 
 class AlwaysStopPolicy:
     """Plans to stand still from now on."""
+
+    needs_images = False
 
     def __call__(self, batch: dict) -> np.ndarray:
         return np.zeros((len(batch["v0"]), FUTURE_STEPS, 2))
