@@ -6,6 +6,7 @@ from transformers import AutoConfig, AutoModel
 
 from redlight.data.schema import collate
 from redlight.data.shards import SplitData
+from redlight.errors import ConfigError
 from redlight.model.backbone import LoraSettings, TowerConfig, build_tower
 from redlight.model.encoders import VisionConfig
 from redlight.model.rule_tokens import AuxTaskConfig
@@ -27,6 +28,22 @@ def test_bus_order_and_rule_slots():
     off = VLA(VLAConfig(aux=AuxTaskConfig(tl=False, sl=False), vision=VisionConfig(enabled=False)))
     assert [n for n, _, _ in off.bus.segments] == ["ego", "route", "query"]
     assert off.rules.placeholders is None
+
+
+def test_rule_tokens_after_vision_see_the_frames_but_not_the_ego_history(batch):
+    torch.manual_seed(0)
+    model = VLA(VLAConfig(aux=AuxTaskConfig(slot="after_vision"))).eval()
+    assert [n for n, _, _ in model.bus.segments] == ["vision", "rule", "ego", "route", "query"]
+    assert model.rule_slots() == slice(40, 43)
+    base = model.rollout(batch)
+    other_history = model.rollout(dict(batch, ego_history=batch["ego_history"].flip(0), route=batch["route"] * 2))
+    other_frames = model.rollout(dict(batch, images=batch["images"].flip(-1)))
+    for key in ("tl_color_logit", "sl_rho_hat"):
+        assert torch.equal(base[key], other_history[key])  # causal: ego and route come after the rule tokens
+        assert not torch.allclose(base[key], other_frames[key])
+    assert not torch.allclose(base["future_delta"], other_history["future_delta"])
+    with pytest.raises(ConfigError, match="model.vla.aux.slot"):
+        AuxTaskConfig(slot="first")
 
 
 def test_forward_and_rollout_shapes(batch):

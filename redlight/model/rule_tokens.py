@@ -8,9 +8,12 @@ must have gathered, through the LLM's attention, from the context tokens before 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
+
+from redlight.errors import ConfigError
 
 
 @dataclass
@@ -23,6 +26,11 @@ class AuxTaskConfig:
         n_tl: placeholder tokens of the TL task (paper: 1).
         n_sl: placeholder tokens of the SL task (paper: 2).
         head_hidden: hidden width of each head's MLP.
+        slot: where the rule tokens sit on the causal bus. ``after_context`` (the paper's reading: after
+            vision, ego and route, so a head sees the whole context) or ``after_vision`` (right after the
+            camera tokens, before ego and route: a head can then only gather what the frames show, so the
+            context prior, stopped or slowing means red, is out of its reach; the action queries still
+            attend to the rule tokens).
     """
 
     tl: bool = True
@@ -30,6 +38,11 @@ class AuxTaskConfig:
     n_tl: int = 1
     n_sl: int = 2
     head_hidden: int = 128
+    slot: Literal["after_context", "after_vision"] = "after_context"
+
+    def __post_init__(self):
+        if self.slot not in ("after_context", "after_vision"):
+            raise ConfigError(f"model.vla.aux.slot={self.slot!r}: expected after_context or after_vision")
 
 
 class RuleHead(nn.Module):

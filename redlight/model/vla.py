@@ -5,6 +5,8 @@ Bus order (one place builds it; ``TokenBus`` documents the slots)::
     [vision: 5 frames x rows*cols][ego: ego_tokens][route: route_tokens + goal][oracle: 2, bound only]
     [rule: n_tl + n_sl][queries]
 
+(``aux.slot: after_vision`` moves the rule tokens to right after the vision tokens.)
+
 The LLM runs causally over the whole bus once per planning query; its hidden states (not text) are used.
 Rule slots come after all context and before the action queries, so the rule heads read states that have
 attended to the whole context, and the queries can attend to the rule tokens too. The action decoder
@@ -106,14 +108,16 @@ class VLA(nn.Module):
         self.oracle = OracleEncoder(cfg.oracle, d) if cfg.oracle.enabled else None
         self.decoder = ActionDecoder(cfg.decoder, d)
         vision_tokens = IMAGE_FRAMES * cfg.vision.tokens_per_frame if cfg.vision.enabled else 0
-        self.bus = TokenBus.build([
-            ("vision", vision_tokens),
-            ("ego", cfg.context.ego_tokens),
-            ("route", cfg.context.route_tokens + 1),
-            ("oracle", OracleEncoder.tokens if cfg.oracle.enabled else 0),
-            ("rule", self.rules.count),
-            ("query", cfg.action_queries),
-        ])
+        self.bus = TokenBus.build([(name, {
+            "vision": vision_tokens, "ego": cfg.context.ego_tokens, "route": cfg.context.route_tokens + 1,
+            "oracle": OracleEncoder.tokens if cfg.oracle.enabled else 0, "rule": self.rules.count,
+            "query": cfg.action_queries}[name]) for name in self.segment_order()])
+
+    def segment_order(self) -> tuple[str, ...]:
+        """The bus's segments in order (``aux.slot`` moves the rule tokens)."""
+        if self.cfg.aux.slot == "after_vision":
+            return ("vision", "rule", "ego", "route", "oracle", "query")
+        return ("vision", "ego", "route", "oracle", "rule", "query")
 
     def rule_slots(self) -> slice:
         """Bus positions of the rule tokens (TL first, then SL)."""
@@ -125,20 +129,20 @@ class VLA(nn.Module):
     def encode(self, batch: dict) -> Tensor:
         """Run the LLM over the bus. Returns the fused hidden states (B, bus.length, d)."""
         b = batch["ego_history"].shape[0]
-        parts = []
+        parts: dict[str, Tensor] = {}
         if self.vision is not None:
             if "images" not in batch:
                 raise ConfigKeyError("model.vla.vision.enabled is true but the batch has no 'images' "
                                "(set model.vla.vision.enabled: false for camera-less data)")
-            parts.append(self.vision(batch["images"]) + self.segment_embedding[0])
-        parts.append(self.ego(batch["ego_history"]) + self.segment_embedding[1])
-        parts.append(self.route(batch["route"], batch["goal"]) + self.segment_embedding[2])
+            parts["vision"] = self.vision(batch["images"]) + self.segment_embedding[0]
+        parts["ego"] = self.ego(batch["ego_history"]) + self.segment_embedding[1]
+        parts["route"] = self.route(batch["route"], batch["goal"]) + self.segment_embedding[2]
         if self.oracle is not None:
-            parts.append(self.oracle(batch))
+            parts["oracle"] = self.oracle(batch)
         if self.rules.count:
-            parts.append(self.rules.tokens(b) + self.segment_embedding[3])
-        parts.append(self.queries.unsqueeze(0).expand(b, -1, -1) + self.segment_embedding[4])
-        bus = torch.cat(parts, dim=1)
+            parts["rule"] = self.rules.tokens(b) + self.segment_embedding[3]
+        parts["query"] = self.queries.unsqueeze(0).expand(b, -1, -1) + self.segment_embedding[4]
+        bus = torch.cat([parts[name] for name in self.segment_order() if name in parts], dim=1)
         bus = bus.to(next(self.llm.parameters()).dtype) if not torch.is_autocast_enabled() else bus
         return self.llm(inputs_embeds=bus).last_hidden_state
 
