@@ -24,6 +24,7 @@ from pathlib import Path
 import yaml
 
 from redlight.atomic import atomic_write_bytes, atomic_write_json
+from redlight.closed_loop.modes import MODE_FOLDERS
 from redlight.errors import RedlightError
 
 SHORT_NAMES = {
@@ -71,6 +72,11 @@ class Run:
     def best_checkpoint(self) -> Path:
         return self.folder / "checkpoints" / "best.ckpt"
 
+    @property
+    def tested_checkpoint(self) -> Path:
+        """What test and closed loop evaluate: ``best.ckpt``, or ``last.ckpt`` when there is no best."""
+        return self.best_checkpoint if self.best_checkpoint.is_file() else self.last_checkpoint
+
 
 @dataclass
 class Sweep:
@@ -84,16 +90,11 @@ class Sweep:
     """Scenarios each run drives in closed loop after its test (``--closed-loop N``); None = no closed loop."""
 
 
-CLOSED_LOOP_MODES = (("policy", "closed_loop"), ("lane", "closed_loop_lane"))
-"""The closed-loop runs after test: (``--lateral`` mode, output folder in the run folder)."""
-
-
 def closed_loop_command(sweep: Sweep, run: Run, modes: list[str]) -> list[str]:
     """``redlight closed-loop`` on the run's fit config and best checkpoint, on the test split, for the
     ``--lateral`` modes still missing (one process; each mode writes its folder in the run folder)."""
-    ckpt = run.best_checkpoint if run.best_checkpoint.is_file() else run.last_checkpoint
     return [sys.executable, "-m", "redlight", "closed-loop", "--config", str(run.folder / "config.yaml"),
-            "--ckpt_path", str(ckpt), "--split", "test", "--scenarios", str(sweep.closed_loop),
+            "--ckpt_path", str(run.tested_checkpoint), "--split", "test", "--scenarios", str(sweep.closed_loop),
             "--lateral", *modes, "--out", str(run.folder)]
 
 
@@ -101,8 +102,12 @@ def run_complete(sweep: Sweep, run: Run) -> bool:
     """Tested, and driven in closed loop when the sweep asks for it."""
     if not run.finished:
         return False
-    return sweep.closed_loop is None or all((run.folder / folder / "closed_loop.json").is_file()
-                                            for _, folder in CLOSED_LOOP_MODES)
+    return sweep.closed_loop is None or not _missing_modes(run)
+
+
+def _missing_modes(run: Run) -> list[str]:
+    """The closed-loop modes whose results the run folder lacks."""
+    return [mode for mode, folder in MODE_FOLDERS.items() if not (run.folder / folder / "closed_loop.json").is_file()]
 
 
 def _value_label(value) -> str:
@@ -226,8 +231,7 @@ def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None
         if run.last_checkpoint.is_file():
             cmd.append(f"--ckpt_path={run.last_checkpoint}")
     else:
-        ckpt = run.best_checkpoint if run.best_checkpoint.is_file() else run.last_checkpoint
-        cmd += [f"--ckpt_path={ckpt}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
+        cmd += [f"--ckpt_path={run.tested_checkpoint}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
     return cmd
 
 
@@ -274,39 +278,39 @@ def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children
     run.folder.mkdir(parents=True, exist_ok=True)
     fit_cmd = stage_command(sweep, run, "fit", devices, num_nodes)
     _write_status(run, "running", fit_command=fit_cmd)
-    code = _run_stage(fit_cmd, run.folder / "fit.log", {**env, **run_environment(sweep, run, "fit")}, children)
-    if stopping():
-        _write_status(run, "interrupted")
-        return "interrupted"
-    if code != 0:
-        _write_status(run, "failed", stage="fit", returncode=code, log=str(run.folder / "fit.log"))
-        return "failed"
+    ended = _stage(sweep, run, "fit", fit_cmd, env, children, stopping)
+    if ended:
+        return ended
     test_cmd = stage_command(sweep, run, "test", devices, num_nodes)
-    code = _run_stage(test_cmd, run.folder / "test.log", {**env, **run_environment(sweep, run, "test")}, children)
-    if stopping():
-        _write_status(run, "interrupted")
-        return "interrupted"
-    if code != 0 or not run.finished:
-        _write_status(run, "failed", stage="test", returncode=code, log=str(run.folder / "test.log"))
-        return "failed"
+    ended = _stage(sweep, run, "test", test_cmd, env, children, stopping, done=lambda: run.finished)
+    if ended:
+        return ended
     return _closed_loop_stages(sweep, run, env, children, stopping, fit_cmd, test_cmd)
 
 
+def _stage(sweep: Sweep, run: Run, stage: str, cmd: list[str], env: dict, children: list, stopping,
+           done=lambda: True) -> str | None:
+    """Run one stage into ``<stage>.log``; None when it succeeded (exit 0 and ``done()``), else the run's final
+    status ("interrupted" or "failed"), already written to run.json."""
+    log = run.folder / f"{stage.replace('-', '_')}.log"
+    code = _run_stage(cmd, log, {**env, **run_environment(sweep, run, stage)}, children)
+    if stopping():
+        _write_status(run, "interrupted")
+        return "interrupted"
+    if code != 0 or not done():
+        _write_status(run, "failed", stage=stage, returncode=code, log=str(log))
+        return "failed"
+    return None
+
+
 def _closed_loop_stages(sweep: Sweep, run: Run, env: dict, children: list, stopping, fit_cmd, test_cmd) -> str:
-    missing = [lateral for lateral, folder in CLOSED_LOOP_MODES if sweep.closed_loop
-               and not (run.folder / folder / "closed_loop.json").is_file()]
+    missing = _missing_modes(run) if sweep.closed_loop else []
     extra = {}
     if missing:
-        cmd = closed_loop_command(sweep, run, missing)
-        extra["closed_loop_command"] = cmd
-        stage_env = {**env, **run_environment(sweep, run, "closed-loop")}
-        code = _run_stage(cmd, run.folder / "closed_loop.log", stage_env, children)
-        if stopping():
-            _write_status(run, "interrupted")
-            return "interrupted"
-        if code != 0:
-            _write_status(run, "failed", stage="closed-loop", returncode=code, log=str(run.folder / "closed_loop.log"))
-            return "failed"
+        cmd = extra["closed_loop_command"] = closed_loop_command(sweep, run, missing)
+        ended = _stage(sweep, run, "closed-loop", cmd, env, children, stopping)
+        if ended:
+            return ended
     _write_status(run, "finished", **({"fit_command": fit_cmd, "test_command": test_cmd} if fit_cmd else {}), **extra)
     return "finished"
 
@@ -397,7 +401,7 @@ def dry_run(sweep: Sweep, devices: int | None = None, out=sys.stdout) -> None:
             env = " ".join(f"{k}={shlex.quote(v)}" for k, v in run_environment(sweep, run, stage).items())
             print(f"{env} {shlex.join(stage_command(sweep, run, stage, devices))}", file=out)
         if sweep.closed_loop:
-            print(shlex.join(closed_loop_command(sweep, run, [m for m, _ in CLOSED_LOOP_MODES])), file=out)
+            print(shlex.join(closed_loop_command(sweep, run, list(MODE_FOLDERS))), file=out)
 
 
 def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 1, time_limit: str = "24:00:00",

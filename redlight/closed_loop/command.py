@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from redlight.closed_loop.modes import MODE_FOLDERS
 from redlight.errors import ConfigError, ConfigKeyError, InputNotFoundError
 
 
@@ -147,10 +148,6 @@ def run(args) -> int:
         print(f"{result.sim_seconds:.0f} simulated s in {result.wall_seconds:.1f} s "
               f"({result.sim_seconds / max(result.wall_seconds, 1e-9):.0f} sim-s/s); wrote {path}")
     return 0
-
-
-MODE_FOLDERS = {"policy": "closed_loop", "lane": "closed_loop_lane"}
-"""Where each ``--lateral`` mode's results go in a run folder."""
 
 
 def output_folder(args, lateral: str) -> Path:

@@ -87,8 +87,7 @@ def _plan_array(out, rows: int) -> tuple[np.ndarray, np.ndarray | None]:
         if logit is not None:
             p_red = torch.sigmoid(torch.as_tensor(logit).float().reshape(rows)).numpy()
         out = out["future_delta"]
-    plan = torch.as_tensor(out).detach().double().cpu().numpy() if not isinstance(out, np.ndarray) else out
-    plan = np.asarray(plan, dtype=np.float64)
+    plan = out.detach().cpu().double().numpy() if isinstance(out, torch.Tensor) else np.asarray(out, np.float64)
     if plan.ndim != 3 or plan.shape[0] != rows or plan.shape[2] != 2 or plan.shape[1] < 2:
         raise ConfigError(f"closed loop: the policy returned a plan of shape {plan.shape}; expected "
                           f"({rows}, K >= 2, 2) per-step ego-frame displacements (m)")
@@ -127,7 +126,7 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
             batch = build_batch([drives[i] for i in active], t, with_images, noise_seed)
             plan, red = _plan_array(policy(batch), len(active))
             world = plan_to_world(np.nan_to_num(plan), batch["closed_loop"]["pose"])
-            if plan.shape[1] + 1 != k_max + 1:
+            if plan.shape[1] != k_max:  # every active row replans at once: resize the plan buffers
                 k_max = plan.shape[1]
                 points, arc, speed = (np.zeros((b, k_max + 1, 2)), np.zeros((b, k_max + 1)),
                                       np.zeros((b, k_max + 1)))

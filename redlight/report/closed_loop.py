@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from redlight.closed_loop.metrics import METRICS
+from redlight.closed_loop.modes import MODE_FOLDERS
 from redlight.report import figures
 
 ROWS = [("driving score (CARLA-style)", "driving_score"), ("route completion", "route_completion"),
@@ -69,8 +70,8 @@ def closed_loop_table(summaries: dict[str, dict], open_loop: dict[str, dict] | N
     return "\n".join(lines) + "\n"
 
 
-MODES = (("closed_loop", "full closed loop: the tracker follows the policy's path and speed"),
-         ("closed_loop_lane", "lane-following: the tracker keeps the lane, the policy sets only the speed"))
+MODES = ((MODE_FOLDERS["policy"], "full closed loop: the tracker follows the policy's path and speed"),
+         (MODE_FOLDERS["lane"], "lane-following: the tracker keeps the lane, the policy sets only the speed"))
 """The closed-loop output folders of a run and what each measures."""
 
 
