@@ -65,8 +65,9 @@ def tiny_config(full: bool):
     from redlight.model.rule_tokens import AuxTaskConfig
     from redlight.model.vla import VLAConfig, _tiny_qwen3
 
-    vision = VisionConfig()
+    vision = VisionConfig(pool="max")  # experiments/model/tiny.yaml
     vision.tower.train_mode = "full"
+    vision.tower.config.update(patch_size=8, num_hidden_layers=1)
     return VLAConfig(vision=vision, llm=TowerConfig(config=_tiny_qwen3(), train_mode="full"),
                      aux=AuxTaskConfig(tl=full, sl=full))
 

@@ -46,6 +46,42 @@ def test_rule_tokens_after_vision_see_the_frames_but_not_the_ego_history(batch):
         AuxTaskConfig(slot="first")
 
 
+class _GridTower(torch.nn.Module):
+    """Stands in for the vision tower: returns a fixed (frames, patches, width) hidden state."""
+
+    def __init__(self, hidden, patch_size):
+        super().__init__()
+        self.hidden, self.config = hidden, type("Config", (), {"patch_size": patch_size})()
+        self.anchor = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, pixel_values, interpolate_pos_encoding):
+        return type("Out", (), {"last_hidden_state": self.hidden[: pixel_values.shape[0]]})()
+
+
+@pytest.mark.parametrize(("pool", "expected"), [("avg", 2.5), ("max", 10.0)])
+def test_vision_pooling_known_answer(pool, expected):
+    """One patch of a token's 2x2 region fires at 10, the other three at 0: avg gives 2.5, max keeps 10."""
+    from redlight.model.encoders import VisionEncoder
+
+    cfg = VisionConfig(pool_grid=(2, 4), pool=pool)
+    cfg.tower.train_mode = "full"
+    encoder = VisionEncoder(cfg, d_model=64)
+    hidden = torch.zeros(5, 4 * 8, 64)  # 5 frames, a 4x8 patch grid (64x128 px at patch 16)
+    hidden[:, 1 * 8 + 3, 0] = 10.0  # patch (row 1, col 3): token (0, 1) of the pooled 2x4 grid
+    encoder.tower, encoder.patch_size = _GridTower(hidden, 16), 16
+    with torch.no_grad():
+        encoder.proj.weight.copy_(torch.eye(64))
+        encoder.proj.bias.zero_()
+        encoder.frame_embedding.zero_()
+    tokens = encoder(torch.zeros(1, 5, 3, 64, 128, dtype=torch.uint8))
+    assert tokens.shape == (1, 40, 64)
+    per_frame = tokens.reshape(5, 8, 64)[:, :, 0]
+    assert torch.allclose(per_frame[:, 1], torch.full((5,), expected))
+    assert per_frame[:, [0, 2, 3, 4, 5, 6, 7]].abs().max() == 0
+    with pytest.raises(ConfigError, match="model.vla.vision.pool"):
+        VisionConfig(pool="median")
+
+
 def test_forward_and_rollout_shapes(batch):
     torch.manual_seed(0)
     model = VLA()
@@ -129,6 +165,16 @@ def test_every_trainable_parameter_gets_a_gradient(batch):
         total_loss(model(batch), batch, LossConfig(), model.cfg.decoder)["loss"].backward()
         missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
         assert not missing, missing
+
+
+def test_the_vision_towers_unused_pooling_head_is_frozen_and_never_run(batch):
+    model = VLA(VLAConfig())
+    head = model.vision.tower.head
+    calls = []
+    head.register_forward_hook(lambda *args: calls.append(1))
+    model(batch)
+    assert not calls and not any(p.requires_grad for p in head.parameters())
+    assert "head.probe" in dict(model.vision.tower.named_parameters())  # still there: pretrained weights load
 
 
 def test_the_oracle_reads_exactly_the_fields_it_documents(batch):

@@ -95,11 +95,14 @@ def build_tower(cfg: TowerConfig, vision: bool = False) -> torch.nn.Module:
 def _freeze_unused(model: torch.nn.Module, vision: bool) -> None:
     """Parameters the VLA never uses get no gradient, so DDP needs no unused-parameter search: the LLM is fed
     ``inputs_embeds`` (its token embedding is unused) and the vision tower is read at its last hidden state
-    (a pooling ``head``, as in SigLIP, is unused)."""
+    (a pooling ``head``, as in SigLIP, is unused: it is frozen and, where the model has the switch, not run,
+    which saves ~15% of the tiny tower's step at patch 8; its weights still load and save)."""
     if not vision and hasattr(model, "get_input_embeddings") and model.get_input_embeddings() is not None:
         model.get_input_embeddings().requires_grad_(False)
     if vision and isinstance(getattr(model, "head", None), torch.nn.Module):
         model.head.requires_grad_(False)
+        if isinstance(getattr(model, "use_head", None), bool):
+            model.use_head = False
 
 
 def hidden_size(model: torch.nn.Module) -> int:

@@ -7,6 +7,7 @@ metres and m/s to O(1).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -33,8 +34,11 @@ class VisionConfig:
     Attributes:
         enabled: False is the camera-less mode: no vision tokens on the bus, ``images`` never read.
         tower: the transformers vision model (SigLIP family by default; any AutoConfig vision model).
-        pool_grid: per-frame token reduction: the patch grid is average-pooled to (rows, cols) tokens, so a
+        pool_grid: per-frame token reduction: the patch grid is pooled to (rows, cols) tokens, so a
             480x960 frame (30x60 patches at patch 16) costs the LLM rows*cols tokens, not 1,800.
+        pool: ``avg`` averages the patches of each token region; ``max`` keeps each feature's largest value
+            over the region, so a feature that fires on one patch (a 2x2 px lamp) is not diluted by the rest
+            (``model/tiny.yaml`` uses max at patch 8: README, "Seeing the lamp").
     """
 
     enabled: bool = True
@@ -45,6 +49,11 @@ class VisionConfig:
         )
     )
     pool_grid: tuple[int, int] = (2, 4)
+    pool: Literal["avg", "max"] = "avg"
+
+    def __post_init__(self):
+        if self.pool not in ("avg", "max"):
+            raise ConfigError(f"model.vla.vision.pool={self.pool!r}: expected avg or max")
 
     @property
     def tokens_per_frame(self) -> int:
@@ -74,9 +83,11 @@ class VisionEncoder(nn.Module):
             hidden = hidden[:, 1:]
         if hidden.shape[1] == gh * gw:
             grid = hidden.transpose(1, 2).reshape(b * f, -1, gh, gw)
-            pooled = nn.functional.adaptive_avg_pool2d(grid, self.cfg.pool_grid).flatten(2).transpose(1, 2)
+            pool2d = nn.functional.adaptive_max_pool2d if self.cfg.pool == "max" else nn.functional.adaptive_avg_pool2d
+            pooled = pool2d(grid, self.cfg.pool_grid).flatten(2).transpose(1, 2)
         else:  # unknown layout: pool the sequence
-            pooled = nn.functional.adaptive_avg_pool1d(hidden.transpose(1, 2), self.cfg.tokens_per_frame)
+            pool1d = nn.functional.adaptive_max_pool1d if self.cfg.pool == "max" else nn.functional.adaptive_avg_pool1d
+            pooled = pool1d(hidden.transpose(1, 2), self.cfg.tokens_per_frame)
             pooled = pooled.transpose(1, 2)
         tokens = self.proj(pooled.float()).reshape(b, f, -1, self.proj.out_features) + self.frame_embedding
         return tokens.reshape(b, -1, self.proj.out_features)
