@@ -60,16 +60,19 @@ def bench_dataset(sequences: int = 120, seed: int = 99) -> Path:
 
 
 def tiny_config(full: bool):
-    from redlight.model.backbone import TowerConfig
-    from redlight.model.encoders import VisionConfig
-    from redlight.model.rule_tokens import AuxTaskConfig
-    from redlight.model.vla import VLAConfig, _tiny_qwen3
+    """The shipped CPU model, ``experiments/model/tiny.yaml``, parsed with jsonargparse (so a benchmark never
+    drifts from the config users run), with AUX's TL and SL tasks on (Full) or off (Baseline)."""
+    import yaml
+    from jsonargparse import ArgumentParser
 
-    vision = VisionConfig(pool="max")  # experiments/model/tiny.yaml
-    vision.tower.train_mode = "full"
-    vision.tower.config.update(patch_size=8, num_hidden_layers=1)
-    return VLAConfig(vision=vision, llm=TowerConfig(config=_tiny_qwen3(), train_mode="full"),
-                     aux=AuxTaskConfig(tl=full, sl=full))
+    from redlight.model.vla import VLAConfig
+
+    vla = yaml.safe_load((ROOT / "experiments" / "model" / "tiny.yaml").read_text())["model"]["vla"]
+    vla["aux"] = {"tl": full, "sl": full}
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_argument("--vla", type=VLAConfig)
+    instantiate = getattr(parser, "instantiate", None) or parser.instantiate_classes  # jsonargparse >= 4.49
+    return instantiate(parser.parse_object({"vla": vla})).vla
 
 
 def write_result(name: str, result: dict) -> dict:

@@ -21,6 +21,10 @@ SPEED_SCALE = 10.0
 DISTANCE_SCALE = 50.0
 """Route and goal metres are divided by this before their encoders."""
 
+_POOLS = {"avg": (nn.functional.adaptive_avg_pool2d, nn.functional.adaptive_avg_pool1d),
+          "max": (nn.functional.adaptive_max_pool2d, nn.functional.adaptive_max_pool1d)}
+"""``VisionConfig.pool`` -> its (patch grid, sequence) pooling."""
+
 
 def _tiny_siglip() -> dict:
     return {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2, "num_attention_heads": 4,
@@ -52,7 +56,7 @@ class VisionConfig:
     pool: Literal["avg", "max"] = "avg"
 
     def __post_init__(self):
-        if self.pool not in ("avg", "max"):
+        if self.pool not in _POOLS:
             raise ConfigError(f"model.vla.vision.pool={self.pool!r}: expected avg or max")
 
     @property
@@ -83,11 +87,9 @@ class VisionEncoder(nn.Module):
             hidden = hidden[:, 1:]
         if hidden.shape[1] == gh * gw:
             grid = hidden.transpose(1, 2).reshape(b * f, -1, gh, gw)
-            pool2d = nn.functional.adaptive_max_pool2d if self.cfg.pool == "max" else nn.functional.adaptive_avg_pool2d
-            pooled = pool2d(grid, self.cfg.pool_grid).flatten(2).transpose(1, 2)
+            pooled = _POOLS[self.cfg.pool][0](grid, self.cfg.pool_grid).flatten(2).transpose(1, 2)
         else:  # unknown layout: pool the sequence
-            pool1d = nn.functional.adaptive_max_pool1d if self.cfg.pool == "max" else nn.functional.adaptive_avg_pool1d
-            pooled = pool1d(hidden.transpose(1, 2), self.cfg.tokens_per_frame)
+            pooled = _POOLS[self.cfg.pool][1](hidden.transpose(1, 2), self.cfg.tokens_per_frame)
             pooled = pooled.transpose(1, 2)
         tokens = self.proj(pooled.float()).reshape(b, f, -1, self.proj.out_features) + self.frame_embedding
         return tokens.reshape(b, -1, self.proj.out_features)
