@@ -94,6 +94,10 @@ class RedLightModule(L.LightningModule):
             rank and counts it in ``train/skipped_nonfinite``.
         metrics_path: where ``test`` writes its metrics JSON (values, n, CIs); None =
             ``<trainer.default_root_dir>/metrics.json``.
+        probe_at_validation: run the counterfactual probe (a second rollout on the light-swapped frames, about
+            a fifth of the frames) at every validation too; false = at test and predict only. The checkpoint is
+            chosen on ``val/tl/ade@3s``, which the probe does not touch, so switching it off changes no test
+            number; the sweeps' CPU settings do (``experiments/sweep_cpu.yaml``).
     """
 
     def __init__(
@@ -105,6 +109,7 @@ class RedLightModule(L.LightningModule):
         bootstrap: BootstrapConfig = BootstrapConfig(),  # noqa: B008 (never mutated; copied below)
         on_nonfinite: Literal["raise", "skip"] = "raise",
         metrics_path: str | None = None,
+        probe_at_validation: bool = True,
     ):
         super().__init__()
         vla, loss, optim = (copy.deepcopy(as_config(cls, v)) for cls, v in
@@ -118,6 +123,7 @@ class RedLightModule(L.LightningModule):
         self.vla_config, self.loss_config, self.optim_config = vla, loss, optim
         self.metric_config, self.bootstrap_config = metrics, bootstrap
         self.on_nonfinite, self.metrics_path = on_nonfinite, metrics_path
+        self.probe_at_validation = probe_at_validation
         self.vla = VLA(vla)
         collections = stage_collections(metrics)
         self.val_metrics, self.test_metrics = collections["val"], collections["test"]
@@ -204,17 +210,17 @@ class RedLightModule(L.LightningModule):
         return {k: v.detach() for k, v in acc.items()}
 
     # ----- evaluation -------------------------------------------------------------------------------------
-    def rollout_with_probe(self, batch: dict) -> dict[str, Tensor]:
-        """``vla.rollout`` plus, where the batch carries counterfactual frames, the rollout on them as
-        ``swapped_<key>`` (rows without a counterfactual repeat their own prediction; only the rows with one
-        are run twice).
+    def rollout_with_probe(self, batch: dict, probe: bool = True) -> dict[str, Tensor]:
+        """``vla.rollout`` plus, where the batch carries counterfactual frames (and ``probe``), the rollout on
+        them as ``swapped_<key>`` (rows without a counterfactual repeat their own prediction; only the rows with
+        one are run twice).
 
         In the counterfactual pass perception's ``tl_state`` is swapped too (red <-> green): only the oracle
         bound reads it as an input, and its perception would see the swapped light.
         """
         out = {k: v.float() for k, v in self.vla.rollout(batch).items()}
         has = batch.get("has_swapped")
-        if "images_swapped" not in batch or has is None or not bool(has.any()):
+        if not probe or "images_swapped" not in batch or has is None or not bool(has.any()):
             return out
         rows = has.nonzero().flatten()
         sub = {k: v[rows] for k, v in batch.items() if isinstance(v, Tensor) and k != "images_swapped"}
@@ -229,8 +235,8 @@ class RedLightModule(L.LightningModule):
                 out[f"swapped_{key}"] = full
         return out
 
-    def _eval_step(self, batch: dict, metrics) -> None:
-        out = self.rollout_with_probe(batch)
+    def _eval_step(self, batch: dict, metrics, probe: bool = True) -> None:
+        out = self.rollout_with_probe(batch, probe)
         metrics.update(out, batch)
         self._keep_qualitative(out, batch)
 
@@ -268,7 +274,7 @@ class RedLightModule(L.LightningModule):
         self.qualitative = []
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        self._eval_step(batch, self.val_metrics)
+        self._eval_step(batch, self.val_metrics, self.probe_at_validation)
 
     def test_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, self.test_metrics)

@@ -24,7 +24,7 @@ from pathlib import Path
 import yaml
 
 from redlight.atomic import atomic_write_bytes, atomic_write_json
-from redlight.closed_loop.modes import MODE_FOLDERS
+from redlight.closed_loop.modes import MODE_FOLDERS, DriveRequest, missing_modes
 from redlight.errors import RedlightError
 
 SHORT_NAMES = {
@@ -90,24 +90,48 @@ class Sweep:
     """Scenarios each run drives in closed loop after its test (``--closed-loop N``); None = no closed loop."""
 
 
-def closed_loop_command(sweep: Sweep, run: Run, modes: list[str]) -> list[str]:
+def drive_request(sweep: Sweep) -> DriveRequest:
+    """What every run of the sweep drives after its test: the first ``--closed-loop N`` test scenarios, in
+    both lateral modes."""
+    return DriveRequest(split="test", scenarios=sweep.closed_loop, lateral=tuple(MODE_FOLDERS))
+
+
+def closed_loop_command(sweep: Sweep, run: Run, modes: list[str], threads: int | None = None) -> list[str]:
     """``redlight closed-loop`` on the run's fit config and best checkpoint, on the test split, for the
-    ``--lateral`` modes still missing (one process; each mode writes its folder in the run folder)."""
-    return [sys.executable, "-m", "redlight", "closed-loop", "--config", str(run.folder / "config.yaml"),
-            "--ckpt_path", str(run.tested_checkpoint), "--split", "test", "--scenarios", str(sweep.closed_loop),
-            "--lateral", *modes, "--out", str(run.folder)]
+    ``--lateral`` modes still missing (one process; each mode writes its folder in the run folder). Used when
+    a run was tested before (a resumed sweep); a fresh run drives inside its test stage
+    (``ClosedLoopAfterTest``)."""
+    cmd = [sys.executable, "-m", "redlight", "closed-loop", "--config", str(run.folder / "config.yaml"),
+           "--ckpt_path", str(run.tested_checkpoint), "--split", "test", "--scenarios", str(sweep.closed_loop),
+           "--lateral", *modes, "--out", str(run.folder), "--device", "auto"]
+    return cmd + (["--threads", str(threads)] if threads else [])
+
+
+def closed_loop_callback_args(sweep: Sweep) -> list[str]:
+    """The test stage's arguments that add ``ClosedLoopAfterTest`` (jsonargparse's list append, ``+=``), so the
+    test's process and checkpoint load also serve the closed loop."""
+    request = drive_request(sweep)
+    return ["--trainer.callbacks+=redlight.closed_loop.callback.ClosedLoopAfterTest",
+            f"--trainer.callbacks.scenarios={request.scenarios}",
+            f"--trainer.callbacks.lateral={json.dumps(list(request.lateral))}",
+            f"--trainer.callbacks.split={request.split}"]
 
 
 def run_complete(sweep: Sweep, run: Run) -> bool:
-    """Tested, and driven in closed loop when the sweep asks for it."""
+    """Tested, and driven in closed loop when the sweep asks for it (with this ``--closed-loop N``)."""
     if not run.finished:
         return False
-    return sweep.closed_loop is None or not _missing_modes(run)
+    return sweep.closed_loop is None or not _missing_modes(sweep, run)
 
 
-def _missing_modes(run: Run) -> list[str]:
-    """The closed-loop modes whose results the run folder lacks."""
-    return [mode for mode, folder in MODE_FOLDERS.items() if not (run.folder / folder / "closed_loop.json").is_file()]
+def _missing_modes(sweep: Sweep, run: Run) -> list[str]:
+    """The closed-loop modes whose results the run folder lacks, or holds for another request (another N)."""
+    return missing_modes(run.folder, drive_request(sweep)) if sweep.closed_loop else []
+
+
+def global_rank() -> int:
+    """This process's global rank under SLURM (``SLURM_PROCID``) or torchrun (``RANK``); 0 elsewhere."""
+    return int(os.environ.get("SLURM_PROCID", os.environ.get("RANK", "0")) or 0)
 
 
 def _value_label(value) -> str:
@@ -232,6 +256,8 @@ def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None
             cmd.append(f"--ckpt_path={run.last_checkpoint}")
     else:
         cmd += [f"--ckpt_path={run.tested_checkpoint}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
+        if stage == "test" and sweep.closed_loop and _missing_modes(sweep, run):
+            cmd += closed_loop_callback_args(sweep)
     return cmd
 
 
@@ -243,7 +269,7 @@ def run_environment(sweep: Sweep, run: Run, stage: str) -> dict[str, str]:
 
 
 def _write_status(run: Run, status: str, **extra) -> None:
-    if os.environ.get("SLURM_PROCID", "0") != "0":
+    if global_rank() != 0:
         return  # under srun with several tasks only the first writes
     info = {"name": run.name, "condition": run.condition, "params": run.params, "status": status,
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
@@ -282,7 +308,9 @@ def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children
     if ended:
         return ended
     test_cmd = stage_command(sweep, run, "test", devices, num_nodes)
-    ended = _stage(sweep, run, "test", test_cmd, env, children, stopping, done=lambda: run.finished)
+    # Only global rank 0 writes metrics.json (and drives), so only it can check them.
+    ended = _stage(sweep, run, "test", test_cmd, env, children, stopping,
+                   done=lambda: run.finished or global_rank() != 0)
     if ended:
         return ended
     return _closed_loop_stages(sweep, run, env, children, stopping, fit_cmd, test_cmd)
@@ -304,20 +332,31 @@ def _stage(sweep: Sweep, run: Run, stage: str, cmd: list[str], env: dict, childr
 
 
 def _closed_loop_stages(sweep: Sweep, run: Run, env: dict, children: list, stopping, fit_cmd, test_cmd) -> str:
-    missing = _missing_modes(run) if sweep.closed_loop else []
+    """The closed-loop modes the test stage did not drive (a run tested before, or a stage that failed in the
+    closed loop). Under SLURM with several tasks only global rank 0 drives, after its test wrote metrics.json."""
+    missing = _missing_modes(sweep, run) if global_rank() == 0 else []
     extra = {}
     if missing:
-        cmd = extra["closed_loop_command"] = closed_loop_command(sweep, run, missing)
-        ended = _stage(sweep, run, "closed-loop", cmd, env, children, stopping)
+        threads = env.get("OMP_NUM_THREADS")
+        cmd = extra["closed_loop_command"] = closed_loop_command(sweep, run, missing, int(threads) if threads else None)
+        ended = _stage(sweep, run, "closed-loop", cmd, env, children, stopping,
+                       done=lambda: not _missing_modes(sweep, run))
         if ended:
             return ended
     _write_status(run, "finished", **({"fit_command": fit_cmd, "test_command": test_cmd} if fit_cmd else {}), **extra)
     return "finished"
 
 
-def slot_environment(slot: int, gpus: list[str] | None) -> dict[str, str]:
-    """Environment of parallel slot ``slot``: its GPU (ids handed out round-robin), if any were given."""
-    return {"CUDA_VISIBLE_DEVICES": gpus[slot % len(gpus)]} if gpus else {}
+def slot_environment(slot: int, gpus: list[str] | None, parallel: int = 1,
+                     cores: int | None = None) -> dict[str, str]:
+    """Environment of parallel slot ``slot``: its GPU (ids handed out round-robin), if any were given, and with
+    ``parallel`` > 1 its share of the CPU cores as ``OMP_NUM_THREADS`` (torch's intra-op threads: parallel runs
+    would otherwise each start one thread per core and oversubscribe them). One run at a time keeps torch's
+    default (every core), so its numbers stay those of a plain ``redlight fit``."""
+    env = {"CUDA_VISIBLE_DEVICES": gpus[slot % len(gpus)]} if gpus else {}
+    if parallel > 1:
+        env["OMP_NUM_THREADS"] = str(max(1, (cores or os.cpu_count() or 1) // parallel))
+    return env
 
 
 def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus: list[str] | None = None,
@@ -354,7 +393,7 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
         lock = threading.Lock()
 
         def worker(run: Run, slot: int):
-            env = {**os.environ, **slot_environment(slot, gpus)}
+            env = {**os.environ, **slot_environment(slot, gpus, parallel)}
             status = execute_run(sweep, run, devices, env, children, lambda: state["stop"] is not None, num_nodes)
             with lock:
                 results[run.name] = status
@@ -400,8 +439,6 @@ def dry_run(sweep: Sweep, devices: int | None = None, out=sys.stdout) -> None:
         for stage in ("fit", "test"):
             env = " ".join(f"{k}={shlex.quote(v)}" for k, v in run_environment(sweep, run, stage).items())
             print(f"{env} {shlex.join(stage_command(sweep, run, stage, devices))}", file=out)
-        if sweep.closed_loop:
-            print(shlex.join(closed_loop_command(sweep, run, list(MODE_FOLDERS))), file=out)
 
 
 def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 1, time_limit: str = "24:00:00",

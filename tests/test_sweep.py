@@ -98,6 +98,15 @@ if stage == "fit":
 else:
     json.dump({"test/tl/ade@3s": {"value": 1.0, "n": 1, "ci95": [0.9, 1.1]}},
               open(args["--model.metrics_path"], "w"))
+    if "--trainer.callbacks+" in args:  # the combined stage: ClosedLoopAfterTest drives after the test
+        n = int(args["--trainer.callbacks.scenarios"])
+        for mode in json.loads(args["--trainer.callbacks.lateral"]):
+            out = os.path.join(root, {"policy": "closed_loop", "lane": "closed_loop_lane"}[mode])
+            os.makedirs(out, exist_ok=True)
+            json.dump({"summary": {}, "request": {"split": "test", "scenarios": n, "ids": None, "replan_s": 0.5}},
+                      open(os.path.join(out, "closed_loop.json"), "w"))
+        with open(os.path.join(root, "stages.log"), "a") as fh:
+            fh.write(f"test drove {n}\\n")
 """
 
 
@@ -166,35 +175,72 @@ CLOSED_LOOP_STUB = """import json, os, sys
 args = sys.argv[1:]
 root = args[args.index("--out") + 1]
 modes = args[args.index("--lateral") + 1 : args.index("--out")]
+n = int(args[args.index("--scenarios") + 1])
 with open(os.path.join(root, "stages.log"), "a") as fh:
-    fh.write("closed-loop " + " ".join(modes) + " " + args[args.index("--scenarios") + 1] + "\\n")
+    fh.write("closed-loop " + " ".join(modes) + f" {n} threads " + (args[args.index("--threads") + 1]
+             if "--threads" in args else "default") + "\\n")
 for mode in modes:
     out = os.path.join(root, {"policy": "closed_loop", "lane": "closed_loop_lane"}[mode])
     os.makedirs(out, exist_ok=True)
-    json.dump({"summary": {}}, open(os.path.join(out, "closed_loop.json"), "w"))
+    json.dump({"summary": {}, "request": {"split": "test", "scenarios": n, "ids": None, "replan_s": 0.5}},
+              open(os.path.join(out, "closed_loop.json"), "w"))
 """
 
 
-def test_closed_loop_runs_after_test_in_both_modes_and_resumes(tmp_path, monkeypatch):
+def stages(run):
+    return (run / "stages.log").read_text().split("\n")[:-1]
+
+
+def test_closed_loop_runs_inside_the_test_stage_in_both_modes_and_resumes(tmp_path, monkeypatch):
     import redlight.sweep as sweep_module
 
     script = tmp_path / "cl_stub.py"
     script.write_text(CLOSED_LOOP_STUB)
     real = sweep_module.closed_loop_command
     monkeypatch.setattr(sweep_module, "closed_loop_command",
-                        lambda sweep, run, modes: [sys.executable, str(script), *real(sweep, run, modes)[4:]])
+                        lambda *a, **k: [sys.executable, str(script), *real(*a, **k)[4:]])
     path, runs = stub_sweep(tmp_path), tmp_path / "runs"
     sweep = load_sweep(path, runs, closed_loop=7)
     assert sweep_module.run_sweep(sweep, out=open(os.devnull, "w")) == 0
     seed0 = runs / "stub" / "seed0"
-    assert (seed0 / "stages.log").read_text().split("\n")[:-1] == ["fit", "test", "closed-loop policy lane 7"]
-    assert (seed0 / "closed_loop_lane" / "closed_loop.json").is_file()
+    # One process tests and drives (no third interpreter, no second checkpoint load).
+    assert stages(seed0) == ["fit", "test", "test drove 7"]
+    assert json.loads((seed0 / "closed_loop_lane" / "closed_loop.json").read_text())["request"]["scenarios"] == 7
     # A run tested before closed loop was asked for (or interrupted in it) only drives what is missing.
     (seed0 / "closed_loop_lane" / "closed_loop.json").unlink()
     assert sweep_module.run_sweep(load_sweep(path, runs, closed_loop=7), out=open(os.devnull, "w")) == 0
-    assert (seed0 / "stages.log").read_text().split("\n")[-2] == "closed-loop lane 7"
-    assert (seed0 / "stages.log").read_text().count("fit") == 1
+    assert stages(seed0)[-1] == "closed-loop lane 7 threads default"
+    # Another --closed-loop N is another request: both modes drive again (main kept the old N silently).
+    assert not sweep_module.run_complete(load_sweep(path, runs, closed_loop=9), sweep.runs[0])
+    assert sweep_module.run_sweep(load_sweep(path, runs, closed_loop=9), parallel=2, out=open(os.devnull, "w")) == 0
+    # Two runs at a time on this machine's cores: each drives with its share of them.
+    share = max(1, (os.cpu_count() or 1) // 2)
+    assert stages(seed0)[-1] == f"closed-loop policy lane 9 threads {share}"
+    assert sum(s.startswith("fit") for s in stages(seed0)) == 1
     # Without --closed-loop a tested run is finished.
     assert sweep_module.run_complete(load_sweep(path, runs), sweep.runs[0])
     with pytest.raises(sweep_module.SweepError, match="closed-loop"):
         load_sweep(path, runs, closed_loop=0)
+
+
+def test_under_slurm_only_global_rank_zero_drives(tmp_path, monkeypatch):
+    import redlight.sweep as sweep_module
+
+    commands = []
+    monkeypatch.setattr(sweep_module, "_run_stage", lambda cmd, log, env, children: commands.append(cmd) or 0)
+    path, runs = stub_sweep(tmp_path), tmp_path / "runs"
+    sweep = load_sweep(path, runs, closed_loop=3)
+    run = sweep.runs[0]
+    run.folder.mkdir(parents=True)
+    (run.folder / "metrics.json").write_text("{}")  # tested; both closed-loop modes missing
+    monkeypatch.setenv("SLURM_PROCID", "1")
+    assert sweep_module.execute_run(sweep, run, None, dict(os.environ), [], lambda: False) == "finished"
+    assert commands == [] and not (run.folder / "run.json").exists()  # rank 1 neither drives nor writes
+    monkeypatch.setenv("SLURM_PROCID", "0")
+    assert sweep_module.execute_run(sweep, run, None, dict(os.environ), [], lambda: False) == "failed"
+    assert commands and commands[0][3] == "closed-loop"  # rank 0 drives (the stub wrote nothing: failed)
+    # A fresh run's test stage carries the closed loop on every rank; ClosedLoopAfterTest itself runs only on
+    # global rank 0 (trainer.is_global_zero), after metrics.json is written.
+    fresh = stage_command(sweep, sweep.runs[1], "test")
+    assert "--trainer.callbacks+=redlight.closed_loop.callback.ClosedLoopAfterTest" in fresh
+    assert "--trainer.callbacks.scenarios=3" in fresh

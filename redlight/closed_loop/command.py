@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from redlight.closed_loop.modes import MODE_FOLDERS
+from redlight.closed_loop.modes import MODE_FOLDERS, DriveRequest
 from redlight.errors import ConfigError, ConfigKeyError, InputNotFoundError
+
+if TYPE_CHECKING:
+    import torch
 
 
 def add_parser(sub) -> None:
@@ -32,6 +36,8 @@ def add_parser(sub) -> None:
                          "both (one process): each into its folder under --out")
     cl.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (1 avoids oversubscription when other jobs share the cores)")
+    cl.add_argument("--device", default="auto",
+                    help="where the policy runs: auto (a visible CUDA device, else the CPU), cpu, cuda, cuda:1, ...")
     cl.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples")
     cl.add_argument("--wandb", choices=("auto", "off"), default="auto",
                     help="auto: log a table to W&B when the run's config logs to W&B (offline without credentials)")
@@ -77,20 +83,26 @@ def wandb_settings(configs: list[str]) -> dict | None:
 def log_to_wandb(settings: dict, result, out: Path, name: str) -> None:
     """A ``closed_loop`` table (metric, value, CI, n) and the values as summary scalars, in a W&B run of its
     own (job type ``closed-loop``; group and tags from ``WANDB_*`` as ``redlight sweep`` sets them)."""
-    import wandb
-
     from redlight.loggers import RedLightWandbLogger
 
     logger = RedLightWandbLogger(project=settings.get("project", "redlight"), name=name, save_dir=str(out),
                                  offline=settings.get("offline"), job_type="closed-loop")
+    log_result(logger.experiment, result)
+    logger.experiment.finish()
+
+
+def log_result(experiment, result, prefix: str = "closed_loop") -> None:
+    """Log ``result``'s summary into a W&B run: ``<prefix>/table`` (metric, value, CI, n) and one scalar per
+    metric."""
+    import wandb
+
     table = wandb.Table(columns=["metric", "value", "low", "high", "n"])
     scalars = {}
     for key, entry in result.summary.items():
         if isinstance(entry, dict) and "low" in entry:
             table.add_data(key, entry["value"], entry["low"], entry["high"], entry["n"])
-            scalars[f"closed_loop/{key}"] = entry["value"]
-    logger.experiment.log({"closed_loop/table": table, **scalars})
-    logger.experiment.finish()
+            scalars[f"{prefix}/{key}"] = entry["value"]
+    experiment.log({f"{prefix}/table": table, **scalars})
 
 
 def check_camera(vla_config, datamodule, world, source: str) -> None:
@@ -110,43 +122,86 @@ def check_camera(vla_config, datamodule, world, source: str) -> None:
                              "is true: the policy would drive blind")
 
 
-def run(args) -> int:
+def resolve_device(name: str) -> torch.device:
+    """``--device``: ``auto`` is the first CUDA device when one is visible (the sweep's ``CUDA_VISIBLE_DEVICES``
+    slot), else the CPU; anything else is passed to ``torch.device``.
+
+    Raises:
+        ConfigError: a CUDA device asked for where none is available, naming ``--device``.
+    """
     import torch
 
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ConfigError(f"--device {name!r}: {err}") from err
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {name!r}: no CUDA device is available on this machine")
+    return device
+
+
+def drive_module(module, datamodule, request: DriveRequest, out_for, wandb: dict | None = None,
+                 experiment=None, log=print) -> dict:
+    """Drive a trained model (``RedLightModule`` or ``VLA``, on whatever device it sits) through the scenarios
+    of ``datamodule``'s dataset, in each mode of ``request.lateral``, and save each result into
+    ``out_for(mode)``. The one implementation behind ``redlight closed-loop`` and the sweep's combined
+    test + closed-loop stage (``ClosedLoopAfterTest``). ``wandb``: a W&B logger's init args, each mode then
+    logs into a W&B run of its own; ``experiment``: an open W&B run to log into instead (the test's).
+    Returns {mode: path of its closed_loop.json}."""
     from redlight.closed_loop.config import ClosedLoopConfig
     from redlight.closed_loop.policies import ModulePolicy
     from redlight.closed_loop.runner import run_closed_loop
     from redlight.closed_loop.scenario import load_scenarios
     from redlight.metrics.bootstrap import BootstrapConfig
-    from redlight.module import RedLightModule
     from redlight.report.closed_loop import closed_loop_table
+
+    if not hasattr(datamodule, "dataset_path"):
+        raise ConfigError("closed loop: the run's data section is not a redlight datamodule")
+    datamodule.prepare_data()
+    scenarios = load_scenarios(datamodule.dataset_path(), request.split, request.scenarios,
+                               list(request.ids) if request.ids else None)
+    vla_config = getattr(module, "vla_config", None) or module.cfg
+    check_camera(vla_config, datamodule, scenarios[0].world, str(datamodule.dataset_path()))
+    policy = ModulePolicy(module)
+    written = {}
+    for lateral in dict.fromkeys(request.lateral):
+        config = ClosedLoopConfig(replan_s=request.replan_s, batch_size=request.batch_size, lateral=lateral,
+                                  bootstrap=BootstrapConfig(resamples=request.resamples))
+        result = run_closed_loop(policy, scenarios, config)
+        result.request = request.record()
+        out = Path(out_for(lateral))
+        path = written[lateral] = result.save(out)
+        if experiment is not None:
+            log_result(experiment, result, MODE_FOLDERS[lateral])
+        elif wandb is not None:
+            base = os.environ.get("WANDB_NAME") or f"{out.parent.name}-closed-loop"
+            log_to_wandb(wandb, result, out, base if lateral == "policy" else f"{base}-lane")
+        log(f"closed loop, lateral = {lateral}:")
+        log(closed_loop_table({"policy": result.summary}))
+        log(f"{result.sim_seconds:.0f} simulated s in {result.wall_seconds:.1f} s "
+            f"({result.sim_seconds / max(result.wall_seconds, 1e-9):.0f} sim-s/s) on {policy.device}; wrote {path}")
+    return written
+
+
+def run(args) -> int:
+    import torch
+
+    from redlight.module import RedLightModule
 
     if args.threads:
         torch.set_num_threads(args.threads)
     if not Path(args.ckpt_path).is_file():
         raise InputNotFoundError(f"checkpoint {args.ckpt_path!r} not found")
+    device = resolve_device(args.device)
     datamodule = load_datamodule(args.config)
-    module = RedLightModule.load_from_checkpoint(args.ckpt_path, map_location="cpu")
-    if not hasattr(datamodule, "dataset_path"):
-        raise ConfigError(f"the data section of {args.config} is not a redlight datamodule")
-    datamodule.prepare_data()
-    scenarios = load_scenarios(datamodule.dataset_path(), args.split, args.scenarios, args.ids)
-    check_camera(module.vla_config, datamodule, scenarios[0].world, str(datamodule.dataset_path()))
-    policy = ModulePolicy(module)
+    module = RedLightModule.load_from_checkpoint(args.ckpt_path, map_location=device)
+    request = DriveRequest(split=args.split, scenarios=args.scenarios, ids=tuple(args.ids) if args.ids else None,
+                           lateral=tuple(args.lateral), replan_s=args.replan_s, batch_size=args.batch_size,
+                           resamples=args.resamples)
     settings = wandb_settings(args.config) if args.wandb == "auto" else None
-    for lateral in dict.fromkeys(args.lateral):
-        config = ClosedLoopConfig(replan_s=args.replan_s, batch_size=args.batch_size, lateral=lateral,
-                                  bootstrap=BootstrapConfig(resamples=args.resamples))
-        result = run_closed_loop(policy, scenarios, config)
-        out = output_folder(args, lateral)
-        path = result.save(out)
-        if settings is not None:
-            base = os.environ.get("WANDB_NAME") or f"{out.parent.name}-closed-loop"
-            log_to_wandb(settings, result, out, base if lateral == "policy" else f"{base}-lane")
-        print(f"closed loop, lateral = {lateral}:")
-        print(closed_loop_table({"policy": result.summary}))
-        print(f"{result.sim_seconds:.0f} simulated s in {result.wall_seconds:.1f} s "
-              f"({result.sim_seconds / max(result.wall_seconds, 1e-9):.0f} sim-s/s); wrote {path}")
+    drive_module(module, datamodule, request, lambda lateral: output_folder(args, lateral), settings)
     return 0
 
 

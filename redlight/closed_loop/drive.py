@@ -13,17 +13,20 @@ import math
 import numpy as np
 
 from redlight.closed_loop.scenario import Scenario
+from redlight.data.schema import IMAGE_FRAMES
 from redlight.data.synthetic.render import render_view
-from redlight.data.synthetic.world import VEHICLE_LENGTH_M, LongitudinalController
+from redlight.data.synthetic.world import IMAGE_STRIDE, VEHICLE_LENGTH_M, LongitudinalController
 from redlight.kinematics import DT
 
 ENDED_OK = "completed"
+CAMERA_SPAN_STEPS = (IMAGE_FRAMES - 1) * IMAGE_STRIDE
+"""Steps between the oldest and the newest camera frame of one observation (16: 5 frames 0.4 s apart)."""
 
 
 class Drive:
     """The closed-loop state of one scenario. Arrays are indexed by world step (0.1 s); NaN = not reached."""
 
-    def __init__(self, scenario: Scenario, start_step: int, end_step: int, render: bool):
+    def __init__(self, scenario: Scenario, start_step: int, end_step: int, render: bool, keep_frames: bool = False):
         seq = scenario.seq
         steps = len(seq.ego_s)
         if not 16 <= start_step < end_step <= steps - 1:
@@ -38,6 +41,8 @@ class Drive:
         self.v[logged], self.a[logged] = seq.ego_v[logged], seq.ego_a[logged]
         self.s[logged], self.offset[logged] = seq.ego_s[logged], 0.0
         self.frames: dict[int, np.ndarray] = {}
+        self.keep_frames = keep_frames  # keep every rendered frame (the report's strip); else evict_frames drops
+        self.peak_frames = 0  # the most frames held at once (memory per scenario: this x 3 x H x W bytes)
         self.failure: str | None = None
         self.last_step = start_step  # the last step with a recorded state
         self._init_others(steps)
@@ -124,7 +129,17 @@ class Drive:
         if t not in self.frames:
             self.frames[t] = render_view(self.seq, self.scenario.world, t * DT, float(self.s[t]), self.xy[t],
                                          float(self.heading[t]), self.others_at(t))
+            self.peak_frames = max(self.peak_frames, len(self.frames))
         return self.frames[t]
+
+    def evict_frames(self, before: int) -> None:
+        """Drop the frames of steps before ``before``, which no later observation shows (unless this drive
+        keeps its frames for the report). The runner calls it after each replan with
+        ``before = next replan step - CAMERA_SPAN_STEPS``, so a drive holds at most ``CAMERA_SPAN_STEPS + 1``
+        frames (17; 0.4 MB at 64x128, 23 MB at 480x960) instead of its whole drive."""
+        if not self.keep_frames:
+            for step in [k for k in self.frames if k < before]:
+                del self.frames[step]
 
     def finish(self, t: int, failure: str | None) -> None:
         self.failure = failure

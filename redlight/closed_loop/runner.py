@@ -20,7 +20,7 @@ import torch
 
 from redlight.atomic import atomic_write_bytes, atomic_write_json
 from redlight.closed_loop.config import ClosedLoopConfig
-from redlight.closed_loop.drive import ENDED_OK, Drive
+from redlight.closed_loop.drive import CAMERA_SPAN_STEPS, ENDED_OK, Drive
 from redlight.closed_loop.metrics import DriveTrace, drive_metrics, summarize_drives
 from redlight.closed_loop.observation import build_batch, plan_to_world
 from redlight.closed_loop.scenario import Scenario
@@ -56,11 +56,17 @@ class ClosedLoopResult:
     config: dict = field(default_factory=dict)
     frames: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
     world: dict = field(default_factory=dict)
+    request: dict | None = None
+    """What the caller asked to drive (split, scenario count or ids; ``command.DriveRequest.record``), so a
+    rerun with another request is told apart from a finished one."""
+    peak_frames_per_drive: int = 0
+    """The most camera frames one drive held at once (of the drives that keep only what they need)."""
 
     def to_json(self) -> dict:
         """Everything but the traces, as strict JSON (NaN -> null)."""
         return json_safe({"summary": self.summary, "scenarios": self.scenarios, "sim_seconds": self.sim_seconds,
-                          "wall_seconds": self.wall_seconds, "config": self.config, "world": self.world})
+                          "wall_seconds": self.wall_seconds, "config": self.config, "world": self.world,
+                          "request": self.request, "peak_frames_per_drive": self.peak_frames_per_drive})
 
     def save(self, out: str | Path) -> Path:
         """Write ``closed_loop.json`` and ``closed_loop_traces.npz`` into ``out`` (atomically); return the JSON."""
@@ -107,7 +113,8 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
                keep_frames: set[str]):
     end_default = min(len(sc.seq.ego_s) for sc in scenarios) - 1
     end = end_default if cfg.end_step is None else cfg.end_step
-    drives = [Drive(sc, cfg.start_step, min(end, len(sc.seq.ego_s) - 1), with_images) for sc in scenarios]
+    drives = [Drive(sc, cfg.start_step, min(end, len(sc.seq.ego_s) - 1), with_images,
+                    keep_frames=sc.scenario_id in keep_frames) for sc in scenarios]
     replan_every = max(1, int(round(cfg.replan_s / DT)))
     b = len(drives)
     k_max = 1
@@ -124,6 +131,8 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
         tau = (t - cfg.start_step) % replan_every
         if tau == 0:
             batch = build_batch([drives[i] for i in active], t, with_images, noise_seed)
+            for i in active:  # the next observation shows nothing older than this
+                drives[i].evict_frames(t + replan_every - CAMERA_SPAN_STEPS)
             plan, red = _plan_array(policy(batch), len(active))
             world = plan_to_world(np.nan_to_num(plan), batch["closed_loop"]["pose"])
             if plan.shape[1] != k_max:  # every active row replans at once: resize the plan buffers
@@ -169,9 +178,9 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
     rows, traces, frames = [], {}, {}
     for drive in drives:
         rows.append(_score(drive, cfg, p_red[drive.scenario.scenario_id], traces))
-        if drive.scenario.scenario_id in keep_frames and with_images:
+        if drive.keep_frames and with_images:
             frames[drive.scenario.scenario_id] = dict(sorted(drive.frames.items()))
-    return rows, traces, frames
+    return rows, traces, frames, max((d.peak_frames for d in drives if not d.keep_frames), default=0)
 
 
 def _score(drive: Drive, cfg: ClosedLoopConfig, p_red: list, traces: dict) -> dict:
@@ -196,6 +205,20 @@ def _score(drive: Drive, cfg: ClosedLoopConfig, p_red: list, traces: dict) -> di
             **events, "metrics": {k: list(v) for k, v in metrics.items()}}
 
 
+def logged_red_approaches(scenario: Scenario, cfg: ClosedLoopConfig) -> int:
+    """Red approaches of the expert's own log over the closed-loop window: which scenarios are worth keeping
+    camera frames of for the report's strip, known before driving (a drive keeps all its frames only when
+    chosen in advance; every other drive holds just what its next observation needs)."""
+    seq, lo = scenario.seq, cfg.start_step
+    hi = (cfg.end_step or len(seq.ego_s) - 1) + 1
+    n = hi - lo
+    trace = DriveTrace(s=seq.ego_s[lo:hi], offset=np.zeros(n), v=seq.ego_v[lo:hi], a=seq.ego_a[lo:hi],
+                       kappa=np.zeros(n), others_s=np.zeros((0, n)), others_v=np.zeros((0, n)),
+                       expert_s=seq.ego_s[lo:hi], expert_v=seq.ego_v[lo:hi], start=lo, lights=seq.intersections,
+                       failure=None, collided=False)
+    return int(drive_metrics(trace, cfg.metrics)["events"]["red_approaches"])
+
+
 def policy_needs_images(policy: Policy, scenarios: list[Scenario]) -> bool:
     """Whether frames must be rendered: the policy's ``needs_images`` attribute if it has one, else whether
     the world renders a camera."""
@@ -209,28 +232,34 @@ def run_closed_loop(policy: Policy, scenarios: list[Scenario], config: ClosedLoo
 
     Args:
         policy: any callable ``policy(batch) -> plan`` (see ``redlight.closed_loop.policies``).
-        keep_frames: keep the camera frames of this many scenarios (the first ones with a red approach, for
-            the report's strip).
+        keep_frames: keep every camera frame of this many scenarios (the first whose logged expert approaches
+            a red light, for the report's strip); the others hold only the frames their next observation needs.
     """
     if not scenarios:
         raise ConfigError("closed loop: no scenarios to run")
     with_images = policy_needs_images(policy, scenarios)
     wall = time.perf_counter()
-    rows, traces, frames = [], {}, {}
+    wanted: set[str] = set()
+    if with_images:
+        for sc in scenarios:
+            if len(wanted) >= keep_frames:
+                break
+            if logged_red_approaches(sc, config) > 0:
+                wanted.add(sc.scenario_id)
+    rows, traces, frames, peak = [], {}, {}, 0
     for lo in range(0, len(scenarios), config.batch_size):
         chunk = scenarios[lo : lo + config.batch_size]
-        wanted = {sc.scenario_id for sc in chunk} if len(frames) < keep_frames else set()
-        r, tr, fr = _run_batch(policy, chunk, config, with_images, wanted)
+        r, tr, fr, held = _run_batch(policy, chunk, config, with_images, wanted)
         rows += r
         traces.update(tr)
-        for row in r:
-            sid = row["scenario_id"]
-            if sid in fr and len(frames) < keep_frames and row["red_approaches"] > 0:
-                frames[sid] = fr[sid]
+        frames.update(fr)
+        peak = max(peak, held)
     summary = summarize_drives([{k: tuple(v) for k, v in row["metrics"].items()} for row in rows],
                                config.bootstrap)
     summary["scenarios"] = {"value": len(rows), "n": len(rows)}
     summary["ended"] = {k: sum(r["ended"] == k for r in rows) for k in sorted({r["ended"] for r in rows})}
     sim = float(sum(r["sim_seconds"] for r in rows))
-    return ClosedLoopResult(rows, summary, traces, sim, time.perf_counter() - wall, asdict(config), frames,
-                            asdict(scenarios[0].world))
+    result = ClosedLoopResult(rows, summary, traces, sim, time.perf_counter() - wall, asdict(config), frames,
+                              asdict(scenarios[0].world))
+    result.peak_frames_per_drive = peak
+    return result
