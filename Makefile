@@ -11,9 +11,12 @@ PARALLEL ?= 1
 SWEEP_ARGS ?=
 # Test scenarios each sweep-2x2 run drives in closed loop after its test (both modes; see the README).
 CLOSED_LOOP ?= 100
+# Seeds of sweep-2x2 (comma-separated): one seed by default; `make sweep-2x2 SEEDS=0,1,2` runs and reports three,
+# with the paired verdicts of the report's first section.
+SEEDS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test lint bench data sweep-2x2 sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
+.PHONY: help install test docs lint bench data sweep-2x2 sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
         sweep-rule-tokens sweep-data-scaling sweep-weighters sweep-decoder report clean
 
 help: ## list the targets
@@ -30,8 +33,12 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/activate
 
 install: $(VENV)/.installed ## create .venv and install redlight with its dev tools
 
-test: install ## run the test suite (CPU only; DDP tests use 2 gloo processes)
+test: install ## run the test suite (CPU only; DDP tests use 2 gloo processes), then build the docs with --strict
 	$(BIN)/python -m pytest -q
+	$(BIN)/mkdocs build --strict --quiet --site-dir "$$(mktemp -d)"
+
+docs: install ## build the docs site into site/ (mkdocs; `.venv/bin/mkdocs serve` to browse it)
+	$(BIN)/mkdocs build --strict
 
 lint: install ## ruff
 	$(BIN)/ruff check redlight tests benchmarks
@@ -44,7 +51,8 @@ data: install ## generate (or reuse) the default synthetic dataset that training
 	    d = S(); d.prepare_data(); print(d.dataset_path())")
 
 sweep-2x2: install ## the main job: Baseline, BR, AUX, Full and the bounds on the tiny CPU model, closed loop, then the report
-	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) $(SWEEP_ARGS)
+	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) \
+	    $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/2x2 --print
 
 sweep-4x4: install ## reweighting {off, DCCL, ACCL, both} x aux {off, TL, SL, both}

@@ -1,6 +1,7 @@
 """Real-log conversion speed, scenarios per second, with ego-track conditioning off (``--smooth none``) and
-on (``auto``, which smooths the jittered tracks), on 30 jittered synthetic-world tracks and, when present,
-the shared WOMD scenarios (clean: ``auto`` leaves them alone, so only its plausibility check costs)."""
+on (``auto``, which smooths the jittered tracks), on 30 jittered synthetic-world tracks, on 30 tracks with
+isolated 1-2 m jumps (the robust path: glitch search, gated smoothing) and, when present, the shared WOMD
+scenarios (clean: ``auto`` leaves them alone, so only its plausibility check and glitch search cost)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ def rate(scenarios, conditioning, repeat=3) -> float:
 
 def main() -> dict:
     from test_ego_track import world_scenario
+    from test_ego_track_glitches import glitched
 
     from redlight.data.ego_track import TrackConditioning
     from redlight.data.scenarionet import load_scenario
@@ -35,6 +37,9 @@ def main() -> dict:
     jittered = [world_scenario(i, jitter_s=0.015) for i in range(30)]
     result = {"jittered_none_per_s": round(rate(jittered, TrackConditioning(smooth="none")), 1),
               "jittered_auto_per_s": round(rate(jittered, TrackConditioning()), 1)}
+    jumps = [glitched(i, "jumps") for i in range(30)]
+    result.update(glitched_none_per_s=round(rate(jumps, TrackConditioning(smooth="none")), 1),
+                  glitched_auto_per_s=round(rate(jumps, TrackConditioning()), 1))
     if REAL.is_dir():
         real = [load_scenario(p) for p in sorted(Path(REAL).glob("*.pkl"))]
         result.update(womd_none_per_s=round(rate(real, TrackConditioning(smooth="none")), 1),

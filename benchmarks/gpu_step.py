@@ -1,6 +1,8 @@
 """GPU check: ``experiments/model/paper.yaml`` at batch 8, bf16-mixed: step time, samples/s, model FLOPs
-utilisation and peak memory. Without a GPU it shows on the CPU that one paper-size forward pass fits in
-memory (peak RSS) and reports the parameter counts.
+utilisation and peak memory, and one closed-loop batch of the paper config (scenarios rendered at 480x960,
+the policy on the GPU): simulated s per wall s, the frames a drive holds and the peak GPU memory. Without a
+GPU it shows on the CPU that one paper-size forward pass fits in memory (peak RSS), reports the parameter
+counts and says that the closed-loop row was skipped.
 
     python benchmarks/gpu_step.py [--steps 10] [--peak-tflops 989]   # H100 SXM dense bf16 peak
 """
@@ -50,6 +52,25 @@ def model_flops_per_sample(model, vla_cfg) -> float:
     return 6.0 * (vision_params * patches + llm_params * model.bus.length)
 
 
+def closed_loop_row(model, scenarios: int = 8, seconds: float = 4.0) -> dict:
+    """One batch of ``scenarios`` closed-loop drives of ``seconds`` each at the paper's resolution, the policy
+    on the GPU under bf16 autocast."""
+    from redlight.closed_loop import ClosedLoopConfig, ModulePolicy, Scenario, run_closed_loop
+    from redlight.data.synthetic.world import WorldConfig, simulate_sequence
+
+    world = WorldConfig(image_height=480, image_width=960)
+    pool = [Scenario(f"synth-0-{i:06d}", 0, i, simulate_sequence(0, i, world), world) for i in range(scenarios)]
+    model.eval()
+    torch.cuda.reset_peak_memory_stats()
+    config = ClosedLoopConfig(batch_size=scenarios, end_step=16 + int(round(seconds * 10)))
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        result = run_closed_loop(ModulePolicy(model), pool, config, keep_frames=0)
+    return {"closed_loop_scenarios": scenarios, "closed_loop_sim_s_per_wall_s": round(
+                result.sim_seconds / max(result.wall_seconds, 1e-9), 2),
+            "closed_loop_peak_frames_per_drive": result.peak_frames_per_drive,
+            "closed_loop_peak_memory_gib": round(torch.cuda.max_memory_allocated() / 2**30, 2)}
+
+
 def main(steps: int = 10, batch: int = 8, peak_tflops: float = 989.0) -> dict:
     from redlight.losses import LossConfig, total_loss
 
@@ -66,7 +87,8 @@ def main(steps: int = 10, batch: int = 8, peak_tflops: float = 989.0) -> dict:
                                          "trainable_params": trainable, "bus_tokens": model.bus.length,
                                          "cpu_forward_batch1_s": round(forward_s, 2),
                                          "future_delta_shape": list(out["future_delta"].shape),
-                                         "peak_rss_mib": round(peak_rss_mib(), 1)})
+                                         "peak_rss_mib": round(peak_rss_mib(), 1),
+                                         "closed_loop": "skipped: no GPU (the paper config's closed loop needs one)"})
     device = torch.device("cuda")
     model.to(device).train()
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
@@ -90,11 +112,12 @@ def main(steps: int = 10, batch: int = 8, peak_tflops: float = 989.0) -> dict:
     torch.cuda.synchronize()
     step_s = (time.perf_counter() - t) / steps
     flops = model_flops_per_sample(model, vla_cfg) * batch
-    return write_result("gpu_step", {
-        "device": torch.cuda.get_device_name(), "batch_size": batch, "params": params, "trainable_params": trainable,
-        "step_ms": round(1e3 * step_s, 1), "samples_per_s": round(batch / step_s, 2),
-        "mfu": round(flops / step_s / (peak_tflops * 1e12), 4),
-        "peak_memory_gib": round(torch.cuda.max_memory_allocated() / 2**30, 2)})
+    train = {"device": torch.cuda.get_device_name(), "batch_size": batch, "params": params,
+             "trainable_params": trainable, "step_ms": round(1e3 * step_s, 1),
+             "samples_per_s": round(batch / step_s, 2),
+             "mfu": round(flops / step_s / (peak_tflops * 1e12), 4),
+             "peak_memory_gib": round(torch.cuda.max_memory_allocated() / 2**30, 2)}
+    return write_result("gpu_step", {**train, **closed_loop_row(model)})
 
 
 if __name__ == "__main__":

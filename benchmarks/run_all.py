@@ -5,6 +5,7 @@ import bench_convert
 import bench_data
 import bench_decoder
 import bench_metrics
+import bench_report
 import bench_reweighting
 import bench_train
 import gpu_step
@@ -16,5 +17,6 @@ if __name__ == "__main__":
     bench_train.main()
     bench_decoder.main()
     bench_metrics.main()
+    bench_report.main()
     bench_closed_loop.main()
     gpu_step.main()

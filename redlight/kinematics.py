@@ -26,6 +26,14 @@ def step_speeds(future_delta: Tensor) -> Tensor:
     return torch.linalg.vector_norm(future_delta, dim=-1) / DT
 
 
+def history_backward_accelerations(ego_history: Tensor) -> Tensor:
+    """Longitudinal accelerations of the past from the history's velocities alone: (||v_k|| - ||v_{k-1}||) / DT
+    for the rows k = 1..15 of a (B, 16, 4) ``ego_history`` [vx, vy, ax, ay] (m/s -> (B, 15) m/s²). Unlike the
+    rows' own ax, these never carry a command applied at or after t0."""
+    speed = torch.linalg.vector_norm(ego_history[..., :2].float(), dim=-1)
+    return (speed[:, 1:] - speed[:, :-1]) / DT
+
+
 def speeds_with_v0(future_delta: Tensor, v0: Tensor) -> Tensor:
     """Speeds with the current speed prepended: (B, T+1) in m/s, column 0 is v0."""
     return torch.cat([v0.reshape(-1, 1).to(future_delta.dtype), step_speeds(future_delta)], dim=1)

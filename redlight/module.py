@@ -24,7 +24,7 @@ from redlight.losses import LossConfig, total_loss
 from redlight.metrics.bootstrap import BootstrapConfig
 from redlight.metrics.collection import stage_collections
 from redlight.metrics.functional.config import MetricConfig
-from redlight.metrics.results import collection_results, json_safe
+from redlight.metrics.results import SEQUENCE_SUMS_FILE, collection_results, collection_sequence_sums, json_safe
 from redlight.model.vla import VLA, VLAConfig
 from redlight.optim import OptimConfig, build_optimizer
 from redlight.reweighting import weighted_masked_mean
@@ -292,12 +292,16 @@ class RedLightModule(L.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         self.last_test_results = collection_results(self.test_metrics, self.bootstrap_config)
+        sums = collection_sequence_sums(self.test_metrics)
         self.log_dict({k: torch.tensor(v["value"]) for k, v in self.last_test_results.items()}, sync_dist=False)
         self.log_dict({f"{k}/n": float(v["n"]) for k, v in self.last_test_results.items()}, sync_dist=False)
         self.test_metrics.reset()
         if self.trainer.is_global_zero:
             path = self.metrics_path or str(Path(self.trainer.default_root_dir) / "metrics.json")
             if path:
+                # Per-sequence sums first: a run with metrics.json is finished, and its report pairs seeds on them.
+                with atomic_path(Path(path).with_name(SEQUENCE_SUMS_FILE), suffix=".npz") as tmp:
+                    np.savez(tmp, **{k: np.asarray(v) for k, v in sums.items()})
                 atomic_write_json(path, json_safe(self.last_test_results))
                 frames = self.qualitative_frames()
                 if frames is not None:

@@ -362,3 +362,36 @@ def test_paired_ties_have_no_better_side():
     assert result["same"]["delta"] == 0.0 and math.isnan(result["same"]["p_b_better"])  # on main: p = 0
     lower = paired_bootstrap(cols, {**b, "value": cols["value"] - 0.5}, specs[1:], BootstrapConfig(resamples=200))
     assert lower["better"]["p_b_better"] == 1.0  # lower is better by default
+
+
+def test_decision_slices_and_the_state_breakdown_on_hand_built_frames():
+    stop_at_15 = [10.0] * 10 + [5.0] * 10 + [0.0] * 30  # the expert stops short of a line 20 m ahead
+    braking = frame(stop_at_15, tl_state=2, rho=20.0, present=True, sid="braking")
+    braking["ego_history"][:, 0] = torch.linspace(13.0, 10.0, 16)  # -2 m/s² over the last 1.5 s
+    frames = [
+        frame(stop_at_15, tl_state=2, rho=20.0, present=True, sid="decision"),  # 10 m/s, constant history
+        braking,
+        frame([0.0] * 50, tl_state=2, rho=3.0, present=True, sid="red_wait"),  # waits; the expert holds
+        frame([0.0] * 10 + [2.0] * 40, tl_state=1, sid="green_launch", v0=0.0),  # launches after 1 s
+        frame([0.0] * 50, tl_state=1, sid="green_stays", v0=0.0),  # the expert does not launch: no slice
+    ]
+    batch = batch_of(frames)
+    # The leaked command of main's last history row must not decide the state: braking only from velocities.
+    batch["ego_history"][0, -1, 2] = -6.0
+    pred = torch.stack([deltas([10.0] * 50), deltas([10.0] * 50), deltas([0.3] * 50), deltas([0.0] * 50),
+                        deltas([0.0] * 50)])
+    cols = rule_columns(pred, batch)
+    assert cols["state_decision"].tolist() == [True, False, False, False, False]
+    assert cols["state_braking"].tolist() == [False, True, False, False, False]
+    assert cols["state_at_rest"].tolist() == [False, False, True, True, True]
+    assert cols["red_wait_eligible"].tolist() == [False, False, True, False, False]
+    assert cols["green_launch_eligible"].tolist() == [False, False, False, True, False]
+    res = rule_compliance(pred, batch)
+    assert res["rule/decision/red_overshoot"].item() == 1.0 and res["rule/decision/red_overshoot/n"].item() == 1
+    assert res["rule/state/braking/red_overshoot/n"].item() == 1
+    assert res["rule/state/at_rest/red_overshoot/n"].item() == 1  # the red wait, 3 m before its line
+    # The wait's plan travels 0.3 m/s x 5 s = 1.5 m > 0.5 m: a creep, though it stays short of the line 3 m ahead.
+    assert res["rule/red_wait_creep"].item() == 1.0 and res["rule/red_wait_creep/n"].item() == 1
+    assert res["rule/decision/green_false_stop"].item() == 1.0  # the plan never launches
+    stay = rule_compliance(torch.zeros_like(pred), batch)
+    assert stay["rule/red_wait_creep"].item() == 0.0 and stay["rule/decision/red_overshoot"].item() == 0.0

@@ -35,7 +35,7 @@ class Recorder(L.LightningModule):
 
 def expected(dm, epochs, per_epoch):
     data = dm.split("train")
-    sampler = StepIndexedBatchSampler(len(data), dm.batch_size, seed=dm.shuffle_seed)
+    sampler = StepIndexedBatchSampler(len(data), dm.batch_size, seed=dm.order_seed())
     return [tuple(str(data.sample_ids[i]) for i in sampler.batch(e, j))
             for e in range(epochs) for j in range(per_epoch)]
 

@@ -125,7 +125,10 @@ class DrivingDataModule(L.LightningDataModule):
         num_workers: DataLoader worker processes.
         train_fraction: keep a nested, seeded subset of training sequences (0.25 ⊂ 0.5 ⊂ 0.75 ⊂ 1.0).
         fraction_seed: seed of that subset's order.
-        shuffle_seed: seed of the per-epoch shuffle (combined with the epoch number).
+        shuffle_seed: seed of the per-epoch shuffle (combined with the epoch number). None: the run's seed
+            (``seed_everything``), so the data order varies with the seed as the initial weights do, and is
+            the same for every condition of one seed (common random numbers). Seed 0 keeps the order it
+            always had.
         val_split: split used by ``validate`` and during ``fit``.
         test_split: split used by ``test``.
         predict_split: split used by ``predict``.
@@ -141,7 +144,7 @@ class DrivingDataModule(L.LightningDataModule):
         num_workers: int = 0,
         train_fraction: float = 1.0,
         fraction_seed: int = 0,
-        shuffle_seed: int = 0,
+        shuffle_seed: int | None = None,
         val_split: str = "val",
         test_split: str = "test",
         predict_split: str = "test",
@@ -188,7 +191,14 @@ class DrivingDataModule(L.LightningDataModule):
         # resumed run (which creates iterators at other points) would draw different dropout masks.
         return DataLoader(dataset, num_workers=self.num_workers, collate_fn=collate,
                           persistent_workers=self.num_workers > 0,
-                          generator=torch.Generator().manual_seed(self.shuffle_seed), **batching)
+                          generator=torch.Generator().manual_seed(self.order_seed()), **batching)
+
+    def order_seed(self) -> int:
+        """The data order's seed: ``shuffle_seed``, else the run's (``torch.initial_seed()``, which
+        ``seed_everything`` sets; the model's build restores it, ``model/init.py``)."""
+        from redlight.model.init import run_seed
+
+        return run_seed(self.shuffle_seed)
 
     def _train_position(self, per_epoch: int) -> tuple[int, int]:
         """(epoch, batch within it) of the next training batch, from Lightning's own loop state.
@@ -217,7 +227,7 @@ class DrivingDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         dataset = self.train_dataset()
         rank, world = self._world()
-        sampler = StepIndexedBatchSampler(len(dataset), self.batch_size, rank, world, self.shuffle_seed)
+        sampler = StepIndexedBatchSampler(len(dataset), self.batch_size, rank, world, self.order_seed())
         sampler.position = lambda: self._train_position(sampler.per_epoch)
         return self._loader(dataset, batch_sampler=sampler)
 
@@ -265,7 +275,7 @@ class SyntheticDataModule(DrivingDataModule):
         num_workers: int = 0,
         train_fraction: float = 1.0,
         fraction_seed: int = 0,
-        shuffle_seed: int = 0,
+        shuffle_seed: int | None = None,
         camera_less: bool = False,
         val_max_frames: int | None = None,
     ):

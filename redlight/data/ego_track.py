@@ -11,6 +11,24 @@ The plausibility rule: a step is implausible when its longitudinal acceleration 
 (8 m/s², beyond what road vehicles brake) or its jerk ``jerk_limit`` (50 m/s³) in magnitude, both from
 finite differences of the positions at 0.1 s. ``auto`` smooths a track whose share of implausible steps
 exceeds ``implausible_share``.
+
+Glitches (``find_glitches``) are what real logs hold beyond jitter, and what the plausibility share misses
+because one glitch is only a few steps of a long track:
+
+- an isolated outlier: a pose far (``outlier_gate_m``, or ``outlier_sigmas`` robust standard deviations of
+  the track's own residuals, whichever is larger) from where its observed neighbours put it (the midpoint of
+  the nearest observed steps before and after, the constant-velocity prediction; a car braking at 8 m/s²
+  departs from it by 4 cm);
+- a frozen pose: the same position repeated while the neighbours move (a logger that kept its last fix);
+- a trailing glitch: a pose in the last ``trailing_window_s`` far from the extrapolation of the two before it;
+- a zero last-step velocity while the positions still move (ScenarioNet's finite difference ends in 0).
+
+Outliers and frozen poses become missing observations of the RTS smoother, which fills them from the motion
+model instead of smoothing a 2 m jump into several steps of hard braking; a glitch at the track's end, where
+nothing after it constrains the fill, is cut off (its steps invalid) with everything after it. A glitch to
+fill makes ``auto`` smooth the track (a cut tail alone does not); a track without one passes through exactly
+as before. ``none`` leaves every
+track raw (the before of the quality report).
 """
 
 from __future__ import annotations
@@ -42,6 +60,15 @@ class TrackConditioning:
             (m/s³ per sqrt(s)); lower is smoother.
         grid_tolerance_s: timestamps within this of the exact 0.1 s grid count as on it (no resampling):
             5 ms is under 8 cm of position at 15 m/s. WOMD's stamps stray by up to 3 ms.
+        outlier_gate_m: a pose this far (m) from its neighbours' prediction is an outlier: 0.75 m is 19x the
+            residual of an 8 m/s² stop and 5x the smoother's position noise, and under the 1-2 m jumps of real
+            logs.
+        outlier_sigmas: ... or this many robust standard deviations (1.4826 x the median absolute residual) of
+            the track's own residuals, where those are larger (a jittered track's noise is not a glitch).
+        moving_speed: a repeated pose is frozen only while its neighbours move faster than this (m/s).
+        trailing_window_s: the last seconds of a track, where a glitch is cut off rather than filled.
+        stale_velocity: a last-step logged speed below this (m/s) while the positions move faster than
+            ``moving_speed`` is a zero-velocity artefact: the step is dropped.
     """
 
     smooth: SmoothMode = "auto"
@@ -51,6 +78,11 @@ class TrackConditioning:
     position_noise_m: float = 0.15
     jerk_noise: float = 3.0
     grid_tolerance_s: float = 0.005
+    outlier_gate_m: float = 0.75
+    outlier_sigmas: float = 6.0
+    moving_speed: float = 1.0
+    trailing_window_s: float = 0.5
+    stale_velocity: float = 0.1
 
     def __post_init__(self):
         if self.smooth not in ("auto", "none", "rts"):
@@ -67,6 +99,9 @@ class TrackReport:
     smoothed: bool = False
     implausible_before: float = 0.0
     implausible_after: float = 0.0
+    outliers_rejected: int = 0
+    frozen_steps: int = 0
+    trailing_dropped: int = 0
     abs_accel: np.ndarray = field(default_factory=lambda: np.zeros(0))
     abs_jerk: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
@@ -114,6 +149,98 @@ def resample(ts: np.ndarray, values: np.ndarray, valid: np.ndarray,
     exact = np.isclose(ts[right], grid)
     ok = np.where(exact, valid[right], valid[left] & valid[right])
     return out.reshape(len(grid), *values.shape[1:]), ok
+
+
+@dataclass
+class Glitches:
+    """``find_glitches``'s verdict on one track: masks (T,) of outlier and frozen poses (interior, to be
+    filled), and the first step of the cut-off tail (None: nothing cut)."""
+
+    outliers: np.ndarray
+    frozen: np.ndarray
+    cut_from: int | None = None
+
+    @property
+    def any(self) -> bool:
+        return bool(self.outliers.any() or self.frozen.any() or self.cut_from is not None)
+
+
+def _neighbour_prediction(pos: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """Each step's position as its nearest observed neighbours before and after predict it (linear in time),
+    NaN where it lacks either: (T, 2)."""
+    idx = np.nonzero(observed)[0]
+    out = np.full_like(pos, np.nan)
+    if len(idx) < 2:
+        return out
+    steps = np.arange(len(pos))
+    right = np.searchsorted(idx, steps, side="right")  # first observed step after t
+    left = np.searchsorted(idx, steps, side="left") - 1  # last observed step before t
+    ok = (left >= 0) & (right < len(idx))
+    lo, hi = idx[np.clip(left, 0, len(idx) - 1)], idx[np.clip(right, 0, len(idx) - 1)]
+    frac = np.where(ok, (steps - lo) / np.maximum(hi - lo, 1), 0.0)[:, None]
+    out[ok] = (pos[lo] + frac * (pos[hi] - pos[lo]))[ok]
+    return out
+
+
+def find_glitches(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, cfg: TrackConditioning) -> Glitches:
+    """Outliers, frozen poses and a glitched tail of a track on the 0.1 s grid (see the module docstring).
+
+    Outliers are taken one at a time, largest residual first, each re-predicted without the ones already
+    taken, so a glitch never hides behind its own neighbours' residuals."""
+    t_len = len(pos)
+    steps = np.diff(pos, axis=0)
+    step_len = np.linalg.norm(steps, axis=1)
+    frozen = np.zeros(t_len, dtype=bool)
+    frozen[1:] = valid[1:] & valid[:-1] & (step_len < 1e-4)
+    if frozen.any():  # a repeat is frozen only where the track around it moves
+        observed = valid & ~frozen
+        around = _neighbour_prediction(pos, observed)
+        idx = np.nonzero(observed)[0]
+        for t in np.nonzero(frozen)[0]:
+            before, after = idx[idx < t], idx[idx > t]
+            if len(before) == 0 or len(after) == 0:
+                frozen[t] = False
+                continue
+            speed = np.linalg.norm(pos[after[0]] - pos[before[-1]]) / ((after[0] - before[-1]) * DT)
+            frozen[t] = bool(speed > cfg.moving_speed) and np.isfinite(around[t]).all()
+    observed = valid & ~frozen
+    outliers = np.zeros(t_len, dtype=bool)
+    for _ in range(max(1, t_len // 10)):
+        residual = np.linalg.norm(pos - _neighbour_prediction(pos, observed & ~outliers), axis=1)
+        residual[~(observed & ~outliers)] = np.nan
+        finite = residual[np.isfinite(residual)]
+        if not len(finite):
+            break
+        scale = 1.4826 * float(np.median(np.abs(finite)))
+        gate = max(cfg.outlier_gate_m, cfg.outlier_sigmas * scale)
+        worst = int(np.nanargmax(residual))
+        if residual[worst] <= gate:
+            break
+        outliers[worst] = True
+    kept = np.nonzero(observed & ~outliers)[0]
+    cut_from = None
+    tail = int(round(cfg.trailing_window_s / DT))
+    if len(kept) >= 3:
+        last = int(kept[-1])
+        for t in kept[kept >= last - tail + 1]:  # a tail pose has no observed step after it to be judged by
+            before = kept[kept < t]
+            if len(before) < 2:
+                continue
+            a, b = before[-2], before[-1]
+            predicted = pos[b] + (pos[b] - pos[a]) * (t - b) / max(b - a, 1)
+            residual = float(np.linalg.norm(pos[t] - predicted))
+            if residual > cfg.outlier_gate_m * (t - b):  # the gate grows with the gap it extrapolates over
+                cut_from = int(t)
+                break
+        end = last if cut_from is None else int(kept[kept < cut_from][-1])
+        moving = np.linalg.norm(pos[end] - pos[kept[kept < end][-1]]) / DT > cfg.moving_speed
+        if cut_from is None and moving and np.linalg.norm(vel[end]) < cfg.stale_velocity:
+            cut_from = end
+    # Outliers inside the cut-off tail are not filled: they go with it.
+    if cut_from is not None:
+        outliers[cut_from:] = False
+        frozen[cut_from:] = False
+    return Glitches(outliers, frozen, cut_from)
 
 
 def rts_smooth(pos: np.ndarray, valid: np.ndarray, cfg: TrackConditioning) -> tuple[np.ndarray, np.ndarray]:
@@ -177,12 +304,25 @@ def condition_track(ts: np.ndarray | None, pos: np.ndarray, heading: np.ndarray,
     report.abs_accel, report.abs_jerk = step_profile(pos, valid)
     report.implausible_before = implausible_fraction(report.abs_accel, report.abs_jerk, cfg)
     report.implausible_after = report.implausible_before
-    if valid.sum() >= 3 and (cfg.smooth == "rts" or (cfg.smooth == "auto"
-                                                       and report.implausible_before > cfg.implausible_share)):
-        pos_s, vel_s = rts_smooth(pos, valid, cfg)
+    glitches = find_glitches(pos, vel, valid, cfg) if cfg.smooth != "none" else None
+    observed = valid
+    if glitches is not None and glitches.any:
+        if glitches.cut_from is not None:
+            report.trailing_dropped = int(valid[glitches.cut_from:].sum())
+            valid = valid.copy()
+            valid[glitches.cut_from:] = False
+        report.outliers_rejected, report.frozen_steps = int(glitches.outliers.sum()), int(glitches.frozen.sum())
+        observed = valid & ~glitches.outliers & ~glitches.frozen
+    # A glitch to fill (an outlier, a frozen pose) makes auto smooth; a cut tail alone needs no fill.
+    to_fill = bool(report.outliers_rejected or report.frozen_steps)
+    smooth = cfg.smooth == "rts" or (cfg.smooth == "auto" and (report.implausible_before > cfg.implausible_share
+                                                               or to_fill))
+    if observed.sum() >= 3 and smooth:
+        pos_s, vel_s = rts_smooth(pos, observed, cfg)  # unobserved steps (glitches) are predicted, not measured
         pos = np.where(valid[:, None], pos_s, pos)
         vel = np.where(valid[:, None], vel_s, vel)
         report.smoothed = True
+    if report.smoothed or report.trailing_dropped:
         report.abs_accel, report.abs_jerk = step_profile(pos, valid)
         report.implausible_after = implausible_fraction(report.abs_accel, report.abs_jerk, cfg)
     return pos, heading, vel, valid, report

@@ -33,8 +33,9 @@ def source_of(sequence_id: str) -> str:
 
 
 def track_quality(reports: list[tuple[str, TrackReport]], cfg: TrackConditioning = TrackConditioning()) -> dict:
-    """Per source: tracks, how many were smoothed or had timestamps repaired, the implausible share of steps
-    before and after conditioning, and the |a| / |jerk| distributions after it."""
+    """Per source: tracks, how many were smoothed or had timestamps repaired, the glitches repaired (tracks,
+    outliers rejected, frozen poses, trailing steps dropped; ``ego_track.find_glitches``), the implausible
+    share of steps before and after conditioning, and the |a| / |jerk| distributions after it."""
     out: dict[str, dict] = {}
     for source in sorted({s for s, _ in reports}):
         mine = [r for s, r in reports if s == source]
@@ -45,6 +46,10 @@ def track_quality(reports: list[tuple[str, TrackReport]], cfg: TrackConditioning
             "tracks": len(mine), "smoothed": sum(r.smoothed for r in mine),
             "repaired_timestamps": sum(r.repaired_timestamps for r in mine),
             "resampled": sum(r.resampled for r in mine),
+            "repaired_tracks": sum(bool(r.outliers_rejected or r.frozen_steps or r.trailing_dropped) for r in mine),
+            "outliers_rejected": sum(r.outliers_rejected for r in mine),
+            "frozen_steps": sum(r.frozen_steps for r in mine),
+            "trailing_dropped": sum(r.trailing_dropped for r in mine),
             "implausible_before": float(np.average([r.implausible_before for r in mine], weights=steps)),
             "implausible_after": float(np.average([r.implausible_after for r in mine], weights=steps)),
             "abs_accel": distribution(accel), "abs_jerk": distribution(jerk),
@@ -98,15 +103,17 @@ def noisy_trigger_warnings(rates: dict[str, float], share: float = NOISY_TRIGGER
 
 def format_quality(quality: dict, title: str) -> list[str]:
     """Markdown-ish lines: one row per source."""
-    lines = [title, "| source | n | abs accel p50/p95/p99 (m/s²) | abs jerk p50/p95/p99 (m/s³) | implausible steps |",
-             "|---|---|---|---|---|"]
+    lines = [title, "| source | n | abs accel p50/p95/p99 (m/s²) | abs jerk p50/p95/p99 (m/s³) | implausible steps "
+                    "| repaired: tracks, outliers, frozen, tail steps dropped |", "|---|---|---|---|---|---|"]
     for source, q in quality.items():
         n = q.get("frames", q.get("tracks"))
         a, j = q["abs_accel"], q["abs_jerk"]
         share = q.get("implausible", q.get("implausible_after"))
         before = f" (before conditioning {100 * q['implausible_before']:.1f}%)" if "implausible_before" in q else ""
+        repaired = (f"{q['repaired_tracks']}, {q['outliers_rejected']}, {q['frozen_steps']}, {q['trailing_dropped']}"
+                    if "repaired_tracks" in q else "-")
         lines.append(f"| {source} | {n} | {a['p50']:.2f} / {a['p95']:.2f} / {a['p99']:.2f} | "
-                     f"{j['p50']:.1f} / {j['p95']:.1f} / {j['p99']:.1f} | {100 * share:.2f}%{before} |")
+                     f"{j['p50']:.1f} / {j['p95']:.1f} / {j['p99']:.1f} | {100 * share:.2f}%{before} | {repaired} |")
     return lines
 
 

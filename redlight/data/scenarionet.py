@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import pickle
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -375,7 +375,8 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
                       conditioning: TrackConditioning = TrackConditioning()) -> dict:
     """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out``; returns a summary: counts,
     skipped files by reason, timestamp repairs, unknown light states by name, the per-source data quality
-    and any noisy-trigger warnings."""
+    (with the glitches repaired), the trigger rates after conditioning and, per source, before it
+    (``trigger_rates_before``: the same scenarios with ``--smooth none``), and any noisy-trigger warnings."""
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise InputNotFoundError(f"--src {src}: no such directory")
@@ -383,6 +384,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
     if not files:
         raise InputNotFoundError(f"--src {src}: no .pkl scenario files")
     per_file, skipped, reports, unknown, repairs = [], {"too short": [], "no valid steps": []}, [], Counter(), {}
+    before: dict[str, list[dict]] = {}
     for path in files:
         scenario = load_scenario(path)
         result = convert_scenario_with_report(scenario, str(path), frame_stride, targets, conditioning)
@@ -392,8 +394,16 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
         if result.skipped:
             skipped[result.skipped].append(path.name)
             continue
-        reports.append((str(scenario["metadata"].get("dataset", "scenarionet")), result.track))
+        source = str(scenario["metadata"].get("dataset", "scenarionet"))
+        reports.append((source, result.track))
         per_file.append((path, result.samples))
+        track = result.track
+        if track.smoothed or track.trailing_dropped:  # what the samples were before conditioning, for the report
+            raw = convert_scenario_with_report(scenario, str(path), frame_stride, targets,
+                                               replace(conditioning, smooth="none"))
+            before.setdefault(source, []).extend(raw.samples)
+        else:
+            before.setdefault(source, []).extend(result.samples)
     if not per_file:
         raise ScenarioError(f"{src}: no scenario gives a frame (too short: {len(skipped['too short'])}, no valid "
                             f"ego steps: {len(skipped['no valid steps'])})")
@@ -424,6 +434,8 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
             "unknown_light_states": dict(sorted(unknown.items())),
             "frames": {k: v["frames"] for k, v in splits.items()}, "out": str(out),
             "quality": quality, "trigger_rates": rates,
+            "trigger_rates_before": {source: trigger_rates(as_tensors(samples)) if samples else {}
+                                     for source, samples in sorted(before.items())},
             "warnings": noisy_trigger_warnings(rates, implausible=implausible)}
 
 

@@ -42,6 +42,20 @@ def _group_sums(columns: dict[str, Tensor], specs: list[Spec], inverse: Tensor, 
     return sums, counts
 
 
+def sequence_sums(columns: dict[str, Tensor], specs: list[Spec]) -> dict[str, Tensor]:
+    """Per-sequence sums of every spec: ``groups`` (G,) int64 sequence ids in ascending order, ``sums`` and
+    ``counts`` (G, M) float64 (Σ value·mask and Σ mask over each sequence's frames, M = len(specs)). Every
+    masked mean, its bootstrap and any comparison across runs scored on the same sequences follow from these
+    (``report/stats.py`` pairs runs and seeds on them)."""
+    groups = columns["groups"].cpu()
+    if groups.numel() == 0:
+        empty = torch.zeros(0, len(specs), dtype=torch.float64)
+        return {"groups": torch.zeros(0, dtype=torch.int64), "sums": empty, "counts": empty.clone()}
+    unique, inverse = torch.unique(groups, return_inverse=True)
+    sums, counts = _group_sums({k: v.cpu() for k, v in columns.items()}, specs, inverse, len(unique))
+    return {"groups": unique, "sums": sums, "counts": counts}
+
+
 def _resample_counts(n_groups: int, cfg: BootstrapConfig) -> Tensor:
     gen = torch.Generator().manual_seed(cfg.seed)
     draws = torch.randint(n_groups, (cfg.resamples, n_groups), generator=gen)

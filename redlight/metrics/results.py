@@ -10,8 +10,37 @@ import math
 from torch import Tensor
 from torchmetrics import MetricCollection
 
-from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals
+from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals, sequence_sums
 from redlight.metrics.functional.summary import Spec
+
+SEQUENCE_SUMS_FILE = "metrics_sequences.npz"
+"""Written beside ``metrics.json`` by ``test``: the per-sequence sums and counts of every test metric
+(``collection_sequence_sums``), which ``report/stats.py`` pairs across conditions and seeds."""
+
+
+def collection_columns(collection: MetricCollection) -> tuple[dict[str, Tensor], list[Spec]]:
+    """Every metric's gathered columns (``<metric>:<column>``, plus ``groups``) and its specs rewritten onto
+    them. All metrics share the frames, hence the sequences. Under DDP every rank must call this."""
+    columns, specs = {}, []
+    for name, metric in collection.items(keep_base=True):
+        with metric.sync_context():
+            gathered = metric.gathered()
+        columns["groups"] = gathered.pop("groups")
+        columns.update({f"{name}:{k}": v for k, v in gathered.items()})
+        specs += [Spec(s.key, f"{name}:{s.value}", tuple(f"{name}:{m}" for m in s.masks), s.higher_is_better)
+                  for s in metric.spec_list]
+    return columns, specs
+
+
+def collection_sequence_sums(collection: MetricCollection) -> dict:
+    """``bootstrap.sequence_sums`` of every reported key (prefixed), with ``keys`` (M,) and
+    ``higher_is_better`` (M,) bool: what ``report/stats.py`` needs to pair runs by seed and sequence."""
+    columns, specs = collection_columns(collection)
+    prefix = collection.prefix or ""
+    out = {k: v.numpy() for k, v in sequence_sums(columns, specs).items()}
+    out["keys"] = [prefix + s.key for s in specs]
+    out["higher_is_better"] = [bool(s.higher_is_better) for s in specs]
+    return out
 
 
 def collection_results(collection: MetricCollection, bootstrap: BootstrapConfig | None = BootstrapConfig()):
@@ -23,16 +52,9 @@ def collection_results(collection: MetricCollection, bootstrap: BootstrapConfig 
     prefix = collection.prefix or ""
     intervals: dict[str, tuple[float, float]] = {}
     if bootstrap is not None:
-        # All metrics share the frames, hence the sequences: one bootstrap over every spec draws the
-        # resamples once (and makes the CIs of different metrics use the same resamples).
-        columns, specs = {}, []
-        for name, metric in collection.items(keep_base=True):
-            with metric.sync_context():
-                gathered = metric.gathered()
-            columns["groups"] = gathered.pop("groups")
-            columns.update({f"{name}:{k}": v for k, v in gathered.items()})
-            specs += [Spec(s.key, f"{name}:{s.value}", tuple(f"{name}:{m}" for m in s.masks), s.higher_is_better)
-                      for s in metric.spec_list]
+        # One bootstrap over every spec draws the resamples once (and makes the CIs of different metrics use
+        # the same resamples).
+        columns, specs = collection_columns(collection)
         for key, ci in bootstrap_intervals(columns, specs, bootstrap).items():
             intervals[prefix + key] = ci
     out = {}

@@ -25,6 +25,7 @@ from redlight.errors import ConfigKeyError
 from redlight.model.action_decoder import ActionDecoder, DecoderConfig
 from redlight.model.backbone import TowerConfig, build_tower, hidden_size
 from redlight.model.encoders import ContextConfig, EgoEncoder, RouteEncoder, VisionConfig, VisionEncoder
+from redlight.model.init import run_seed, seeded_init
 from redlight.model.oracle import OracleConfig, OracleEncoder
 from redlight.model.rule_tokens import AuxTaskConfig, RuleTokens
 
@@ -47,6 +48,9 @@ class VLAConfig:
         action_queries: learned query tokens at the end of the bus.
         oracle: the privileged ceiling bound: perception's rule state as input tokens (off for every condition
             of the method; ``experiments/oracle.yaml`` turns it on).
+        init_seed: the seed of the initial weights; each module draws from its own generator seeded from
+            (this, its path), so toggling one module never moves another's start (``model/init.py``). None:
+            the process's seed (``seed_everything``).
     """
 
     vision: VisionConfig = field(default_factory=VisionConfig)
@@ -56,6 +60,7 @@ class VLAConfig:
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     action_queries: int = 4
     oracle: OracleConfig = field(default_factory=OracleConfig)
+    init_seed: int | None = None
 
 
 @dataclass(frozen=True)
@@ -96,17 +101,27 @@ class VLA(nn.Module):
         super().__init__()
         cfg = cfg or VLAConfig()
         self.cfg = cfg
-        self.llm = build_tower(cfg.llm)
+        seed = run_seed(cfg.init_seed)
+        # One generator per module path (common random numbers across conditions, model/init.py).
+        with seeded_init(seed, "llm"):
+            self.llm = build_tower(cfg.llm)
         d = hidden_size(self.llm)
-        self.vision = VisionEncoder(cfg.vision, d) if cfg.vision.enabled else None
-        self.ego = EgoEncoder(cfg.context.ego_tokens, d)
-        self.route = RouteEncoder(cfg.context.route_tokens, d)
-        self.rules = RuleTokens(cfg.aux, d)
-        self.queries = nn.Parameter(torch.zeros(cfg.action_queries, d))
-        nn.init.normal_(self.queries, std=0.02)
+        with seeded_init(seed, "vision"):
+            self.vision = VisionEncoder(cfg.vision, d) if cfg.vision.enabled else None
+        with seeded_init(seed, "ego"):
+            self.ego = EgoEncoder(cfg.context.ego_tokens, d)
+        with seeded_init(seed, "route"):
+            self.route = RouteEncoder(cfg.context.route_tokens, d)
+        with seeded_init(seed, "rules"):
+            self.rules = RuleTokens(cfg.aux, d)
+        with seeded_init(seed, "queries"):
+            self.queries = nn.Parameter(torch.zeros(cfg.action_queries, d))
+            nn.init.normal_(self.queries, std=0.02)
         self.segment_embedding = nn.Parameter(torch.zeros(5, d))  # vision, ego, route, rule, query
-        self.oracle = OracleEncoder(cfg.oracle, d) if cfg.oracle.enabled else None
-        self.decoder = ActionDecoder(cfg.decoder, d)
+        with seeded_init(seed, "oracle"):
+            self.oracle = OracleEncoder(cfg.oracle, d) if cfg.oracle.enabled else None
+        with seeded_init(seed, "decoder"):
+            self.decoder = ActionDecoder(cfg.decoder, d)
         vision_tokens = IMAGE_FRAMES * cfg.vision.tokens_per_frame if cfg.vision.enabled else 0
         self.bus = TokenBus.build([(name, {
             "vision": vision_tokens, "ego": cfg.context.ego_tokens, "route": cfg.context.route_tokens + 1,

@@ -25,6 +25,8 @@ from redlight.metrics.functional.coverage import FRACTIONS, GROUPS
 from redlight.metrics.functional.displacement import BUCKETS
 from redlight.report import figures
 from redlight.report.closed_loop import closed_loop_section
+from redlight.report.explain import explanations
+from redlight.report.paired import paired_section
 from redlight.report.tables import (
     AUX_ROWS,
     DISPLACEMENT_ROWS,
@@ -163,6 +165,9 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
            f"{r.train_fraction:g} | {r.w_max:g} |" for r in runs]
     md.append("")
     if done:
+        # Verdicts and the bounds first: what the sweep found, then the tables it was read from.
+        md += paired_section(done, out)
+        md += _bounds(done, out)
         disp_rows = [(f"{label} ADE@3s (m)", f"{s}/ade@3s") for label, s in DISPLACEMENT_ROWS]
         disp_rows += [(f"{label} FDE@3s (m)", f"{s}/fde@3s") for label, s in DISPLACEMENT_ROWS]
         md.append(comparison_table("TL / non-TL ADE and FDE @3s", table, PREFIX, disp_rows, refs))
@@ -185,6 +190,7 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
             md.append(per_run_table("Weighter study: what the rule and lateral weighters target", table, PREFIX,
                                     columns, labels))
         md += _across_seeds(done)
+        md += explanations(done, *_dataset_and_weighting(done))
         md += _figures(done, base, out)
         md += closed_loop_section(done, out)
     text = "\n".join(md) + "\n"
@@ -199,6 +205,8 @@ HEADLINE_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ad
                  ("TL future-decel ADE@5s (m)", "bucket/tl/future_decel/ade@5s"),
                  ("TL future-accel ADE@5s (m)", "bucket/tl/future_accel/ade@5s"),
                  ("red-light overshoot", "rule/red_overshoot"), ("green false stop", "rule/green_false_stop"),
+                 ("decision frames: red overshoot", "rule/decision/red_overshoot"),
+                 ("red-wait creep", "rule/red_wait_creep"),
                  ("stop-line vel err (m/s)", "rule/stopline_vel_err"),
                  ("probe: travel green - red @5s (m)", "probe/travel_delta@5s"),
                  ("probe: stop/go decision flips", "probe/decision_flip"),
@@ -249,6 +257,25 @@ def _across_seeds(runs: list[RunRecord]) -> list[str]:
     return lines + [""]
 
 
+def _dataset_and_weighting(runs: list[RunRecord]):
+    """The sweep's dataset folder (from a run's resolved data section) and the BR settings of its first BR
+    run; (None, None) where either cannot be read."""
+    from redlight.closed_loop.command import load_datamodule
+    from redlight.errors import RedlightError
+    from redlight.module import as_config
+    from redlight.reweighting import ReweightingConfig
+
+    br = next((r for r in runs if r.weighters), None)
+    if br is None or not (br.folder / "config.yaml").is_file():
+        return None, None
+    try:
+        datamodule = load_datamodule([str(br.folder / "config.yaml")])
+    except (RedlightError, ValueError, TypeError, KeyError):  # a config this code cannot parse: no coverage
+        return None, None
+    path = datamodule.dataset_path() if hasattr(datamodule, "dataset_path") else Path(datamodule.path)
+    return Path(path), as_config(ReweightingConfig, br.get("model.loss.reweighting", {}))
+
+
 def _condition(run: RunRecord) -> str:
     return re.sub(r"-seed\d+", "", run.name)
 
@@ -278,7 +305,7 @@ def _bounds(runs: list[RunRecord], out: Path) -> list[str]:
 
 
 def _figures(runs: list[RunRecord], base: RunRecord | None, out: Path) -> list[str]:
-    md: list[str] = _bounds(runs, out)
+    md: list[str] = []
     first = runs[0].metrics
     coverage = {g: {f: (first.get(f"{PREFIX}coverage/{g}/{f}") or {}).get("value") for f in FRACTIONS}
                 for g in GROUPS}
@@ -337,8 +364,12 @@ def markdown_to_html(text: str, folder: Path, title: str) -> str:
         flush_table()
         if line.startswith("# "):
             body.append(f"<h1>{html.escape(line[2:])}</h1>")
+        elif line.startswith("## "):
+            body.append(f"<h2>{html.escape(line[3:])}</h2>")
         elif line.startswith("### "):
             body.append(f"<h3>{html.escape(line[4:])}</h3>")
+        elif line.startswith("- "):
+            body.append(f"<p>&bull; {html.escape(line[2:])}</p>")
         elif line.startswith("![") and "](" in line:
             name = line[line.index("](") + 2 : -1]
             path = folder / name

@@ -165,3 +165,28 @@ def bounds_figure(metrics: list[tuple[str, str]], conditions: dict[str, list[dic
                  "point per seed", fontsize=10)
     fig.tight_layout()
     return save(fig, path)
+
+
+def paired_figure(panels: list[tuple[str, list[tuple[str, dict[int, float], float, float, float]]]],
+                  path: Path) -> Path:
+    """Paired differences per metric: one panel per metric, one row per comparison, a dot per seed's
+    within-seed difference, and the mean with its hierarchical-bootstrap CI as a bar; 0 dashed.
+
+    ``panels``: [(metric label, [(comparison label, {seed: difference}, mean, low, high), ...]), ...]."""
+    rows = max(len(p[1]) for p in panels)
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 0.42 * rows + 1.4), sharey=True,
+                             squeeze=False)
+    for ax, (title, comparisons) in zip(axes[0], panels):
+        for i, (_, per_seed, mean, low, high) in enumerate(comparisons):
+            y = len(comparisons) - 1 - i
+            ax.scatter(list(per_seed.values()), [y] * len(per_seed), s=14, color="0.45", zorder=3)
+            if math.isfinite(low) and math.isfinite(high):
+                ax.plot([low, high], [y, y], color="tab:blue", linewidth=2.5, zorder=2)
+            ax.plot([mean], [y], marker="D", color="tab:blue", markersize=5, zorder=4)
+        ax.axvline(0.0, color="0.3", linestyle="--", linewidth=0.8)
+        ax.set_yticks(range(len(comparisons)), [c[0] for c in comparisons][::-1], fontsize=8)
+        ax.set_title(title, fontsize=9)
+        ax.tick_params(axis="x", labelsize=8)
+    fig.suptitle("Paired differences (condition - reference): dots = seeds, bar = mean with 95% CI", fontsize=10)
+    fig.tight_layout()
+    return save(fig, path)

@@ -12,7 +12,10 @@ from redlight.metrics.functional.displacement import BUCKETS
 DISPLACEMENT_ROWS = [("TL", "tl"), ("non-TL", "nontl")]
 RULE_ROWS = [("red-light overshoot rate", "rule/red_overshoot"),
              ("green-light false-stop rate", "rule/green_false_stop"),
-             ("stop-line velocity error (m/s)", "rule/stopline_vel_err")]
+             ("stop-line velocity error (m/s)", "rule/stopline_vel_err"),
+             ("decision frames: red-light overshoot", "rule/decision/red_overshoot"),
+             ("at rest: green launch missed", "rule/decision/green_false_stop"),
+             ("red-wait creep (5 s travel > 0.5 m)", "rule/red_wait_creep")]
 AUX_ROWS = [("TL presence acc", "aux/tl_presence_acc"), ("TL colour acc", "aux/tl_color_acc"),
             ("SL presence acc", "aux/sl_presence_acc"), ("SL rho MAE (m)", "aux/sl_rho_mae"),
             ("SL orientation MAE (deg)", "aux/sl_orient_mae_deg")]

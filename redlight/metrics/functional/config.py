@@ -20,7 +20,13 @@ class MetricConfig:
         speed_medium: ...below this is low speed.
         speed_high: ...below this is medium speed, at or above it high.
         curvature_threshold: |κ| (1/m) separating low from high curvature.
-        stop_speed: speed (m/s) below which a vehicle counts as stopped (green false stop, GT proceeds).
+        stop_speed: speed (m/s) below which a vehicle counts as stopped (green false stop, GT proceeds); the
+            ego is "at rest" at t0 below it, and "moving" at or above it (the decision slices).
+        decision_brake_accel: a history step below this acceleration (m/s², from the history's velocities:
+            ``kinematics.history_backward_accelerations``) within the last ``decision_history_s`` means the ego
+            is already braking at t0: the outcome is in its own past, not only in the light.
+        decision_history_s: how far back (s) the braking test looks.
+        creep_travel_m: a predicted 5 s travel above this (m) at a red wait the expert holds is a creep.
         triggers: the DCCL/ACCL thresholds used by the future-deceleration/acceleration buckets.
         targets: target rules (capped stop line).
     """
@@ -33,5 +39,8 @@ class MetricConfig:
     speed_high: float = 10.0
     curvature_threshold: float = 0.02
     stop_speed: float = 1.0
+    decision_brake_accel: float = -0.5
+    decision_history_s: float = 1.0
+    creep_travel_m: float = 0.5
     triggers: ReweightingConfig = field(default_factory=ReweightingConfig)
     targets: TargetConfig = field(default_factory=TargetConfig)

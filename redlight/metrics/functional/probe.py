@@ -33,6 +33,12 @@ PROBE_SPECS = [
     Spec("probe/aux_p_red/red_swapped", "p_red_swapped", ("probe_red", "has_tl_head")),
     Spec("probe/aux_p_red/green", "p_red_original", ("probe_green", "has_tl_head")),
     Spec("probe/aux_p_red/green_swapped", "p_red_swapped", ("probe_green", "has_tl_head"), higher_is_better=True),
+    # The decision slice (moving, not yet braking: rules.EGO_STATES): where only the light tells stop from go.
+    Spec(f"probe/decision/travel_delta{H}", "travel_green_minus_red", ("probe_valid", "probe_decision"),
+         higher_is_better=True),
+    Spec("probe/decision/red_overshoot/original", "overshoot_original", ("probe_overshoot_eligible", "probe_decision")),
+    Spec("probe/decision/red_overshoot/swapped", "overshoot_swapped", ("probe_overshoot_eligible", "probe_decision"),
+         higher_is_better=True),
 ]
 """``travel_delta@5s``: predicted 5 s path length with the light green minus with it red (m).
 ``red_overshoot/original`` vs ``/swapped``: red-overshoot rate on the eligible red frames as rendered, and
@@ -62,6 +68,7 @@ def probe_columns(preds: dict[str, Tensor], batch: dict, cfg: MetricConfig = Met
     rules_o, rules_s = rule_columns(original, batch, cfg), rule_columns(swapped, batch, cfg)
     cols = {
         "probe_valid": valid,
+        "probe_decision": valid & rules_o["state_decision"],
         "probe_red": valid & red,
         "probe_green": valid & green,
         "travel_green_minus_red": torch.where(red, travel_s - travel_o, travel_o - travel_s),

@@ -8,14 +8,26 @@ from torch import Tensor
 
 from redlight.data.schema import TL_GREEN, TL_RED
 from redlight.data.targets import capped_stop_line, signed_distance_past_line
-from redlight.kinematics import DT, positions, step_speeds
+from redlight.kinematics import DT, history_backward_accelerations, positions, step_speeds
 from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.summary import Spec, horizon_valid, summarize
 
+EGO_STATES = ("at_rest", "braking", "decision")
+"""The ego's state at t0, from its inputs only: at rest (v0 below ``stop_speed``), moving and already braking
+in its history, or moving without braking (a decision frame: only the light can tell what comes next)."""
 RULE_SPECS = [
     Spec("rule/red_overshoot", "red_overshoot", ("red_overshoot_eligible",)),
     Spec("rule/green_false_stop", "green_false_stop", ("green_false_stop_eligible",)),
     Spec("rule/stopline_vel_err", "stopline_vel_err", ("stopline_vel_eligible",)),
+    # Decision slices: where the ego's own history does not already hold the outcome.
+    Spec("rule/decision/red_overshoot", "red_overshoot", ("red_overshoot_eligible", "state_decision")),
+    Spec("rule/decision/green_false_stop", "green_no_launch", ("green_launch_eligible",)),
+    Spec("rule/red_wait_creep", "red_wait_creep", ("red_wait_eligible",)),
+    # The breakdown by state behind them (the report's explanations).
+    *[Spec(f"rule/state/{state}/red_overshoot", "red_overshoot", ("red_overshoot_eligible", f"state_{state}"))
+      for state in EGO_STATES],
+    *[Spec(f"rule/state/{state}/green_false_stop", "green_false_stop", ("green_false_stop_eligible", f"state_{state}"))
+      for state in EGO_STATES[1:]],  # a frame at rest never has a ground truth that keeps moving
 ]
 
 
@@ -31,6 +43,13 @@ def rule_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConf
       ``stop_speed``; event if the predicted speed drops below ``stop_speed`` at any step.
     - Stop-line velocity error: eligible if the capped stop line is present with rho > 0. t* is the ground
       truth's first crossing step, else its step of closest approach; value |ŝ_t* - s_t*| (m/s).
+    - The ego's state at t0 (``state_*``): ``at_rest`` if v0 < ``stop_speed``; else ``braking`` if a history
+      step within the last ``decision_history_s`` decelerates below ``decision_brake_accel`` (from the
+      history's velocities), else ``decision``.
+    - Green launch (decision green false stop): eligible if green, at rest at t0 and the ground truth reaches
+      ``stop_speed`` within the horizon; event if the prediction never does.
+    - Red-wait creep: eligible if red, at rest at t0 and the ground truth stays below ``stop_speed`` for the
+      whole horizon; event if the predicted travel over the horizon exceeds ``creep_travel_m``.
     """
     steps = int(round(cfg.rule_horizon_s / DT))
     gt_delta = batch["future_delta"].float()[:, :steps]
@@ -51,7 +70,19 @@ def rule_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConf
     closest = torch.argmin(gt_past.abs(), dim=1)
     t_star = torch.where(gt_crosses, first_cross, closest)
     vel_err = (pr_speed.gather(1, t_star[:, None]) - gt_speed.gather(1, t_star[:, None])).abs()[:, 0]
+    at_rest = batch["v0"].float() < cfg.stop_speed
+    recent = max(1, int(round(cfg.decision_history_s / DT)))
+    braking = ~at_rest & (history_backward_accelerations(batch["ego_history"])[:, -recent:]
+                          < cfg.decision_brake_accel).any(dim=1)
+    gt_launches = (gt_speed >= cfg.stop_speed).any(dim=1)
     return {
+        "state_at_rest": at_rest,
+        "state_braking": braking,
+        "state_decision": ~at_rest & ~braking,
+        "green_launch_eligible": valid & green & at_rest & gt_launches,
+        "green_no_launch": (pr_speed < cfg.stop_speed).all(dim=1).float(),
+        "red_wait_eligible": valid & red & at_rest & ~gt_launches,
+        "red_wait_creep": (pr_speed.sum(dim=1) * DT > cfg.creep_travel_m).float(),
         "red_overshoot_eligible": valid & red & line_ahead & ~gt_crosses,
         "red_overshoot": (pr_past > 0).any(dim=1).float(),
         "green_false_stop_eligible": valid & green & (gt_speed.amin(dim=1) >= cfg.stop_speed),

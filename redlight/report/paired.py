@@ -1,0 +1,132 @@
+"""The report's opening section: paired comparisons across seeds (``stats.py``), as verdict tables, the
+power lines and the paired-differences figure.
+
+Each condition is compared with the Baseline of the same seed, and every condition with the blind floor
+and the oracle ceiling of the same seed. Runs are grouped by condition (the run name without ``-seedN``);
+a seed one side lacks is named and left out of that pair.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+from redlight.report import figures
+from redlight.report.stats import PAPER_EFFECTS, PairedComparison, SequenceSums, StatsConfig, paired_comparison
+
+PREFIX = "test/"
+PAIRED_KEYS = [("red-light overshoot", "rule/red_overshoot"), ("TL ADE@3s (m)", "tl/ade@3s"),
+               ("non-TL ADE@3s (m)", "nontl/ade@3s"), ("green false stop", "rule/green_false_stop"),
+               ("probe: travel green - red @5s (m)", "probe/travel_delta@5s"),
+               ("decision frames: red overshoot", "rule/decision/red_overshoot"),
+               ("red-wait creep", "rule/red_wait_creep")]
+"""The headline metrics the paired section resolves: the statistics issue's five, then the two decision-slice
+metrics, where only the light tells a policy what to do."""
+
+
+def condition_of(run) -> str:
+    return re.sub(r"-seed\d+", "", run.name)
+
+
+def _by_condition(runs) -> dict[str, dict[int, object]]:
+    out: dict[str, dict[int, object]] = {}
+    for r in runs:
+        out.setdefault(condition_of(r), {})[r.seed if r.seed is not None else 0] = r
+    return out
+
+
+def comparisons(runs) -> list[tuple[str, str]]:
+    """(reference condition, condition) pairs: each method condition vs Baseline, every non-floor condition vs
+    the floor, every non-ceiling condition vs the ceiling."""
+    groups = _by_condition(runs)
+    first = {name: next(iter(g.values())) for name, g in groups.items()}
+    baseline = [n for n, r in first.items() if r.is_baseline]
+    floor = [n for n, r in first.items() if r.is_blind]
+    ceiling = [n for n, r in first.items() if r.is_oracle]
+    method = [n for n, r in first.items() if not r.is_bound]
+    out = []
+    for ref in baseline[:1]:
+        out += [(ref, n) for n in method if n != ref]
+    for ref in floor[:1]:
+        out += [(ref, n) for n in groups if n != ref and not first[n].is_blind]
+    for ref in ceiling[:1]:
+        out += [(n, ref) for n in groups if n != ref and not first[n].is_oracle]  # ceiling - condition
+    return out
+
+
+def _cell(value: float, digits: int = 3) -> str:
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:+.{digits}f}"
+
+
+def paired_section(runs, out: Path, cfg: StatsConfig = StatsConfig()) -> list[str]:  # noqa: B008
+    """Markdown lines of the paired section (empty when the sweep has no pair of conditions), and
+    ``paired.png`` in ``out``."""
+    pairs = comparisons(runs)
+    if not pairs:
+        return []
+    groups = _by_condition(runs)
+    sums = {name: {seed: SequenceSums.load(r.folder) for seed, r in g.items()} for name, g in groups.items()}
+    lacking = sorted(r.name for name, g in groups.items() for seed, r in g.items() if sums[name][seed] is None)
+    seeds = sorted({s for g in groups.values() for s in g})
+    md = ["## Verdicts: paired comparisons across seeds", "",
+          f"Seeds {', '.join(map(str, seeds))}. Each Δ is condition - reference within one seed (the same initial "
+          "weights in every shared module, the same data order and test sequences); the mean's 95% CI is a "
+          "hierarchical bootstrap (seeds, then test sequences within each seed); k/n counts the seeds on which "
+          "the condition is better; the verdict is better / worse when the CI excludes 0, else unresolved, and "
+          "one seed is never a verdict. MDD: the smallest difference these seeds and frames detect with 80% "
+          "power.", ""]
+    missing_lines = []
+    for ref, name in pairs:
+        for side, other in ((ref, name), (name, ref)):
+            for seed in sorted(set(groups[other]) - set(groups[side])):
+                missing_lines.append(f"- {side} has no seed {seed} (run {groups[other][seed].name} has no partner): "
+                                     f"{ref} vs {name} pairs only the seeds both have.")
+    md += sorted(set(missing_lines))
+    if lacking:
+        md.append(f"- no per-sequence sums (tested before they were written, rerun `redlight test`): "
+                  f"{', '.join(lacking)}; their pairs are left out.")
+    if missing_lines or lacking:
+        md.append("")
+    panels = []
+    for label, key in PAIRED_KEYS:
+        rows, panel, power = [], [], None
+        for ref, name in pairs:
+            a = {s: v for s, v in sums[ref].items() if v is not None}
+            b = {s: v for s, v in sums[name].items() if v is not None}
+            result = paired_comparison(a, b, PREFIX + key, cfg)
+            if result is None:
+                continue
+            title = f"{name} - {ref}"
+            per_seed = ", ".join(f"{_cell(result.per_seed[s])}" for s in sorted(result.per_seed))
+            rows.append(f"| {title} | {per_seed} | {_cell(result.mean)} [{_cell(result.low)}, {_cell(result.high)}] "
+                        f"| {result.better}/{result.n} | {result.verdict} | {result.mdd:.3f} |")
+            panel.append((title, result.per_seed, result.mean, result.low, result.high))
+            if key in PAPER_EFFECTS and _all(groups[ref], "is_baseline") and _all(groups[name], "is_full"):
+                power = _power_line(label, key, result, cfg)  # the paper's effect is Full vs Baseline
+        if not rows:
+            continue
+        md += [f"### {label}", "", "| comparison | Δ per seed | mean Δ [95% CI] | k/n better | verdict | MDD (80%) |",
+               "|---|---|---|---|---|---|", *rows, ""]
+        if power:
+            md += [power, ""]
+        panels.append((label, panel))
+    if panels:
+        figures.paired_figure(panels, out / "paired.png")
+        md += ["![paired differences](paired.png)", ""]
+    return md
+
+
+def _all(group: dict, flag: str) -> bool:
+    return all(getattr(r, flag) for r in group.values())
+
+
+def _power_line(label: str, key: str, result: PairedComparison, cfg: StatsConfig) -> str:
+    before, after = PAPER_EFFECTS[key]
+    effect = after - before
+    needed = result.seeds_needed(effect, cfg)
+    seeds = "unknown with one seed (no between-seed variance)" if math.isnan(needed) else f"{needed:.0f}"
+    return (f"Power, {label}: σ within a seed {result.sigma_within:.4f}, between seeds "
+            f"{'n/a' if math.isnan(result.sigma_between) else f'{result.sigma_between:.4f}'}; the paper's effect "
+            f"({before:g} -> {after:g}, Δ {effect:+.3f}) needs {seeds} seed(s) at 80% power; these {result.n} "
+            f"detect |Δ| >= {result.mdd:.3f}.")

@@ -1,0 +1,240 @@
+"""Paired comparisons across seeds: within-seed differences, a hierarchical bootstrap, sign counts, verdicts
+and power. The tables and figures of the report read these; nothing here formats text.
+
+Why paired: every condition of one seed shares its initial weights module by module (``model/init.py``),
+its data order and its test frames, so most of the seed-to-seed spread is shared and cancels in the
+within-seed difference. Reading conditions as unpaired means ± std over seeds throws that away.
+
+The hierarchical bootstrap follows the two sources of variation a rerun would redraw: each resample draws S
+seeds with replacement out of the S both conditions have, then, within each drawn seed, the test sequences
+with replacement (the same draw for both conditions: they were scored on the same sequences), and averages
+the drawn seeds' differences of the ratio estimates Σ value / Σ mask. This is the stratified, two-level
+resampling that rliable recommends for few runs, with the sequence (not the frame) as the inner unit because
+frames of one sequence are correlated. Where it departs from rliable: no interquartile mean (the effects are
+differences of ratios, not normalised scores), and the probability of improvement is replaced by the sign
+count k of n seeds, which a reader can check by eye. Following Bouthillier et al., a seed redraws the
+initial weights and the data order together; the dataset itself (world seed) is held fixed, so the verdicts
+are about training randomness and test-sequence sampling, not about other worlds.
+
+Power: the paired mean over S seeds has variance (σ_b² + σ_w²) / S, with σ_w² the within-seed
+(sequence-bootstrap) variance of one seed's difference and σ_b² the between-seed variance of the true
+difference (the spread of the per-seed differences beyond what σ_w² explains). The minimum detectable
+difference at power 1 - β and two-sided level α is (z_{1-α/2} + z_{1-β}) · sqrt((σ_b² + σ_w²) / S).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from statistics import NormalDist
+
+import numpy as np
+
+from redlight.metrics.results import SEQUENCE_SUMS_FILE
+
+PAPER_EFFECTS = {"rule/red_overshoot": (0.073, 0.068), "tl/ade@3s": (0.274, 0.247)}
+"""The paper's own effects (Baseline -> Full): red-light overshoot 7.3% -> 6.8%, TL ADE@3s 0.274 -> 0.247 m.
+The report says how many seeds would resolve each at this project's measured variances."""
+
+
+@dataclass(frozen=True)
+class StatsConfig:
+    """Attributes:
+    resamples: hierarchical bootstrap resamples.
+    seed: the bootstrap's generator seed (results are deterministic).
+    level: two-sided confidence level of the CIs and of the verdicts.
+    power: the power at which the minimum detectable difference is stated.
+    """
+
+    resamples: int = 2000
+    seed: int = 0
+    level: float = 0.95
+    power: float = 0.80
+
+
+@dataclass
+class SequenceSums:
+    """One run's test metrics as per-sequence sums: ``groups`` (G,) sequence ids, ``sums``/``counts`` (G, M)
+    for the keys ``keys`` (M,), with each key's direction ``higher_is_better``."""
+
+    groups: np.ndarray
+    keys: list[str]
+    sums: np.ndarray
+    counts: np.ndarray
+    higher_is_better: list[bool]
+
+    @classmethod
+    def load(cls, folder: str | Path) -> SequenceSums | None:
+        """The run folder's ``metrics_sequences.npz``, or None for a run tested before it existed."""
+        path = Path(folder) / SEQUENCE_SUMS_FILE
+        if not path.is_file():
+            return None
+        with np.load(path, allow_pickle=False) as data:
+            return cls(data["groups"], [str(k) for k in data["keys"]], data["sums"], data["counts"],
+                       [bool(h) for h in data["higher_is_better"]])
+
+    def column(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """(sums, counts) of ``key`` per sequence, or None if this run does not report it."""
+        if key not in self.keys:
+            return None
+        j = self.keys.index(key)
+        return self.sums[:, j].astype(np.float64), self.counts[:, j].astype(np.float64)
+
+
+def _ratio(weights: np.ndarray, sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Σ w·S / Σ w·C along the last axis of ``weights`` (NaN where the denominator is 0)."""
+    num, den = weights @ sums, weights @ counts
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+
+
+@dataclass
+class PairedSeed:
+    """One seed's paired difference (condition - reference) on the sequences both were scored on."""
+
+    seed: int
+    difference: float
+    a: tuple[np.ndarray, np.ndarray]  # reference (sums, counts) per shared sequence
+    b: tuple[np.ndarray, np.ndarray]  # condition
+
+
+def pair_seed(seed: int, reference: SequenceSums, condition: SequenceSums, key: str) -> PairedSeed | None:
+    """The two runs of one seed aligned on their shared sequences; None when either lacks ``key``."""
+    ra, rb = reference.column(key), condition.column(key)
+    if ra is None or rb is None:
+        return None
+    shared, ia, ib = np.intersect1d(reference.groups, condition.groups, return_indices=True)
+    if len(shared) == 0:
+        return None
+    a = (ra[0][ia], ra[1][ia])
+    b = (rb[0][ib], rb[1][ib])
+    ones = np.ones(len(shared))
+    return PairedSeed(seed, float(_ratio(ones, *b) - _ratio(ones, *a)), a, b)
+
+
+@dataclass
+class PairedComparison:
+    """condition - reference over seeds for one metric.
+
+    ``per_seed``: {seed: difference}; ``mean`` with its hierarchical-bootstrap CI (``low``, ``high``);
+    ``better`` / ``n``: seeds on which the condition is better (by the metric's direction) / seeds paired;
+    ``verdict``: ``better``, ``worse`` or ``unresolved`` at the CI's level (``one seed`` when n = 1: its CI is
+    the within-seed one only, and one seed is not a finding); ``sigma_within``/``sigma_between``: the standard
+    deviations of the power model (between is NaN with one seed); ``mdd``: the minimum detectable difference
+    at the configured power for these seeds and frames; ``missing``: seeds only one side has.
+    """
+
+    key: str
+    per_seed: dict[int, float]
+    mean: float
+    low: float
+    high: float
+    better: int
+    n: int
+    verdict: str
+    sigma_within: float
+    sigma_between: float
+    mdd: float
+    missing: dict[str, list[int]]
+
+    def seeds_needed(self, effect: float, cfg: StatsConfig = StatsConfig()) -> float:  # noqa: B008
+        """Seeds that would detect ``effect`` at ``cfg.power`` (NaN when the between-seed variance is
+        unknown, i.e. from one seed)."""
+        return seeds_needed(effect, self.sigma_within, self.sigma_between, cfg)
+
+
+def z_sum(cfg: StatsConfig) -> float:
+    """z_{1-α/2} + z_{power}: 1.96 + 0.84 = 2.80 at the defaults."""
+    normal = NormalDist()
+    return normal.inv_cdf(1.0 - (1.0 - cfg.level) / 2.0) + normal.inv_cdf(cfg.power)
+
+
+def minimum_detectable_difference(sigma_within: float, sigma_between: float, seeds: int,
+                                  cfg: StatsConfig = StatsConfig()) -> float:  # noqa: B008
+    """(z_{1-α/2} + z_{power}) · sqrt((σ_b² + σ_w²) / S), in the metric's unit. σ_b NaN (one seed) counts as 0:
+    the result is then a lower bound."""
+    between = 0.0 if math.isnan(sigma_between) else sigma_between
+    return z_sum(cfg) * math.sqrt((between ** 2 + sigma_within ** 2) / max(seeds, 1))
+
+
+def seeds_needed(effect: float, sigma_within: float, sigma_between: float,
+                 cfg: StatsConfig = StatsConfig()) -> float:  # noqa: B008
+    """The fewest seeds S whose minimum detectable difference is at most ``|effect|``; NaN without a
+    between-seed estimate, inf for a zero effect."""
+    if math.isnan(sigma_between):
+        return math.nan
+    if effect == 0:
+        return math.inf
+    return float(max(1, math.ceil(z_sum(cfg) ** 2 * (sigma_between ** 2 + sigma_within ** 2) / effect ** 2)))
+
+
+def hierarchical_bootstrap(pairs: list[PairedSeed], cfg: StatsConfig = StatsConfig()  # noqa: B008
+                           ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The resampled mean differences (R,) and, per seed, its within-seed resampled differences.
+
+    Resample r draws S seed slots with replacement; each slot draws that seed's sequences with replacement
+    (one draw for both sides) and contributes its difference; the resample is the mean over slots."""
+    rng = np.random.default_rng(cfg.seed)
+    s, r = len(pairs), cfg.resamples
+    slots = rng.integers(s, size=(r, s))
+    diffs = np.full((r, s), np.nan)
+    within = []
+    for k, pair in enumerate(pairs):
+        g = len(pair.a[0])
+        where = np.nonzero(slots == k)
+        total = len(where[0]) + r  # the slots that drew this seed, plus r draws for its own variance
+        draws = rng.integers(g, size=(total, g)) + g * np.arange(total)[:, None]
+        weights = np.bincount(draws.ravel(), minlength=total * g).reshape(total, g).astype(np.float64)
+        d = _ratio(weights, *pair.b) - _ratio(weights, *pair.a)
+        diffs[where] = d[: len(where[0])]
+        within.append(d[len(where[0]):])
+    with warnings.catch_warnings():  # a resample whose slots are all NaN (a key with no frame) stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        means = np.nanmean(diffs, axis=1)
+    return means, within
+
+
+def paired_comparison(reference: dict[int, SequenceSums], condition: dict[int, SequenceSums], key: str,
+                      cfg: StatsConfig = StatsConfig()) -> PairedComparison | None:  # noqa: B008
+    """``condition - reference`` for ``key`` over the seeds both have (a seed only one side has is listed in
+    ``missing``, never paired). None when no seed pairs."""
+    seeds = sorted(set(reference) & set(condition))
+    missing = {"reference": sorted(set(condition) - set(reference)),
+               "condition": sorted(set(reference) - set(condition))}
+    pairs = [p for s in seeds if (p := pair_seed(s, reference[s], condition[s], key)) is not None
+             and math.isfinite(p.difference)]
+    if not pairs:
+        return None
+    higher = condition[pairs[0].seed].higher_is_better[condition[pairs[0].seed].keys.index(key)]
+    means, within = hierarchical_bootstrap(pairs, cfg)
+    finite = means[np.isfinite(means)]
+    alpha = (1.0 - cfg.level) / 2.0
+    low, high = (float(np.quantile(finite, alpha)), float(np.quantile(finite, 1.0 - alpha))) if len(finite) else (
+        math.nan, math.nan)
+    d = np.array([p.difference for p in pairs])
+    n = len(pairs)
+    better = int(np.sum(d > 0) if higher else np.sum(d < 0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        var_within = float(np.nanmean([np.nanvar(w) for w in within]))
+    var_between = max(float(np.var(d, ddof=1)) - var_within, 0.0) if n > 1 else math.nan
+    if n == 1:
+        verdict = "one seed"
+    elif low > 0 or high < 0:
+        verdict = "better" if (low > 0) == higher else "worse"
+    else:
+        verdict = "unresolved"
+    sigma_w, sigma_b = math.sqrt(var_within), (math.sqrt(var_between) if n > 1 else math.nan)
+    return PairedComparison(key, {p.seed: p.difference for p in pairs}, float(d.mean()), low, high, better, n,
+                            verdict, sigma_w, sigma_b, minimum_detectable_difference(sigma_w, sigma_b, n, cfg),
+                            missing)
+
+
+def unpaired_summary(values: list[float]) -> tuple[float, float]:
+    """Mean and sample std over seeds (what main's report showed per condition)."""
+    arr = np.array([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    if not len(arr):
+        return math.nan, math.nan
+    return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else math.nan

@@ -1,0 +1,160 @@
+"""Paired statistics across seeds (report/stats.py): the hierarchical bootstrap on known answers, shared seed
+noise cancelling, missing seeds, and the power formula against a simulation."""
+
+import math
+
+import numpy as np
+import pytest
+
+from redlight.report.stats import (
+    SequenceSums,
+    StatsConfig,
+    minimum_detectable_difference,
+    paired_comparison,
+    seeds_needed,
+    unpaired_summary,
+)
+
+KEY = "test/rule/red_overshoot"
+
+
+def sums(values_per_sequence: list[list[float]], higher: bool = False, groups=None) -> SequenceSums:
+    """A run whose metric has these per-frame values in each sequence."""
+    s = np.array([[sum(v)] for v in values_per_sequence], dtype=np.float64)
+    c = np.array([[len(v)] for v in values_per_sequence], dtype=np.float64)
+    g = np.arange(len(values_per_sequence)) if groups is None else np.asarray(groups)
+    return SequenceSums(g, [KEY], s, c, [higher])
+
+
+def test_a_constant_difference_gives_that_difference_with_a_zero_width_ci():
+    rng = np.random.default_rng(0)
+    ref, cond = {}, {}
+    for seed, offset in ((0, 0.05), (1, 0.60)):  # very different seeds: the noise both conditions share
+        frames = [list(offset + 0.1 * rng.random(rng.integers(1, 6))) for _ in range(40)]
+        ref[seed] = sums(frames)
+        cond[seed] = sums([[v - 0.03 for v in f] for f in frames])
+    result = paired_comparison(ref, cond, KEY, StatsConfig(resamples=500))
+    assert result.per_seed == pytest.approx({0: -0.03, 1: -0.03})
+    assert result.mean == pytest.approx(-0.03)
+    assert result.low == pytest.approx(-0.03) and result.high == pytest.approx(-0.03)
+    assert result.better == 2 and result.n == 2 and result.verdict == "better"  # lower overshoot is better
+    # Read unpaired, the same numbers look unresolved: the seed spread swamps the effect.
+    _, std = unpaired_summary([ref[0].sums[:, 0].sum() / ref[0].counts[:, 0].sum(),
+                               ref[1].sums[:, 0].sum() / ref[1].counts[:, 0].sum()])
+    assert std > 10 * 0.03
+
+
+def test_between_seed_spread_widens_the_ci_and_is_estimated():
+    frames = [[0.5] * 3 for _ in range(30)]
+    ref = {s: sums(frames) for s in range(4)}
+    shifts = {0: 0.10, 1: -0.10, 2: 0.12, 3: -0.08}
+    cond = {s: sums([[0.5 + d] * 3 for _ in range(30)]) for s, d in shifts.items()}
+    result = paired_comparison(ref, cond, KEY, StatsConfig(resamples=2000))
+    assert result.mean == pytest.approx(0.01)
+    assert result.low < 0 < result.high and result.verdict == "unresolved" and result.better == 2
+    assert result.sigma_within == pytest.approx(0.0, abs=1e-12)  # no within-seed noise here
+    assert result.sigma_between == pytest.approx(np.std(list(shifts.values()), ddof=1))
+
+
+def test_pairs_use_only_the_seeds_both_conditions_have():
+    frames = [[0.2, 0.4] for _ in range(10)]
+    ref = {0: sums(frames), 1: sums(frames), 2: sums(frames)}
+    cond = {0: sums([[0.3, 0.5]] * 10), 1: sums([[0.3, 0.5]] * 10)}
+    result = paired_comparison(ref, cond, KEY, StatsConfig(resamples=200))
+    assert sorted(result.per_seed) == [0, 1] and result.missing == {"reference": [], "condition": [2]}
+    one = paired_comparison({0: ref[0]}, {0: cond[0]}, KEY, StatsConfig(resamples=200))
+    assert one.verdict == "one seed" and math.isnan(one.sigma_between)
+    assert paired_comparison({3: ref[0]}, {4: cond[0]}, KEY) is None
+
+
+def test_sequences_are_paired_by_id_not_by_position():
+    ref = sums([[0.1], [0.9]], groups=[7, 8])
+    cond = sums([[0.9], [0.1]], groups=[8, 7])  # the same values, listed in the other order
+    result = paired_comparison({0: ref}, {0: cond}, KEY, StatsConfig(resamples=100))
+    assert result.mean == 0.0 and result.low == 0.0 and result.high == 0.0
+
+
+def test_the_minimum_detectable_difference_has_the_stated_power_in_simulation():
+    cfg = StatsConfig()
+    sigma_w, sigma_b, seeds = 0.02, 0.03, 5
+    mdd = minimum_detectable_difference(sigma_w, sigma_b, seeds, cfg)
+    assert mdd == pytest.approx(2.8016 * math.sqrt((sigma_w ** 2 + sigma_b ** 2) / seeds), rel=1e-3)
+    rng = np.random.default_rng(1)
+    per_seed = mdd + rng.normal(0, sigma_b, (40_000, seeds)) + rng.normal(0, sigma_w, (40_000, seeds))
+    se = math.sqrt((sigma_w ** 2 + sigma_b ** 2) / seeds)
+    power = float(np.mean(np.abs(per_seed.mean(axis=1)) > 1.959964 * se))
+    assert power == pytest.approx(0.80, abs=0.01)
+
+
+def test_seeds_needed_is_the_fewest_whose_detectable_difference_reaches_the_effect():
+    sigma_w, sigma_b, effect = 0.01, 0.02, 0.027
+    n = int(seeds_needed(effect, sigma_w, sigma_b))
+    assert minimum_detectable_difference(sigma_w, sigma_b, n) <= effect
+    assert n == 1 or minimum_detectable_difference(sigma_w, sigma_b, n - 1) > effect
+    assert math.isnan(seeds_needed(effect, sigma_w, math.nan))  # one seed: no between-seed estimate
+
+
+def paired_run(root, name, vla, weighters, seed, shift, base_values):
+    """A run folder with per-sequence sums: red overshoot = base_values + shift on each sequence's 4 frames."""
+    import json
+
+    import yaml
+
+    folder = root / name
+    folder.mkdir(parents=True)
+    values = np.asarray(base_values, dtype=np.float64) + shift
+    counts = np.full(len(values), 4.0)
+    keys = ["test/rule/red_overshoot", "test/tl/ade@3s"]
+    np.savez(folder / "metrics_sequences.npz", groups=np.arange(len(values)), keys=np.array(keys),
+             sums=np.stack([values * counts, (1.0 + values) * counts], axis=1),
+             counts=np.stack([counts, counts], axis=1), higher_is_better=np.array([False, False]))
+    mean = float(values.mean())
+    (folder / "metrics.json").write_text(json.dumps({k: {"value": mean, "n": 40, "ci95": [mean, mean]} for k in keys}))
+    (folder / "run.json").write_text(json.dumps({"status": "finished"}))
+    (folder / "config.yaml").write_text(yaml.safe_dump({"seed_everything": seed, "model": {
+        "vla": vla, "loss": {"reweighting": {"weighters": weighters}}}}))
+
+
+def test_the_report_opens_with_paired_verdicts_names_missing_runs_and_draws_the_figure(tmp_path):
+    from redlight.report.build import build_report
+
+    rng = np.random.default_rng(3)
+    method = {"aux": {"tl": False, "sl": False}}
+    for seed in (0, 1, 2):
+        base = 0.1 + 0.3 * seed + 0.05 * rng.random(10)  # a large seed effect every condition shares
+        paired_run(tmp_path, f"baseline-seed{seed}", method, [], seed, 0.0, base)
+        paired_run(tmp_path, f"full-seed{seed}", {"aux": {"tl": True, "sl": True}}, ["dccl", "accl"], seed,
+                   -0.02, base)
+        if seed < 2:
+            paired_run(tmp_path, f"aux-seed{seed}", {"aux": {"tl": True, "sl": True}}, [], seed, 0.01, base)
+        paired_run(tmp_path, f"blind-seed{seed}", {"vision": {"enabled": False}, "aux": {"tl": False, "sl": False}},
+                   [], seed, 0.05, base)
+    _, _, text = build_report(tmp_path)
+    assert text.index("## Verdicts") < text.index("### TL / non-TL ADE")  # verdicts before the tables
+    assert "| full - baseline | -0.020, -0.020, -0.020 | -0.020 [-0.020, -0.020] | 3/3 | better |" in text
+    assert "| aux - baseline | +0.010, +0.010 | +0.010 [+0.010, +0.010] | 0/2 | worse |" in text
+    assert "aux has no seed 2 (run baseline-seed2 has no partner)" in text
+    assert "| baseline - blind | -0.050, -0.050, -0.050 |" in text
+    assert "Power, red-light overshoot:" in text and "needs 1 seed(s)" in text  # no noise at all here
+    assert (tmp_path / "report" / "paired.png").is_file()
+
+
+def test_weight_shares_partition_the_frames_and_the_weight(tiny_dataset):
+    from redlight.data.shards import SplitData
+    from redlight.data.stats import split_batch
+    from redlight.report.explain import weight_coverage
+    from redlight.reweighting import ReweightingConfig, behavior_weights
+
+    batch = split_batch(SplitData(tiny_dataset, "train"))
+    config = ReweightingConfig(weighters=["dccl", "accl"])
+    cov = weight_coverage(batch, config)
+    rows = {(name, light): row for name, light, *row in cov["rows"]}
+    partition = [rows[(name, light)] for name in ("any", "none") for light in ("none", "green", "red")]
+    assert sum(r[0] for r in partition) == cov["frames"] == len(batch["sample_id"])
+    assert sum(r[1] for r in partition) == pytest.approx(1.0)
+    assert sum(r[3] for r in partition) == pytest.approx(1.0)
+    weights = behavior_weights(batch["future_delta"], batch["future_mask"], batch["v0"], config, fields=batch)
+    assert cov["total_weight"] == pytest.approx(float(weights.double().sum()))
+    assert rows[("none", "red")][2] == pytest.approx(1.0) or rows[("none", "red")][0] == 0  # unfired: weight 1
+    red_rest = int(((batch["tl_state"] == 2) & (batch["v0"] < 1.0)).sum())
+    assert rows[("red wait, launches", "red")][0] + rows[("red wait, stays", "red")][0] == red_rest
