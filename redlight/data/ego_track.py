@@ -205,14 +205,15 @@ def find_glitches(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, cfg: Trac
             frozen[t] = bool(speed > cfg.moving_speed) and np.isfinite(around[t]).all()
     observed = valid & ~frozen
     outliers = np.zeros(t_len, dtype=bool)
+    noise = 0.0  # the robust std of the midpoint residuals of the track's clean steps
     for _ in range(max(1, t_len // 10)):
         residual = np.linalg.norm(pos - _neighbour_prediction(pos, observed & ~outliers), axis=1)
         residual[~(observed & ~outliers)] = np.nan
         finite = residual[np.isfinite(residual)]
         if not len(finite):
             break
-        scale = 1.4826 * float(np.median(np.abs(finite)))
-        gate = max(cfg.outlier_gate_m, cfg.outlier_sigmas * scale)
+        noise = 1.4826 * float(np.median(np.abs(finite)))
+        gate = max(cfg.outlier_gate_m, cfg.outlier_sigmas * noise)
         worst = int(np.nanargmax(residual))
         if residual[worst] <= gate:
             break
@@ -229,7 +230,9 @@ def find_glitches(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, cfg: Trac
             a, b = before[-2], before[-1]
             predicted = pos[b] + (pos[b] - pos[a]) * (t - b) / max(b - a, 1)
             residual = float(np.linalg.norm(pos[t] - predicted))
-            if residual > cfg.outlier_gate_m * (t - b):  # the gate grows with the gap it extrapolates over
+            # Extrapolating doubles a pose's noise against the midpoint's (sqrt(6) vs sqrt(1.5) poses' worth),
+            # and the gate grows with the gap it extrapolates over.
+            if residual > max(cfg.outlier_gate_m, 2 * cfg.outlier_sigmas * noise) * (t - b):
                 cut_from = int(t)
                 break
         end = last if cut_from is None else int(kept[kept < cut_from][-1])
