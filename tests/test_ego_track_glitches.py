@@ -139,7 +139,9 @@ def test_the_summary_counts_what_it_repaired(tmp_path):
     assert q["outliers_rejected"] == 3 + (not tail_at_end) and q["frozen_steps"] == 3
     assert q["trailing_dropped"] == 1 + tail_at_end
     assert q["repaired_tracks"] == 4
-    assert set(summary["trigger_rates_before"]["fixture"]) == set(summary["trigger_rates"])
+    before, after = summary["trigger_rates_before"]["fixture"], summary["trigger_rates_after"]["fixture"]
+    assert set(before) == set(after) == set(summary["trigger_rates"])
+    assert before["dccl/hard_brake"] > after["dccl/hard_brake"]  # the jumps' hard brakes, repaired
 
 
 @needs_real

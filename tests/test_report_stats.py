@@ -29,15 +29,18 @@ def sums(values_per_sequence: list[list[float]], higher: bool = False, groups=No
 def test_a_constant_difference_gives_that_difference_with_a_zero_width_ci():
     rng = np.random.default_rng(0)
     ref, cond = {}, {}
-    for seed, offset in ((0, 0.05), (1, 0.60)):  # very different seeds: the noise both conditions share
+    for seed, offset in ((0, 0.05), (1, 0.60), (2, 0.30)):  # very different seeds: noise both sides share
         frames = [list(offset + 0.1 * rng.random(rng.integers(1, 6))) for _ in range(40)]
         ref[seed] = sums(frames)
         cond[seed] = sums([[v - 0.03 for v in f] for f in frames])
     result = paired_comparison(ref, cond, KEY, StatsConfig(resamples=500))
-    assert result.per_seed == pytest.approx({0: -0.03, 1: -0.03})
+    assert result.per_seed == pytest.approx({0: -0.03, 1: -0.03, 2: -0.03})
     assert result.mean == pytest.approx(-0.03)
     assert result.low == pytest.approx(-0.03) and result.high == pytest.approx(-0.03)
-    assert result.better == 2 and result.n == 2 and result.verdict == "better"  # lower overshoot is better
+    assert result.better == 3 and result.n == 3 and result.verdict == "better"  # lower overshoot is better
+    two = paired_comparison({s: ref[s] for s in (0, 1)}, {s: cond[s] for s in (0, 1)}, KEY,
+                            StatsConfig(resamples=100))
+    assert two.verdict == "2 seeds: no verdict" and two.mean == pytest.approx(-0.03)
     # Read unpaired, the same numbers look unresolved: the seed spread swamps the effect.
     _, std = unpaired_summary([ref[0].sums[:, 0].sum() / ref[0].counts[:, 0].sum(),
                                ref[1].sums[:, 0].sum() / ref[1].counts[:, 0].sum()])
@@ -132,10 +135,10 @@ def test_the_report_opens_with_paired_verdicts_names_missing_runs_and_draws_the_
     _, _, text = build_report(tmp_path)
     assert text.index("## Verdicts") < text.index("### TL / non-TL ADE")  # verdicts before the tables
     assert "| full - baseline | -0.020, -0.020, -0.020 | -0.020 [-0.020, -0.020] | 3/3 | better |" in text
-    assert "| aux - baseline | +0.010, +0.010 | +0.010 [+0.010, +0.010] | 0/2 | worse |" in text
+    assert "| aux - baseline | +0.010, +0.010 | +0.010 [+0.010, +0.010] | 0/2 | 2 seeds: no verdict |" in text
     assert "aux has no seed 2 (run baseline-seed2 has no partner)" in text
     assert "| baseline - blind | -0.050, -0.050, -0.050 |" in text
-    assert "Power, red-light overshoot:" in text and "needs 1 seed(s)" in text  # no noise at all here
+    assert "Power, red-light overshoot:" in text and "needs 1 seed(s) at 80% power" in text  # no noise here
     assert (tmp_path / "report" / "paired.png").is_file()
 
 

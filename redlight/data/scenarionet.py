@@ -375,8 +375,9 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
                       conditioning: TrackConditioning = TrackConditioning()) -> dict:
     """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out``; returns a summary: counts,
     skipped files by reason, timestamp repairs, unknown light states by name, the per-source data quality
-    (with the glitches repaired), the trigger rates after conditioning and, per source, before it
-    (``trigger_rates_before``: the same scenarios with ``--smooth none``), and any noisy-trigger warnings."""
+    (with the glitches repaired), the trigger rates after conditioning (over all sources, and per source as
+    ``trigger_rates_after``) and per source before it (``trigger_rates_before``: the same scenarios with
+    ``--smooth none``), and any noisy-trigger warnings."""
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise InputNotFoundError(f"--src {src}: no such directory")
@@ -385,6 +386,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
         raise InputNotFoundError(f"--src {src}: no .pkl scenario files")
     per_file, skipped, reports, unknown, repairs = [], {"too short": [], "no valid steps": []}, [], Counter(), {}
     before: dict[str, list[dict]] = {}
+    after: dict[str, list[dict]] = {}
     for path in files:
         scenario = load_scenario(path)
         result = convert_scenario_with_report(scenario, str(path), frame_stride, targets, conditioning)
@@ -398,6 +400,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
         reports.append((source, result.track))
         per_file.append((path, result.samples))
         track = result.track
+        after.setdefault(source, []).extend(result.samples)
         if track.smoothed or track.trailing_dropped:  # what the samples were before conditioning, for the report
             raw = convert_scenario_with_report(scenario, str(path), frame_stride, targets,
                                                replace(conditioning, smooth="none"))
@@ -436,6 +439,8 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
             "quality": quality, "trigger_rates": rates,
             "trigger_rates_before": {source: trigger_rates(as_tensors(samples)) if samples else {}
                                      for source, samples in sorted(before.items())},
+            "trigger_rates_after": {source: trigger_rates(as_tensors(samples)) if samples else {}
+                                    for source, samples in sorted(after.items())},
             "warnings": noisy_trigger_warnings(rates, implausible=implausible)}
 
 

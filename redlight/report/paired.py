@@ -74,7 +74,7 @@ def paired_section(runs, out: Path, cfg: StatsConfig = StatsConfig()) -> list[st
           "weights in every shared module, the same data order and test sequences); the mean's 95% CI is a "
           "hierarchical bootstrap (seeds, then test sequences within each seed); k/n counts the seeds on which "
           "the condition is better; the verdict is better / worse when the CI excludes 0, else unresolved, and "
-          "one seed is never a verdict. MDD: the smallest difference these seeds and frames detect with 80% "
+          "fewer than three seeds give none. MDD: the smallest difference these seeds and frames detect with 80% "
           "power.", ""]
     missing_lines = []
     for ref, name in pairs:
@@ -125,8 +125,9 @@ def _power_line(label: str, key: str, result: PairedComparison, cfg: StatsConfig
     before, after = PAPER_EFFECTS[key]
     effect = after - before
     needed = result.seeds_needed(effect, cfg)
-    seeds = "unknown with one seed (no between-seed variance)" if math.isnan(needed) else f"{needed:.0f}"
+    seeds = ("cannot be sized from one seed (no between-seed variance)" if math.isnan(needed)
+             else f"needs {needed:.0f} seed(s) at {100 * cfg.power:.0f}% power")
     return (f"Power, {label}: σ within a seed {result.sigma_within:.4f}, between seeds "
             f"{'n/a' if math.isnan(result.sigma_between) else f'{result.sigma_between:.4f}'}; the paper's effect "
-            f"({before:g} -> {after:g}, Δ {effect:+.3f}) needs {seeds} seed(s) at 80% power; these {result.n} "
-            f"detect |Δ| >= {result.mdd:.3f}.")
+            f"({before:g} -> {after:g}, Δ {effect:+.3f}) {seeds}; these {result.n} seed(s) detect "
+            f"|Δ| >= {result.mdd:.3f}.")

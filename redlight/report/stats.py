@@ -46,12 +46,15 @@ class StatsConfig:
     seed: the bootstrap's generator seed (results are deterministic).
     level: two-sided confidence level of the CIs and of the verdicts.
     power: the power at which the minimum detectable difference is stated.
+    min_seeds: the fewest paired seeds that give a verdict: with two, the seed level of the bootstrap has
+        only three distinct draws, so its CI is the two points' span, not an interval.
     """
 
     resamples: int = 2000
     seed: int = 0
     level: float = 0.95
     power: float = 0.80
+    min_seeds: int = 3
 
 
 @dataclass
@@ -120,10 +123,11 @@ class PairedComparison:
 
     ``per_seed``: {seed: difference}; ``mean`` with its hierarchical-bootstrap CI (``low``, ``high``);
     ``better`` / ``n``: seeds on which the condition is better (by the metric's direction) / seeds paired;
-    ``verdict``: ``better``, ``worse`` or ``unresolved`` at the CI's level (``one seed`` when n = 1: its CI is
-    the within-seed one only, and one seed is not a finding); ``sigma_within``/``sigma_between``: the standard
-    deviations of the power model (between is NaN with one seed); ``mdd``: the minimum detectable difference
-    at the configured power for these seeds and frames; ``missing``: seeds only one side has.
+    ``verdict``: ``better``, ``worse`` or ``unresolved`` at the CI's level, given at least ``min_seeds``
+    seeds (``one seed`` when n = 1: its CI is the within-seed one only); ``sigma_within`` and
+    ``sigma_between``: the standard deviations of the power model (between is NaN with one seed); ``mdd``:
+    the minimum detectable difference at the configured power for these seeds and frames; ``missing``: seeds only one
+    side has.
     """
 
     key: str
@@ -220,8 +224,8 @@ def paired_comparison(reference: dict[int, SequenceSums], condition: dict[int, S
         warnings.simplefilter("ignore", RuntimeWarning)
         var_within = float(np.nanmean([np.nanvar(w) for w in within]))
     var_between = max(float(np.var(d, ddof=1)) - var_within, 0.0) if n > 1 else math.nan
-    if n == 1:
-        verdict = "one seed"
+    if n < cfg.min_seeds:
+        verdict = "one seed" if n == 1 else f"{n} seeds: no verdict"
     elif low > 0 or high < 0:
         verdict = "better" if (low > 0) == higher else "worse"
     else:
