@@ -24,7 +24,13 @@ from redlight.losses import LossConfig, total_loss
 from redlight.metrics.bootstrap import BootstrapConfig
 from redlight.metrics.collection import stage_collections
 from redlight.metrics.functional.config import MetricConfig
-from redlight.metrics.results import SEQUENCE_SUMS_FILE, collection_results, collection_sequence_sums, json_safe
+from redlight.metrics.results import (
+    SEQUENCE_SUMS_FILE,
+    collection_columns,
+    collection_results,
+    collection_sequence_sums,
+    json_safe,
+)
 from redlight.model.vla import VLA, VLAConfig
 from redlight.optim import OptimConfig, build_optimizer
 from redlight.reweighting import weighted_masked_mean
@@ -291,8 +297,9 @@ class RedLightModule(L.LightningModule):
         self.val_metrics.reset()
 
     def on_test_epoch_end(self) -> None:
-        self.last_test_results = collection_results(self.test_metrics, self.bootstrap_config)
-        sums = collection_sequence_sums(self.test_metrics)
+        gathered = collection_columns(self.test_metrics)  # one gather across ranks serves both
+        self.last_test_results = collection_results(self.test_metrics, self.bootstrap_config, gathered)
+        sums = collection_sequence_sums(self.test_metrics, gathered)
         self.log_dict({k: torch.tensor(v["value"]) for k, v in self.last_test_results.items()}, sync_dist=False)
         self.log_dict({f"{k}/n": float(v["n"]) for k, v in self.last_test_results.items()}, sync_dist=False)
         self.test_metrics.reset()

@@ -193,16 +193,14 @@ def find_glitches(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, cfg: Trac
     frozen = np.zeros(t_len, dtype=bool)
     frozen[1:] = valid[1:] & valid[:-1] & (step_len < 1e-4)
     if frozen.any():  # a repeat is frozen only where the track around it moves
-        observed = valid & ~frozen
-        around = _neighbour_prediction(pos, observed)
-        idx = np.nonzero(observed)[0]
+        idx = np.nonzero(valid & ~frozen)[0]
         for t in np.nonzero(frozen)[0]:
             before, after = idx[idx < t], idx[idx > t]
             if len(before) == 0 or len(after) == 0:
                 frozen[t] = False
                 continue
             speed = np.linalg.norm(pos[after[0]] - pos[before[-1]]) / ((after[0] - before[-1]) * DT)
-            frozen[t] = bool(speed > cfg.moving_speed) and np.isfinite(around[t]).all()
+            frozen[t] = bool(speed > cfg.moving_speed)
     observed = valid & ~frozen
     outliers = np.zeros(t_len, dtype=bool)
     noise = 0.0  # the robust std of the midpoint residuals of the track's clean steps

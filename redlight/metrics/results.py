@@ -32,10 +32,11 @@ def collection_columns(collection: MetricCollection) -> tuple[dict[str, Tensor],
     return columns, specs
 
 
-def collection_sequence_sums(collection: MetricCollection) -> dict:
+def collection_sequence_sums(collection: MetricCollection, gathered=None) -> dict:
     """``bootstrap.sequence_sums`` of every reported key (prefixed), with ``keys`` (M,) and
-    ``higher_is_better`` (M,) bool: what ``report/stats.py`` needs to pair runs by seed and sequence."""
-    columns, specs = collection_columns(collection)
+    ``higher_is_better`` (M,) bool: what ``report/stats.py`` needs to pair runs by seed and sequence.
+    ``gathered``: ``collection_columns``'s result when the caller has it (one gather across ranks)."""
+    columns, specs = gathered or collection_columns(collection)
     prefix = collection.prefix or ""
     out = {k: v.numpy() for k, v in sequence_sums(columns, specs).items()}
     out["keys"] = [prefix + s.key for s in specs]
@@ -43,8 +44,10 @@ def collection_sequence_sums(collection: MetricCollection) -> dict:
     return out
 
 
-def collection_results(collection: MetricCollection, bootstrap: BootstrapConfig | None = BootstrapConfig()):
-    """``{prefixed key: {"value", "n", "ci95": [low, high]}}``; ``bootstrap=None`` skips the CIs.
+def collection_results(collection: MetricCollection, bootstrap: BootstrapConfig | None = BootstrapConfig(),
+                       gathered=None):
+    """``{prefixed key: {"value", "n", "ci95": [low, high]}}``; ``bootstrap=None`` skips the CIs; ``gathered``
+    as in ``collection_sequence_sums``.
 
     Under DDP every rank must call this (the columns are gathered); every rank gets the same answer.
     """
@@ -54,7 +57,7 @@ def collection_results(collection: MetricCollection, bootstrap: BootstrapConfig 
     if bootstrap is not None:
         # One bootstrap over every spec draws the resamples once (and makes the CIs of different metrics use
         # the same resamples).
-        columns, specs = collection_columns(collection)
+        columns, specs = gathered or collection_columns(collection)
         for key, ci in bootstrap_intervals(columns, specs, bootstrap).items():
             intervals[prefix + key] = ci
     out = {}
