@@ -36,8 +36,9 @@ from redlight.metrics.bootstrap import BootstrapConfig, ratio_intervals
 from redlight.metrics.results import json_safe
 
 WORLD = WorldConfig()
-MAIN_RENDER_DIGEST = "5bb63f86f77f17c6537726547fb507bdaa1c1c5ddce23a945aef59a57414eab5"
-"""sha256 of 464 frames rendered by main's renderer (before it took arbitrary poses), see the test below."""
+MAIN_RENDER_DIGEST = "71362bb6cb6e4d6f8d086fa92f18f2413d144d2215b1f9d17c6490189ab6f7e3"
+"""sha256 of 464 frames of world v4 (stop reaction, amber dilemma rule, vehicles drawn at their rear), see the
+test below: any change to the renderer's bytes must be deliberate."""
 
 
 def same(a: dict, b: dict) -> bool:
@@ -60,22 +61,20 @@ def test_open_loop_renderings_are_byte_identical_to_mains():
     assert digest.hexdigest() == MAIN_RENDER_DIGEST
 
 
-MAIN_WORLD_DIGEST = "19e7bd2e95df176b34ca82d658c42a319ae1e6d05f9148e39ec5ebf28df6624d"
-"""sha256 of 60 sequences' ego and other-vehicle arrays and their cut frames, computed with main's world
-(before the IDM driver became the closed loop's ``LongitudinalController``)."""
+WORLD_V3_TRAJECTORIES = "8106eda7ba76e0eb04a87f04a786f1fc1c32b5fa66c3ca8eed2fc23d8ca039e9"
+"""sha256 of 60 sequences' ego and other-vehicle arrays made by world v3 (main before the stop reaction)."""
 
 
-def test_the_world_is_byte_identical_to_mains_after_sharing_its_driver_with_the_closed_loop():
+def test_world_v4_without_a_stop_reaction_drives_world_v3s_trajectories_bit_for_bit():
+    # The stop reaction is v4's only change to the driving, and it draws from its own generator: with it set
+    # to zero, every sequence is v3's (so v4's differences are the reaction's, nothing else).
     digest = hashlib.sha256()
+    world = WorldConfig(stop_reaction_range_s=(0.0, 0.0))
     for idx in range(60):
-        seq = simulate_sequence(0, idx, WORLD)
+        seq = simulate_sequence(0, idx, world)
         for array in (seq.ego_s, seq.ego_v, seq.ego_a, *seq.others_s):
             digest.update(np.ascontiguousarray(array).tobytes())
-        for _, sample in cut_frames(seq, np.random.default_rng([0, idx, 1]), "x", WORLD):
-            for key in sorted(sample):
-                if key not in ("sample_id", "sequence_id"):
-                    digest.update(np.asarray(sample[key]).tobytes())
-    assert digest.hexdigest() == MAIN_WORLD_DIGEST
+    assert digest.hexdigest() == WORLD_V3_TRAJECTORIES
 
 
 def test_render_view_at_the_logged_pose_is_render_frame_and_an_offset_pose_moves_the_lane():
@@ -96,6 +95,23 @@ def test_render_view_at_the_logged_pose_is_render_frame_and_an_offset_pose_moves
         return int(np.nonzero((row == asphalt).all(axis=1))[0][0])
 
     assert left_edge(left) > left_edge(logged) + 2
+
+
+
+def test_another_vehicle_is_drawn_at_its_rear_not_its_front():
+    from redlight.data.synthetic.render import VEHICLE, _camera, _project
+
+    seq = simulate_sequence(0, 3, WORLD)
+    t = 40
+    origin, heading, _ = seq.road.at(seq.ego_s[t])
+    seq.intersections = []
+    front = float(seq.ego_s[t]) + 4.5 + 15.0  # a bumper gap of 15 m
+    img = render_view(seq, WORLD, t * 0.1, seq.ego_s[t], origin, heading, [front]).transpose(1, 2, 0)
+    rows = np.nonzero((img == VEHICLE).all(axis=-1).any(axis=1))[0]
+    f, cx, cy, *_ = _camera(WORLD.image_height, WORLD.image_width)
+    rear_row = _project(15.0, 0.0, 0.0, f, cx, cy)[1]  # where the rear's ground contact is, 15 m ahead
+    front_row = _project(19.5, 0.0, 0.0, f, cx, cy)[1]
+    assert abs(rows.max() + 1 - rear_row) <= 1.0 and abs(rows.max() + 1 - front_row) > 1.0
 
 
 def test_the_first_observation_is_the_open_loop_sample():
@@ -211,7 +227,7 @@ def light(s_line, green_s=10.0, amber_s=0.0, red_s=10.0, phase_s=0.0, dark=False
 
 
 def trace(s, v, lights, expert_s=None, expert_v=None, others_s=None, others_v=None, a=None, start=0,
-          failure=None):
+          failure=None, collisions=0, expert_others_s=None):
     n = len(s)
     others_s = np.full((0, n), np.nan) if others_s is None else np.asarray(others_s, float)
     others_v = np.zeros_like(others_s) if others_v is None else np.asarray(others_v, float)
@@ -219,7 +235,8 @@ def trace(s, v, lights, expert_s=None, expert_v=None, others_s=None, others_v=No
                       a=np.zeros(n) if a is None else np.asarray(a, float), kappa=np.zeros(n), others_s=others_s,
                       others_v=others_v, expert_s=np.asarray(s if expert_s is None else expert_s, float),
                       expert_v=np.asarray(v if expert_v is None else expert_v, float), start=start, lights=lights,
-                      failure=failure, collided=failure == "collision")
+                      failure=failure, collisions=collisions,
+                      expert_others_s=None if expert_others_s is None else np.asarray(expert_others_s, float))
 
 
 def test_running_a_red_light_at_constant_speed():
@@ -239,13 +256,20 @@ def test_stopping_distance_error_and_green_launch_delay():
     inter = light(50.0, green_s=20.0, red_s=3.0, phase_s=20.0)
     n = 80
     v = np.zeros(n)
+    v[:10] = np.linspace(4.5, 0.5, 10)  # it rolls to a stop at step 10, 2 m before the line
     v[38:] = np.minimum(0.5 * np.arange(1, n - 38 + 1), 10.0)
-    s = 48.0 + np.concatenate([[0.0], np.cumsum(v[:-1] * 0.1)])
+    s = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.1)])
+    s += 48.0 - s[10]
     expert_s = s - 1.0
     m = drive_metrics(trace(s, v, [inter], expert_s=expert_s, expert_v=v))
     assert m["stop_distance_error_m"] == (pytest.approx(1.0), 1)
+    # A scenario that starts at rest: ego and expert share the logged state, so no stop of the policy's is
+    # measured (before, it scored exactly 0 whatever the policy did).
+    rest_start = drive_metrics(trace(s[10:], v[10:], [inter], expert_s=expert_s[10:], expert_v=v[10:], start=10))
+    assert rest_start["stop_distance_error_m"] == (0.0, 0)
     launch, count = m["green_launch_delay_s"]
     first_fast = int(np.nonzero(v[30:] >= 1.0)[0][0])
+    assert m["red_wait_launch_share"] == (1, 1) and m["red_creep_violations"] == (0, 1)
     assert count == 1 and launch == pytest.approx(first_fast * 0.1)
     assert m["red_violation_rate"] == (0, 1)  # it waited at red: a red approach without a violation
 
@@ -269,7 +293,7 @@ def test_time_to_collision_collision_and_route_completion():
     s = 10.0 * 0.1 * np.arange(n)
     lead_front = 4.5 + 10.0 + 5.0 * 0.1 * np.arange(n)  # 10 m ahead, closing at 5 m/s
     m = drive_metrics(trace(s, np.full(n, 10.0), [], others_s=[lead_front], others_v=[np.full(n, 5.0)],
-                            expert_s=np.linspace(0, 99.0, 40), failure="collision"))
+                            expert_s=np.linspace(0, 99.0, 40), collisions=1))
     assert m["min_ttc_s"][0] == pytest.approx((10.0 - 5.0 * 0.1 * (n - 1)) / 5.0) and m["min_ttc_s"][1] == 1.0
     assert m["collision_rate"] == (1, 1.0)
     completion = (s[-1] + 1.0) / (99.0 + 1.0)

@@ -14,7 +14,7 @@ from redlight.data.ego_track import TrackConditioning, condition_track, repair_t
 from redlight.data.quality import as_tensors, noisy_trigger_warnings, trigger_rates
 from redlight.data.scenarionet import convert_directory, convert_scenario, load_scenario
 from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED, validate_sample
-from redlight.data.synthetic.world import WorldConfig, ego_state_vectors, simulate_sequence
+from redlight.data.synthetic.world import WorldConfig, ego_velocity_vectors, simulate_sequence
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "scenarionet-womd"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"{REAL} is not present (real WOMD scenarios)")
@@ -32,7 +32,7 @@ def world_scenario(index, jitter_s=0.0, true_stamps=False, seed=11, dataset="fix
     actual = np.clip(np.arange(steps) + offsets / 0.1, 0, steps - 1)  # fractional step of each capture
     s = np.interp(actual, np.arange(steps), seq.ego_s)
     xy, heading, _ = seq.road.at(s)
-    vel, _ = ego_state_vectors(seq, np.arange(steps))
+    vel = ego_velocity_vectors(seq, np.arange(steps))
     vel = np.stack([np.interp(actual, np.arange(steps), vel[:, k]) for k in range(2)], -1)
     lane, _, _ = seq.road.at(np.arange(0.0, seq.ego_s[-1] + 150.0, 2.0))
     ts = actual * 0.1 if true_stamps else np.arange(steps) * 0.1

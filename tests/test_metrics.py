@@ -263,7 +263,7 @@ def synthetic_columns(n_groups, per_group=5, seed=0):
 def test_bootstrap_ci_contains_point_estimate_and_shrinks_with_n():
     from redlight.metrics.functional.summary import Spec, summarize
 
-    spec = [Spec("m", "value", ("ok",))]
+    spec = [Spec("m", "value", ("ok",), population="all")]
     widths = []
     for n in (20, 80, 320):
         cols = synthetic_columns(n)
@@ -281,7 +281,7 @@ def test_bootstrap_ci_contains_point_estimate_and_shrinks_with_n():
 def test_bootstrap_resamples_sequences_not_frames():
     from redlight.metrics.functional.summary import Spec
 
-    spec = [Spec("m", "value", ("ok",))]
+    spec = [Spec("m", "value", ("ok",), population="all")]
     cols = synthetic_columns(30, per_group=10)
     seq_ci = bootstrap_intervals(cols, spec, BootstrapConfig(seed=0))["m"]
     frames = dict(cols, groups=torch.arange(len(cols["groups"])))  # pretend every frame is independent
@@ -292,7 +292,7 @@ def test_bootstrap_resamples_sequences_not_frames():
 def test_paired_bootstrap_detects_a_real_difference():
     from redlight.metrics.functional.summary import Spec
 
-    spec = [Spec("err", "value", ("ok",))]
+    spec = [Spec("err", "value", ("ok",), population="all")]
     a = synthetic_columns(100)
     b = dict(a, value=a["value"] - 0.2)  # B is 0.2 better on every frame
     out = paired_bootstrap(a, b, spec, BootstrapConfig(seed=0))["err"]
@@ -356,7 +356,7 @@ def test_paired_ties_have_no_better_side():
     from redlight.metrics.functional.summary import Spec
 
     cols = synthetic_columns(40)
-    specs = [Spec("same", "value", ("ok",)), Spec("better", "value", ("ok",))]
+    specs = [Spec("same", "value", ("ok",), population="all"), Spec("better", "value", ("ok",), population="all")]
     b = dict(cols)
     result = paired_bootstrap(cols, {**b, "value": cols["value"]}, specs[:1], BootstrapConfig(resamples=200))
     assert result["same"]["delta"] == 0.0 and math.isnan(result["same"]["p_b_better"])  # on main: p = 0

@@ -44,6 +44,8 @@ class Drive:
         self.keep_frames = keep_frames  # keep every rendered frame (the report's strip); else evict_frames drops
         self.peak_frames = 0  # the most frames held at once (memory per scenario: this x 3 x H x W bytes)
         self.failure: str | None = None
+        self.collisions = 0  # collision onsets; a collision does not end the drive
+        self.colliding = False
         self.last_step = start_step  # the last step with a recorded state
         self._init_others(steps)
 
@@ -78,8 +80,9 @@ class Drive:
                     self.others_v[j, span] = speed
 
     def step_others(self, t: int) -> None:
-        """Advance the other vehicles from step t to t + 1. An IDM vehicle follows whatever is ahead of it in
-        its lane: the other vehicles and the ego (so it reacts to the ego where the ego gets in front)."""
+        """Advance the other vehicles from step t to t + 1. An IDM vehicle follows the ego where the ego is
+        ahead of it in its lane, and no other vehicle: in the log it follows none (a lead that followed the
+        cut-in car here diverged from its log in 5 of 2,000 sequences with the ego replaying the log)."""
         for j, spec in enumerate(self.seq.agents):
             s, v = self.others_s[j, t], self.others_v[j, t]
             if spec.kind == "cut_in":
@@ -91,8 +94,7 @@ class Drive:
                 elif not math.isnan(s):
                     self.others_s[j, t + 1], self.others_v[j, t + 1] = s + v * DT, v
                 continue
-            ahead = [(self.others_s[k, t] - s - VEHICLE_LENGTH_M, self.others_v[k, t])
-                     for k in range(len(self.seq.agents)) if k != j and not math.isnan(self.others_s[k, t])]
+            ahead = []
             if abs(self.offset[t]) < 2.0:  # the ego is in this lane
                 ahead.append((self.s[t] - s - VEHICLE_LENGTH_M, self.v[t]))
             a = self.controllers[j].accel(t, s, v, ahead)

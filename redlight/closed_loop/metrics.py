@@ -12,18 +12,27 @@ ego's front projected on its lane, lights are non-dark intersections):
   reaches is not an approach.
 - ``red_violations_per_100km``: the same per 100 km driven.
 - ``amber_crossings``: crossings during amber per scenario (not an infraction; reported for context).
+- ``red_creep_violations``: crossings on red after coming to rest before that line, per red wait (a light
+  at which the ego waited at rest at red or amber): a stall at the line that then creeps over it.
+- ``red_wait_launch_share``: of the red waits whose light turned green before the scenario ended, the share
+  the ego left by launching on green (reaching ``launch_speed`` during green); the rest crept over on red or
+  stalled. Read it beside ``red_violation_rate``: a policy that never moves scores no violation and no launch.
 - ``stop_distance_error_m``: |where the ego came to rest before a red line - where the expert did at the
-  same line|, over the lines where both stopped (m).
+  same line|, over the lines where both came to rest after moving (a scenario that starts at rest shares the
+  logged state and would score 0 whatever the policy did) (m).
 - ``green_launch_delay_s``: when the ego waits first in line at a red and the light turns green, the time
   until it reaches ``launch_speed`` (s); ``green_launch_stalled``: the share of those launches that never
-  happen before the scenario ends. ``expert_green_launch_delay_s``: the same for the log's expert.
+  happen before the scenario ends. ``expert_green_launch_delay_s``: the same for the log's expert, first in
+  line among the logged vehicles (the same population rule as the ego's).
 - ``false_stop_rate_at_green``: stops (at rest at least ``false_stop_min_s``) with the nearest light ahead
   within ``approach_m`` green for at least ``false_stop_grace_s`` and no vehicle within ``clear_ahead_m``,
-  per green approach (a light that is green while the ego is at most ``approach_m`` before its line).
+  per green approach (a light that is green while the ego is at most ``approach_m`` before its line): the
+  share of green approaches with at least one such stop, so it never exceeds 1.
 - ``false_stops``: stops without a reason (no red, amber or freshly green light within ``approach_m``, no
   vehicle within ``clear_ahead_m``) per scenario, at lights or not.
-- ``collision_rate``: scenarios that end in a collision with a vehicle (bumper overlap along the lane with
-  centres closer than ``collision_lateral_m`` sideways).
+- ``collision_rate``: scenarios with at least one collision with a vehicle (bumper overlap along the lane
+  with centres closer than ``collision_lateral_m`` sideways). A collision does not end the drive (as on the
+  CARLA leaderboard): it costs the score its penalty, once per collision (the start of each overlap).
 - ``min_ttc_s``: per scenario with a vehicle ahead, the least time-to-collision gap / closing speed (capped
   at ``ttc_cap_s``), averaged.
 - ``route_completion``: (ego's progress + 1 m) / (expert's progress over the whole scenario + 1 m), capped
@@ -34,7 +43,7 @@ ego's front projected on its lane, lights are non-dark intersections):
 - ``failure_rate``: scenarios ended early by leaving the road or an invalid (non-finite) plan.
 - ``driving_score``: CARLA-style, route completion x red_light_penalty^violations x collision_penalty^collisions;
   leaving the road or an invalid plan ends the route (its completion stops there), as route deviation does in
-  CARLA.
+  CARLA; a collision does not.
 """
 
 from __future__ import annotations
@@ -54,7 +63,8 @@ from redlight.metrics.bootstrap import BootstrapConfig, ratio_intervals
 
 METRICS: tuple[tuple[str, bool], ...] = (
     ("driving_score", True), ("route_completion", True), ("progress_ratio", True),
-    ("red_violation_rate", False), ("red_violations_per_100km", False), ("amber_crossings", False),
+    ("red_violation_rate", False), ("red_violations_per_100km", False), ("red_creep_violations", False),
+    ("red_wait_launch_share", True), ("amber_crossings", False),
     ("stop_distance_error_m", False), ("green_launch_delay_s", False), ("green_launch_stalled", False),
     ("expert_green_launch_delay_s", False), ("false_stop_rate_at_green", False), ("false_stops", False),
     ("collision_rate", False), ("min_ttc_s", True), ("lane_deviation_m", False), ("lane_deviation_max_m", False),
@@ -70,7 +80,8 @@ class DriveTrace:
 
     ``s`` (m) and ``offset`` (m) locate the ego on its lane, ``v`` (m/s), ``a`` (m/s², the command held over
     each step), ``kappa`` (1/m); ``others_s``/``others_v`` (A, T) NaN where absent. ``expert_s``/``expert_v``
-    are the log over the full planned horizon ``start..end_step``.
+    are the log over the full planned horizon ``start..end_step``, ``expert_others_s`` (A, T_expert) the
+    logged other vehicles over it (NaN where absent; None: none). ``collisions``: collision onsets.
     """
 
     s: np.ndarray
@@ -85,7 +96,8 @@ class DriveTrace:
     start: int
     lights: list  # the sequence's Intersection objects
     failure: str | None
-    collided: bool
+    collisions: int = 0
+    expert_others_s: np.ndarray | None = None
 
 
 def _phases(inter, steps: np.ndarray) -> np.ndarray:
@@ -100,22 +112,29 @@ def _green_for(inter, t: int) -> float:
     return into if into < inter.green_s else 0.0
 
 
-def _clear_ahead(trace: DriveTrace, k: int, cfg: ClosedLoopMetricConfig) -> bool:
-    rears = trace.others_s[:, k] - VEHICLE_LENGTH_M - trace.s[k]
+def _clear_ahead(others_s: np.ndarray, s_k: float, k: int, cfg: ClosedLoopMetricConfig) -> bool:
+    """No vehicle's rear within ``clear_ahead_m`` ahead of a front at ``s_k`` at step k (others (A, T))."""
+    rears = others_s[:, k] - VEHICLE_LENGTH_M - s_k
     rears = rears[~np.isnan(rears)]
     return not np.any((rears > -VEHICLE_LENGTH_M) & (rears < cfg.clear_ahead_m))
 
 
-def _rest_before(s: np.ndarray, v: np.ndarray, phases: np.ndarray, line: float, cfg) -> int | None:
-    """First index at rest before ``line`` within ``approach_m`` during red or amber, or None."""
+def _rest_before(s: np.ndarray, v: np.ndarray, phases: np.ndarray, line: float, cfg,
+                 after_moving: bool = False) -> int | None:
+    """First index at rest before ``line`` within ``approach_m`` during red or amber, or None; with
+    ``after_moving``, only a rest that follows a step at or above ``stop_speed`` (a stop the driver made)."""
     to_line = line - s
-    hit = np.nonzero((v < cfg.stop_speed) & (to_line >= 0) & (to_line <= cfg.approach_m)
-                     & ((phases == PHASE_RED) | (phases == PHASE_AMBER)))[0]
+    hit = ((v < cfg.stop_speed) & (to_line >= 0) & (to_line <= cfg.approach_m)
+           & ((phases == PHASE_RED) | (phases == PHASE_AMBER)))
+    if after_moving:
+        hit &= np.concatenate([[False], np.maximum.accumulate(v >= cfg.stop_speed)[:-1]])
+    hit = np.nonzero(hit)[0]
     return int(hit[0]) if len(hit) else None
 
 
-def _launch_delays(s, v, steps, inter, trace, cfg, check_clear: bool) -> tuple[list[float], int]:
-    """Delays (s) from green to ``launch_speed`` of the waits at this light, and how many never launched."""
+def _launch_delays(s, v, steps, inter, others_s, cfg) -> tuple[list[float], int]:
+    """Delays (s) from green to ``launch_speed`` of the first-in-line waits at this light (nothing of
+    ``others_s`` (A, T) within ``clear_ahead_m``), and how many never launched."""
     phases = _phases(inter, steps)
     to_line = inter.s_line - s
     delays, stalled = [], 0
@@ -123,7 +142,7 @@ def _launch_delays(s, v, steps, inter, trace, cfg, check_clear: bool) -> tuple[l
         if phases[k] != PHASE_GREEN or phases[k - 1] == PHASE_GREEN:
             continue
         waiting = v[k] < cfg.stop_speed and 0.0 <= to_line[k] <= cfg.clear_ahead_m
-        if not waiting or (check_clear and not _clear_ahead(trace, k, cfg)):
+        if not waiting or not _clear_ahead(others_s, s[k], k, cfg):
             continue
         moved = np.nonzero(v[k:] >= cfg.launch_speed)[0]
         if len(moved):
@@ -139,38 +158,54 @@ def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMet
     s, v, a, n = trace.s, trace.v, trace.a, len(trace.s)
     steps = trace.start + np.arange(n)
     exp_steps = trace.start + np.arange(len(trace.expert_s))
-    violations = amber = red_approaches = green_approaches = at_green = 0
+    violations = amber = red_approaches = creeps = red_waits = waits_decided = waits_launched = 0
     stop_errors, launch, stalled, expert_launch = [], [], 0, []
-    for inter in trace.lights:
+    green_approached: set[int] = set()
+    expert_others = (np.full((0, len(trace.expert_s)), np.nan) if trace.expert_others_s is None
+                     else trace.expert_others_s)
+    for index, inter in enumerate(trace.lights):
         if inter.dark:
             continue
         phases = _phases(inter, steps)
         to_line = inter.s_line - s
         near = (to_line >= 0) & (to_line <= cfg.approach_m)
         if np.any(near & (phases == PHASE_GREEN)):
-            green_approaches += 1
+            green_approached.add(index)
         crossed = np.nonzero((s[:-1] < inter.s_line) & (s[1:] >= inter.s_line))[0]
-        ran = amber_here = 0
+        ego_rest = _rest_before(s, v, phases, inter.s_line, cfg)
+        ran = amber_here = crept = 0
         for k in crossed:
             ran += int(phases[k + 1] == PHASE_RED)
             amber_here += int(phases[k + 1] == PHASE_AMBER)
-        ego_rest = _rest_before(s, v, phases, inter.s_line, cfg)
+            crept += int(phases[k + 1] == PHASE_RED and ego_rest is not None and ego_rest <= k)
         # A red approach: the light was red when the ego reached the line, or the ego waited before it at red
         # or amber. Lights the scenario ends before the ego reaches are not counted.
         red_approaches += int(ran > 0 or ego_rest is not None)
         violations += ran
         amber += amber_here
-        exp_rest = _rest_before(trace.expert_s, trace.expert_v, _phases(inter, exp_steps), inter.s_line, cfg)
-        if ego_rest is not None and exp_rest is not None:
-            stop_errors.append(abs((inter.s_line - s[ego_rest]) - (inter.s_line - trace.expert_s[exp_rest])))
-        delays, stuck = _launch_delays(s, v, steps, inter, trace, cfg, check_clear=True)
+        if ego_rest is not None:
+            red_waits += 1
+            creeps += crept
+            green_after = np.nonzero(phases[ego_rest:] == PHASE_GREEN)[0]
+            if len(green_after):  # the wait had its chance to end in a launch
+                waits_decided += 1
+                g = ego_rest + int(green_after[0])
+                first_cross = next((int(k) for k in crossed if k >= ego_rest), n)
+                waits_launched += int(first_cross >= g and np.any((v[g:] >= cfg.launch_speed)
+                                                                  & (phases[g:] == PHASE_GREEN)))
+        ego_stop = _rest_before(s, v, phases, inter.s_line, cfg, after_moving=True)
+        exp_stop = _rest_before(trace.expert_s, trace.expert_v, _phases(inter, exp_steps), inter.s_line, cfg,
+                                after_moving=True)
+        if ego_stop is not None and exp_stop is not None:
+            stop_errors.append(abs((inter.s_line - s[ego_stop]) - (inter.s_line - trace.expert_s[exp_stop])))
+        delays, stuck = _launch_delays(s, v, steps, inter, trace.others_s, cfg)
         launch += delays
         stalled += stuck
-        expert_launch += _launch_delays(trace.expert_s, trace.expert_v, exp_steps, inter, trace, cfg,
-                                        check_clear=False)[0]
+        expert_launch += _launch_delays(trace.expert_s, trace.expert_v, exp_steps, inter, expert_others, cfg)[0]
 
     # Stops: maximal runs at rest of at least false_stop_min_s, classified by their first step.
     false_stops = 0
+    stopped_at_green: set[int] = set()  # lights with a false stop at green (one per approach at most)
     rest = v < cfg.stop_speed
     k = 0
     min_len = int(round(cfg.false_stop_min_s / DT))
@@ -181,26 +216,27 @@ def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMet
         j = k
         while j < n and rest[j]:
             j += 1
-        if j - k >= min_len and _clear_ahead(trace, k, cfg):
-            reason, green_light = False, False
-            for inter in trace.lights:
+        if j - k >= min_len and _clear_ahead(trace.others_s, s[k], k, cfg):
+            reason, green_light = False, None
+            for index, inter in enumerate(trace.lights):
                 d = inter.s_line - s[k]
                 if inter.dark or not -0.5 <= d <= cfg.approach_m:
                     continue
-                green_light = _green_for(inter, int(steps[k])) >= cfg.false_stop_grace_s
-                reason = not green_light
+                green_light = index if _green_for(inter, int(steps[k])) >= cfg.false_stop_grace_s else None
+                reason = green_light is None
                 break
             if not reason:
                 false_stops += 1
-                at_green += int(green_light)
+                if green_light is not None:
+                    stopped_at_green.add(green_light)
         k = j
 
     driven_km = float(np.abs(np.diff(s)).sum()) / 1000.0 if n > 1 else 0.0
     progress = float(s[-1] - s[0])
     expert_progress = float(trace.expert_s[-1] - trace.expert_s[0])
     completion = min(1.0, max(0.0, (progress + 1.0) / (expert_progress + 1.0)))
-    collided = int(trace.collided)
-    score = completion * cfg.red_light_penalty ** violations * cfg.collision_penalty ** collided
+    collided = int(trace.collisions > 0)
+    score = completion * cfg.red_light_penalty ** violations * cfg.collision_penalty ** trace.collisions
 
     ttc = cfg.ttc_cap_s
     has_lead = False
@@ -221,12 +257,14 @@ def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMet
         "progress_ratio": (progress, expert_progress),
         "red_violation_rate": (violations, red_approaches),
         "red_violations_per_100km": (violations, driven_km / 100.0),
+        "red_creep_violations": (creeps, red_waits),
+        "red_wait_launch_share": (waits_launched, waits_decided),
         "amber_crossings": (amber, 1.0),
         "stop_distance_error_m": (float(np.sum(stop_errors)), len(stop_errors)),
         "green_launch_delay_s": (float(np.sum(launch)), len(launch)),
         "green_launch_stalled": (stalled, len(launch) + stalled),
         "expert_green_launch_delay_s": (float(np.sum(expert_launch)), len(expert_launch)),
-        "false_stop_rate_at_green": (at_green, green_approaches),
+        "false_stop_rate_at_green": (len(stopped_at_green & green_approached), len(green_approached)),
         "false_stops": (false_stops, 1.0),
         "collision_rate": (collided, 1.0),
         "min_ttc_s": (ttc if has_lead else 0.0, float(has_lead)),
@@ -238,9 +276,10 @@ def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMet
         "failure_rate": (failed, 1.0),
     }
     out["events"] = {"red_light_violations": violations, "red_approaches": red_approaches,
-                     "green_approaches": green_approaches, "amber_crossings": amber, "false_stops": false_stops,
-                     "collision": bool(collided), "failure": trace.failure, "progress_m": progress,
-                     "expert_progress_m": expert_progress, "driven_km": driven_km}
+                     "red_creep_violations": creeps, "red_waits": red_waits,
+                     "green_approaches": len(green_approached), "amber_crossings": amber, "false_stops": false_stops,
+                     "collision": bool(collided), "collisions": int(trace.collisions), "failure": trace.failure,
+                     "progress_m": progress, "expert_progress_m": expert_progress, "driven_km": driven_km}
     return out
 
 

@@ -1,12 +1,12 @@
 """What the policy receives in closed loop: the contract's model inputs, built from the ego's driven state.
 
-For a drive at step t (``Drive``): ``ego_history`` is its driven velocity and acceleration over the last
-1.6 s in its current frame (logged before the start, so the first observation equals the open-loop sample
-of that step); ``route`` and ``goal`` run along the road from where it projects, expressed in its actual
-pose (so a lateral offset or heading error shows); ``images`` are the 5 frames rendered from the poses it
-actually drove through; perception (``tl_state``, stop line) is computed at its actual pose, for the oracle
-bound and for the records. The batch also carries ``closed_loop``: the step, the drives' world poses and
-scenarios, for privileged reference policies (the expert replay).
+For a drive at step t (``Drive``): ``ego_history`` is its driven velocity and backward-difference
+acceleration over the last 1.6 s in its current frame (logged before the start, so the first observation
+equals the open-loop sample of that step); ``route`` and ``goal`` run along the road from where it
+projects, expressed in its actual pose (so a lateral offset or heading error shows); ``images`` are the 5
+frames rendered from the poses it actually drove through; perception (``tl_state``, stop line) is computed
+at its actual pose, for the oracle bound and for the records. The batch also carries ``closed_loop``: the
+step, the drives' world poses and scenarios, for privileged reference policies (the expert replay).
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import numpy as np
 import torch
 
 from redlight.closed_loop.drive import Drive
-from redlight.data.schema import HISTORY_STEPS, IMAGE_FRAMES, ROUTE_POINTS, ROUTE_SPACING_M
-from redlight.data.synthetic.world import IMAGE_STRIDE, _rotate_to_ego, _to_ego, perceive_at
+from redlight.data.history import STATES_NEEDED, history_from_speeds
+from redlight.data.schema import IMAGE_FRAMES, ROUTE_POINTS, ROUTE_SPACING_M
+from redlight.data.synthetic.world import IMAGE_STRIDE, _to_ego, perceive_at
 from redlight.data.targets import perception_targets
 from redlight.kinematics import DT
 
@@ -25,15 +26,11 @@ PERCEPTION_FIELDS = ("tl_state", "tl_any_raw", "tl_ego_relevant_raw", "stop_line
 
 
 def ego_history(drive: Drive, t: int) -> np.ndarray:
-    """(16, 4) [vx, vy, ax, ay] of the driven history in the ego frame at step t (m/s, m/s²)."""
-    k = np.arange(t - HISTORY_STEPS + 1, t + 1)
-    heading, v, a, kappa = drive.heading[k], drive.v[k], drive.a[k], drive.kappa[k]
-    tangent = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
-    vel = tangent * v[:, None]
-    acc = tangent * a[:, None] + normal * (v * v * kappa)[:, None]
-    now = float(drive.heading[t])
-    return np.concatenate([_rotate_to_ego(vel, now), _rotate_to_ego(acc, now)], axis=1)
+    """(16, 4) [vx, vy, ax, ay] of the driven history in the ego frame at step t (m/s, m/s²), measured from
+    the driven speeds and headings at steps t - 16 .. t (``redlight.data.history``, the world's definition):
+    never the command the policy holds at t."""
+    k = np.arange(t - STATES_NEEDED + 1, t + 1)
+    return history_from_speeds(drive.v[k], drive.heading[k])
 
 
 def route_and_goal(drive: Drive, t: int) -> tuple[np.ndarray, np.ndarray]:

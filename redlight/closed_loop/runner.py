@@ -3,8 +3,8 @@ observations from the driven poses, the tracker following its plans in between, 
 
 Deterministic: the world, the other vehicles and the tracker have no randomness (perception noise, when
 asked for, is seeded by scenario and step), so a deterministic policy gives the same bytes on every run.
-A plan with NaN or inf, a drive off the road or a collision ends that scenario with the failure recorded;
-the run itself never stops for them.
+A plan with NaN or inf or a drive off the road ends that scenario with the failure recorded; a collision is
+counted and the drive goes on (CARLA's leaderboard); the run itself never stops for them.
 """
 
 from __future__ import annotations
@@ -100,6 +100,13 @@ def _plan_array(out, rows: int) -> tuple[np.ndarray, np.ndarray | None]:
     return plan, p_red
 
 
+def logged_others(seq, lo: int, hi: int) -> np.ndarray:
+    """(A, hi - lo) arc lengths (m) of the logged other vehicles over steps lo..hi - 1, NaN where absent."""
+    if not seq.others_s:
+        return np.full((0, hi - lo), np.nan)
+    return np.stack([np.where(valid[lo:hi], s[lo:hi], np.nan) for s, valid in zip(seq.others_s, seq.others_valid)])
+
+
 def _collided(drive: Drive, t: int, lateral_limit: float) -> bool:
     s, off = drive.s[t], drive.offset[t]
     for other in drive.others_s[:, t]:
@@ -171,9 +178,12 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
             drive.step_others(t)
             if abs(drive.offset[t + 1]) > cfg.metrics.off_road_m:
                 drive.finish(t + 1, "off_road")
-            elif _collided(drive, t + 1, cfg.metrics.collision_lateral_m):
-                drive.finish(t + 1, "collision")
-            elif drive.s[t + 1] > len(drive.seq.road.kappa) * drive.seq.road.ds - 30.0:
+            else:
+                # A collision does not end the drive (CARLA's leaderboard): each onset costs its penalty.
+                hit = _collided(drive, t + 1, cfg.metrics.collision_lateral_m)
+                drive.collisions += int(hit and not drive.colliding)
+                drive.colliding = hit
+            if drive.failure is None and drive.s[t + 1] > len(drive.seq.road.kappa) * drive.seq.road.ds - 30.0:
                 drive.finish(t + 1, "end_of_road")
     rows, traces, frames = [], {}, {}
     for drive in drives:
@@ -186,12 +196,13 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
 def _score(drive: Drive, cfg: ClosedLoopConfig, p_red: list, traces: dict) -> dict:
     seq, lo, hi = drive.seq, drive.start, drive.last_step
     span = slice(lo, hi + 1)
+    expert_hi = (cfg.end_step or len(seq.ego_s) - 1) + 1
     trace = DriveTrace(
         s=drive.s[span], offset=drive.offset[span], v=drive.v[span], a=drive.a[span], kappa=drive.kappa[span],
         others_s=drive.others_s[:, span], others_v=drive.others_v[:, span],
-        expert_s=seq.ego_s[lo : (cfg.end_step or len(seq.ego_s) - 1) + 1],
-        expert_v=seq.ego_v[lo : (cfg.end_step or len(seq.ego_s) - 1) + 1],
-        start=lo, lights=seq.intersections, failure=drive.failure, collided=drive.failure == "collision",
+        expert_s=seq.ego_s[lo:expert_hi], expert_v=seq.ego_v[lo:expert_hi],
+        start=lo, lights=seq.intersections, failure=drive.failure, collisions=drive.collisions,
+        expert_others_s=logged_others(seq, lo, expert_hi),
     )
     metrics = drive_metrics(trace, cfg.metrics)
     sid = drive.scenario.scenario_id
@@ -215,7 +226,7 @@ def logged_red_approaches(scenario: Scenario, cfg: ClosedLoopConfig) -> int:
     trace = DriveTrace(s=seq.ego_s[lo:hi], offset=np.zeros(n), v=seq.ego_v[lo:hi], a=seq.ego_a[lo:hi],
                        kappa=np.zeros(n), others_s=np.zeros((0, n)), others_v=np.zeros((0, n)),
                        expert_s=seq.ego_s[lo:hi], expert_v=seq.ego_v[lo:hi], start=lo, lights=seq.intersections,
-                       failure=None, collided=False)
+                       failure=None, expert_others_s=logged_others(seq, lo, hi))
     return int(drive_metrics(trace, cfg.metrics)["events"]["red_approaches"])
 
 

@@ -12,8 +12,9 @@ Per ego frame (t0 every ``frame_stride`` steps with a full 1.6 s history):
 - The ego track is first conditioned (``redlight.data.ego_track``): timestamps to an exact 0.1 s grid (a
   step stamped at or before its predecessor is dropped and counted), and under ``--smooth auto`` an RTS
   smoother for a track that fails the plausibility rule. Clean tracks pass through untouched.
-- ``ego_history``: logged velocity (the smoother's for a smoothed track) in the t0 ego frame, acceleration
-  by backward finite differences.
+- ``ego_history``: ``redlight.data.history.measured_history`` of the logged velocity (the smoother's for a
+  smoothed track) and heading: velocity in the t0 ego frame, acceleration by backward differences of speed
+  and heading (the definition the world and the closed loop share).
 - ``future_delta``/``future_mask``: from logged positions and valid flags (a valid prefix).
 - ``route``: the lane-graph path from the ego's lane at t0, 20 points 5 m apart. At a fork it takes the exit
   lane the logged trajectory enters (what a navigation route knows), and it always runs the full 95 m,
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track
+from redlight.data.history import STATES_NEEDED, measured_history
 from redlight.data.schema import (
     FUTURE_STEPS,
     HISTORY_STEPS,
@@ -313,9 +315,8 @@ def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int 
         if not valid[hist].all() or not valid[t0 + 1] or not valid[t0 - HISTORY_STEPS]:
             continue
         origin, h0 = pos[t0], float(heading[t0])
-        rot = lambda v, h0=h0: _to_ego(v, np.zeros(2), h0)  # noqa: E731
-        v_hist = rot(vel[hist])
-        a_hist = (v_hist - rot(vel[hist - 1])) / DT
+        measured = np.arange(t0 - STATES_NEEDED + 1, t0 + 1)
+        ego_history = measured_history(vel[measured], heading[measured])
         fut = np.arange(t0, min(t0 + FUTURE_STEPS, steps - 1) + 1)
         ok = np.cumprod(valid[fut]).astype(bool)
         pts = _to_ego(pos[fut], origin, h0)
@@ -356,7 +357,7 @@ def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int 
                 lines.append(RoadLine(seg, "solid"))
         visible = [o for o in observations if not o.ego_relevant or o.distance >= -2.0]
         samples.append(make_sample(
-            f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=np.concatenate([v_hist, a_hist], axis=1),
+            f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=ego_history,
             future_delta=future_delta, future_mask=future_mask, route=route[:ROUTE_POINTS], goal=route[ROUTE_POINTS],
             **perception_targets(visible, lines, targets),
         ))

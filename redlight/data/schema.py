@@ -13,7 +13,9 @@ import torch
 
 from redlight.errors import ConfigError, ConfigKeyError, RedlightError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: ``ego_history`` is measured from the past only (``redlight.data.history``; before, the synthetic world's
+last row carried the expert's next command), and ``decision_frame`` marks extra val/test frames."""
 HISTORY_STEPS = 16
 FUTURE_STEPS = 50
 IMAGE_FRAMES = 5
@@ -44,7 +46,9 @@ FIELDS: tuple[Field, ...] = (
           "counterfactual probe: the same frames re-rendered with the ego-relevant light's colour swapped "
           "(red or amber <-> green); synthetic val/test frames with a resolved light only", optional=True),
     Field("ego_history", (HISTORY_STEPS, 4), np.dtype(np.float32), "m/s, m/s²",
-          "[vx, vy, ax, ay] in the t0 ego frame over the last 1.6 s; the last row is t0"),
+          "[vx, vy, ax, ay] in the t0 ego frame over the last 1.6 s; the last row is t0. Measured from the past "
+          "only: velocity at each step, acceleration by backward differences of speed (along the heading) and "
+          "heading (speed x yaw rate, across it) over the step before (redlight.data.history)"),
     Field("future_delta", (FUTURE_STEPS, 2), np.dtype(np.float32), "m", "per-step displacement of the expert future"),
     Field("future_mask", (FUTURE_STEPS,), np.dtype(np.bool_), "-", "valid future steps: a prefix, no holes"),
     Field("v0", (), np.dtype(np.float32), "m/s", "current speed"),
@@ -57,6 +61,9 @@ FIELDS: tuple[Field, ...] = (
           "nearest solid transverse line in the ego corridor: lateral offset <= 6 m, within 30 deg of perpendicular"),
     Field("stop_line_rho", (), np.dtype(np.float32), "m", "signed x where the stop line meets y = 0"),
     Field("stop_line_sincos", (2,), np.dtype(np.float32), "-", "(sin phi, cos phi) of the line's forward normal"),
+    Field("decision_frame", (), np.dtype(np.bool_), "-",
+          "an extra frame sampled at a decision point (synthetic val/test, world v4): only the decision slices "
+          "count it, so the overall metrics keep the evenly spread frames as their population"),
 )
 FIELDS_BY_NAME = {f.name: f for f in FIELDS}
 ARRAY_FIELDS = tuple(f.name for f in FIELDS)
@@ -124,7 +131,7 @@ def validate_sample(sample: dict) -> dict:
 def make_sample(sample_id: str, sequence_id: str, **fields) -> dict:
     """A contract sample from arrays of any float/int/bool type: each field is cast to its contract dtype,
     and ``v0`` is set to the exact float32 norm of the last ``ego_history`` velocity. Every data source (the
-    synthetic world, the ScenarioNet adapter) builds its samples here."""
+    synthetic world, the ScenarioNet adapter) builds its samples here. ``decision_frame`` defaults to False."""
     unknown = set(fields) - set(FIELDS_BY_NAME)
     if unknown:
         raise ConfigKeyError(f"sample {sample_id!r}: fields {sorted(unknown)} are not in the contract")
@@ -132,6 +139,7 @@ def make_sample(sample_id: str, sequence_id: str, **fields) -> dict:
     for name, value in fields.items():
         sample[name] = np.asarray(value, dtype=FIELDS_BY_NAME[name].dtype)
     sample["v0"] = np.float32(np.linalg.norm(sample["ego_history"][-1, :2]))
+    sample.setdefault("decision_frame", np.bool_(False))
     return sample
 
 

@@ -133,8 +133,14 @@ def read_manifest(root: Path) -> dict:
         raise DatasetError(f"{path}: corrupt manifest ({err})") from err
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
-        raise DatasetError(f"{path}: schema version {version}, this redlight reads version {SCHEMA_VERSION}; "
-                           "regenerate or convert the dataset")
+        generator = manifest.get("generator") or {}
+        made_by = (f"made by world version {generator['world_version']} (schema {version})"
+                   if "world_version" in generator else f"schema version {version}")
+        why = (" Before schema 2 the last ego_history row of a synthetic frame carried the expert's next "
+               "command; the sample contract now measures the history from the past only, and datasets of the "
+               "two definitions must not be mixed." if isinstance(version, int) and version < 2 else "")
+        raise DatasetError(f"{path}: {made_by}; this redlight reads schema version {SCHEMA_VERSION}.{why} "
+                           "Regenerate (synthetic) or convert (real logs) the dataset")
     return manifest
 
 

@@ -13,7 +13,7 @@ from redlight.data.shards import SplitData, read_manifest
 from redlight.data.targets import capped_stop_line
 from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.coverage import coverage
-from redlight.metrics.functional.rules import rule_columns
+from redlight.metrics.functional.rules import rule_columns, rule_compliance
 from redlight.reweighting import trigger_masks
 
 
@@ -27,8 +27,23 @@ def split_batch(data: SplitData) -> dict:
     return batch
 
 
+def _rows(batch: dict, keep: torch.Tensor) -> dict:
+    index = torch.nonzero(keep).flatten()
+    return {k: v[index] if isinstance(v, torch.Tensor) else [v[i] for i in index.tolist()] for k, v in batch.items()}
+
+
 def split_statistics(batch: dict, cfg: MetricConfig = MetricConfig()) -> dict:
-    """Table 1 columns, target figures and coverage for one split (fractions in [0, 1])."""
+    """Table 1 columns, target figures and coverage for one split (fractions in [0, 1]), over the evenly
+    spread frames; ``decision_frames`` counts the extra decision frames, and ``decision_slices`` the frames
+    of each decision slice with them (what the decision metrics' n will be)."""
+    everything = batch
+    flags = batch.get("decision_frame")
+    if flags is not None and bool(flags.any()):
+        batch = _rows(batch, ~flags.bool())
+    slices = rule_compliance(everything["future_delta"], everything, cfg)
+    decision = {name: int(slices[f"{key}/n"]) for name, key in (
+        ("red_decision", "rule/decision/red_overshoot"), ("green_launch", "rule/decision/green_false_stop"),
+        ("red_wait", "rule/red_wait_creep"))}
     n = len(batch["sample_id"])
     frac = lambda mask: float(mask.float().mean()) if n else float("nan")  # noqa: E731
     capped = capped_stop_line(batch["stop_line_present"], batch["stop_line_rho"], cfg.targets)
@@ -37,6 +52,8 @@ def split_statistics(batch: dict, cfg: MetricConfig = MetricConfig()) -> dict:
     return {
         "sequences": len(set(batch["sequence_id"])),
         "frames": n,
+        "decision_frames": len(everything["sample_id"]) - n,
+        "decision_slices": decision,
         "any_tl_raw": frac(batch["tl_any_raw"]),
         "ego_relevant_tl_raw": frac(batch["tl_ego_relevant_raw"]),
         "resolved_tl": frac(batch["tl_state"] != 0),
@@ -103,6 +120,14 @@ def format_statistics(stats: dict) -> str:
     lines += ["", "Target figures", "| figure | " + " | ".join(splits) + " |", "|---" * (len(splits) + 1) + "|"]
     for key, label in TARGETS.items():
         lines.append(f"| {label} | " + " | ".join(f"{100 * stats[s][key]:.2f}%" for s in splits) + " |")
+    if any(stats[s].get("decision_frames") for s in splits):
+        lines += ["", "Decision slices (frames, with the extra decision frames that only these slices count; "
+                  "Table 1 and the targets leave those out)",
+                  "| split | decision frames | red decision | green launch | red wait |", "|---|---|---|---|---|"]
+        for s in splits:
+            d = stats[s]["decision_slices"]
+            lines.append(f"| {s} | {stats[s]['decision_frames']} | {d['red_decision']} | {d['green_launch']} | "
+                         f"{d['red_wait']} |")
     if any("lamp_visibility" in stats[s] for s in splits):
         lines += ["", "Signal visibility: frames with a resolved ego-relevant light within 60 m whose signal head is "
                   "in the newest camera frame (target >= 99%)", "| split | eligible frames | in view |",

@@ -22,6 +22,8 @@ from redlight.report import figures
 ROWS = [("driving score (CARLA-style)", "driving_score"), ("route completion", "route_completion"),
         ("red-light violations / red approach", "red_violation_rate"),
         ("red-light violations / 100 km", "red_violations_per_100km"),
+        ("  of them creeps: crossed on red after resting before the line / red wait", "red_creep_violations"),
+        ("red waits that ended in a launch on green (not a creep or stall)", "red_wait_launch_share"),
         ("amber crossings / scenario", "amber_crossings"),
         ("stopping-distance error at red (m)", "stop_distance_error_m"),
         ("green-launch delay (s)", "green_launch_delay_s"), ("  expert's green-launch delay (s)",
@@ -35,6 +37,7 @@ ROWS = [("driving score (CARLA-style)", "driving_score"), ("route completion", "
         ("max lateral acceleration (m/s²)", "max_lateral_accel"),
         ("ended early (off road or invalid plan)", "failure_rate")]
 SEED_ROWS = [("driving score", "driving_score"), ("red violations / red approach", "red_violation_rate"),
+             ("creeps / red wait", "red_creep_violations"), ("red waits ending in a launch", "red_wait_launch_share"),
              ("false stops at green", "false_stop_rate_at_green"), ("collisions / scenario", "collision_rate"),
              ("progress / expert's", "progress_ratio")]
 OPEN_LOOP_ROWS = [("open loop: red-light overshoot", "test/rule/red_overshoot"),

@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from redlight.data.schema import IMAGE_FRAMES, SCHEMA_VERSION, TL_NONE
 from redlight.data.shards import SPLITS, clear_incomplete, write_manifest, write_split
+from redlight.data.synthetic.decision_frames import decision_frames
 from redlight.data.synthetic.render import lamp_in_view, render_frame
 from redlight.data.synthetic.world import (
     IMAGE_STRIDE,
@@ -47,19 +48,26 @@ def render_history(seq: Sequence, t0: int, config: WorldConfig, swap: int | None
 
 def make_samples_with_visibility(seed: int, index: int, config: WorldConfig,
                                  counterfactual: bool = False) -> tuple[list[dict], dict[str, int]]:
-    """Simulate sequence ``index``, cut its samples and render their images (and, with ``counterfactual``,
-    ``images_swapped`` for frames with a resolved ego-relevant light).
+    """Simulate sequence ``index``, cut its samples and render their images (and, with ``counterfactual``, the
+    val/test setting: the extra decision frames of ``decision_frames.py`` and ``images_swapped`` for frames
+    with a resolved ego-relevant light).
 
     Returns the samples and the visibility counts ``{"frames": frames with a resolved ego-relevant light
-    within VISIBILITY_RANGE_M, "visible": those whose head is in the newest camera frame}``.
+    within VISIBILITY_RANGE_M, "visible": those whose head is in the newest camera frame}``, over the evenly
+    spread frames only.
     """
     seq = simulate_sequence(seed, index, config)
-    frames = cut_frames(seq, np.random.default_rng([seed, index, 1]), f"synth-{seed}-{index:06d}", config)
+    sequence_id = f"{seed}-{index:06d}"
+    frames = cut_frames(seq, np.random.default_rng([seed, index, 1]), f"synth-{sequence_id}", config)
+    if counterfactual:  # val/test: the decision frames (their own noise stream, so the others keep their bytes)
+        frames += decision_frames(seq, np.random.default_rng([seed, index, 3]), f"synth-{sequence_id}", config,
+                                  taken={t0 for t0, _ in frames})
     counts = {"frames": 0, "visible": 0}
     for t0, sample in frames:
         light = ego_light_index(seq, t0, config)
         resolved = light is not None and int(sample["tl_state"]) != TL_NONE
-        if resolved and seq.intersections[light].s_line - seq.ego_s[t0] <= VISIBILITY_RANGE_M:
+        near = resolved and seq.intersections[light].s_line - seq.ego_s[t0] <= VISIBILITY_RANGE_M
+        if near and not sample["decision_frame"]:
             counts["frames"] += 1
             counts["visible"] += int(lamp_in_view(seq, t0, light, config))
         if config.render_images:

@@ -20,6 +20,7 @@ from redlight.data.synthetic.world import (
     PHASE_AMBER,
     PHASE_GREEN,
     PHASE_RED,
+    VEHICLE_LENGTH_M,
     Sequence,
     WorldConfig,
     _to_ego,
@@ -159,7 +160,8 @@ def render_view(seq: Sequence, config: WorldConfig, time_s: float, s_ego: float,
                 heading: float, others: list[float], swap: int | None = None) -> np.ndarray:
     """Render the ego camera from any pose: world position ``origin`` (2,) m and ``heading`` rad, which
     projects onto the road at arc length ``s_ego`` (m), at time ``time_s`` (s, the lights' phases), with
-    other vehicles at arc lengths ``others`` (m, their fronts, on the centreline). Returns (3, H, W) uint8.
+    other vehicles at arc lengths ``others`` (m, their fronts, on the centreline; each is drawn at its rear).
+    Returns (3, H, W) uint8.
 
     ``render_frame`` is this at the logged pose; the closed loop calls it at the ego's driven pose.
     """
@@ -212,7 +214,8 @@ def render_view(seq: Sequence, config: WorldConfig, time_s: float, s_ego: float,
     img[horizon:] = ground
 
     for other_s in others:
-        p = _to_ego(seq.road.at(other_s)[0][None], origin, heading)[0]
+        # The camera sees a vehicle's rear, VEHICLE_LENGTH_M behind the front its arc length locates.
+        p = _to_ego(seq.road.at(other_s - VEHICLE_LENGTH_M)[0][None], origin, heading)[0]
         if not 2.0 < p[0] < 110.0:
             continue
         u0, v0 = _project(p[0], p[1] + 0.9, 1.5, f, cx, cy)

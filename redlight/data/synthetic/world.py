@@ -3,13 +3,15 @@ renderer draws those, and ``generate.py`` calls both; this module never imports 
 
 Each sequence is a pure function of (seed, sequence index): its own ``numpy`` generator is seeded with both,
 so the bytes do not depend on worker count or order. A sequence holds a road (straights and arcs, a speed
-limit, straight approaches to intersections), signalised intersections with transverse stop lines (some
-skewed past 30 deg, some decoy lines offset past 6 m laterally), green/amber/red cycles with random phase,
-far-side signal heads 16-55 m past the line, cross-street lights, unresolved (dark) lights, and lead vehicles
-that brake hard or cut in. The expert is an IDM-like longitudinal controller with per-driver parameters; it
-stops at the line for red, stops for amber when it can do so comfortably (else proceeds), launches on green
-after a reaction delay, follows leads and slows for curvature. Amber is ``tl_state`` red (the same mapping
-as the real-log adapter's CAUTION). Perception outputs carry small noise; the trajectories carry none.
+limit, straight approaches to intersections), signalised intersections with transverse stop lines (some skewed
+past 30 deg, some decoy lines offset past 6 m laterally), green/amber/red cycles with random phase, far-side
+signal heads 16-55 m past the line, cross-street lights, unresolved (dark) lights, and lead vehicles that
+brake hard or cut in. The expert is an IDM-like longitudinal controller with per-driver parameters; it
+perceives a light leaving green only after its reaction time (world v4: 0.75-1.5 s), stops at the line for
+red, stops for amber when it can do so comfortably (else proceeds if it reaches the line before red, and stops
+harder otherwise), launches on green after a reaction delay, follows leads and slows for curvature. Amber is
+``tl_state`` red (the same mapping as the real-log adapter's CAUTION). Perception outputs carry small noise;
+the trajectories carry none.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from redlight.data.history import STATES_NEEDED, history_from_speeds
 from redlight.data.schema import (
     FUTURE_STEPS,
     HISTORY_STEPS,
@@ -40,8 +43,32 @@ PHASE_TO_TL = {PHASE_GREEN: TL_GREEN, PHASE_AMBER: TL_RED, PHASE_RED: TL_RED}
 VEHICLE_LENGTH_M = 4.5
 """Every vehicle's length; arc lengths locate vehicle fronts, so a bumper gap is ``s_lead - s - 4.5``."""
 VEHICLE_WIDTH_M = 1.8
+MAX_STOP_DECEL = 3.2
+"""The hardest deceleration (m/s²) a driver plans a stop at a light with; beyond it, stopping is too late."""
 VISIBILITY_RANGE_M = 60.0
 """The lamp-visibility figure counts frames whose resolved ego-relevant light is at most this far (m)."""
+
+
+@dataclass
+class DecisionFrameConfig:
+    """How many extra frames each val/test sequence gets per decision slice (``decision_frames.py``; 0 turns
+    a slice off).
+
+    The counts differ because the slices differ in how rare they are, not to favour any policy: world v4's
+    1,500 test sequences hold red-decision steps in about 40 sequences (about 14 steps each), green launches
+    in about 165 and red waits in about 175; these defaults give each slice at least 300 frames on val and
+    on test (the evenly spread frames included) at about one extra frame in three sequences.
+
+    Attributes:
+        red_decision: frames in ``rule/decision/red_overshoot``'s slice (and ``probe/decision/*``).
+        green_launch: frames in ``rule/decision/green_false_stop``'s slice.
+        red_wait: frames in ``rule/red_wait_creep``'s slice.
+    """
+
+    red_decision: int = 12
+    green_launch: int = 2
+    red_wait: int = 1
+
 
 
 @dataclass
@@ -77,6 +104,11 @@ class WorldConfig:
         approach_straight_m: the road is straight from this far before each stop line to 10 m past its
             signal head, so the head stays inside the 60 deg field of view on the approach (m).
         reaction_range_s: the expert's reaction delay when its light turns green (s), drawn per driver.
+        stop_reaction_range_s: the perception-reaction time at amber (and red) onset (s), drawn per driver:
+            for this long after its light leaves green the driver carries on as if it were green, then
+            decides to stop or to proceed from where it is then. The ITE yellow-interval formula assumes
+            1.0 s; 0.75-1.5 s spans its alert and its typical drivers. It makes decision frames: the light
+            demands a stop, the expert has not braked yet, and only the camera can tell (world v4).
         start_at_red_fraction: sequences that start stopped at a red light.
         lead_fraction: sequences with a lead vehicle.
         lead_hard_brake_prob: chance that the lead brakes hard once.
@@ -88,6 +120,8 @@ class WorldConfig:
         counterfactual_frames: store, for val/test frames with a resolved ego-relevant light, the frames
             re-rendered with that light's colour swapped (``images_swapped``, the counterfactual probe).
         targets: the target rules (corridor, angle, cap) that turn perception into targets.
+        decision_frames: extra val/test frames at decision points (world v4), marked ``decision_frame``;
+            only the decision slices of the rule metrics count them.
     """
 
     duration_s: float = 20.0
@@ -110,6 +144,7 @@ class WorldConfig:
     signal_offset_range_m: tuple[float, float] = (16.0, 55.0)
     approach_straight_m: float = 70.0
     reaction_range_s: tuple[float, float] = (0.5, 1.5)
+    stop_reaction_range_s: tuple[float, float] = (0.75, 1.5)
     start_at_red_fraction: float = 0.08
     lead_fraction: float = 0.4
     lead_hard_brake_prob: float = 0.1
@@ -119,6 +154,7 @@ class WorldConfig:
     distance_noise_m: float = 0.2
     counterfactual_frames: bool = True
     targets: TargetConfig = field(default_factory=TargetConfig)
+    decision_frames: DecisionFrameConfig = field(default_factory=DecisionFrameConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -182,6 +218,13 @@ class Intersection:
             return PHASE_GREEN
         return PHASE_AMBER if into < self.green_s + self.amber_s else PHASE_RED
 
+    def amber_left(self, t: float) -> float:
+        """Seconds until red at time t during amber (0 outside amber)."""
+        if self.phase(t) != PHASE_AMBER:
+            return 0.0
+        into = (t + self.phase_s) % (self.green_s + self.amber_s + self.red_s)
+        return self.green_s + self.amber_s - into
+
     def state(self, t: float) -> int:
         """The contract's light state at time t: TL_NONE (dark), TL_GREEN or TL_RED (red and amber)."""
         phase = self.phase(t)
@@ -200,6 +243,7 @@ class Driver:
     speed_factor: float
     a_lat: float
     reaction_s: float = 0.0
+    stop_reaction_s: float = 0.0
 
 
 @dataclass
@@ -294,11 +338,17 @@ class LongitudinalController:
                 continue
             phase = inter.phase(time)
             if phase is not None and phase != PHASE_GREEN:
-                if idx not in self.going and idx not in self.stopping:
+                undecided = idx not in self.going and idx not in self.stopping
+                if undecided and inter.phase(time - driver.stop_reaction_s) == PHASE_GREEN:
+                    break  # the light left green less than the reaction time ago: not perceived yet
+                if undecided:
                     required = v * v / (2.0 * max(to_line - 1.0, 0.1))
-                    # Amber: stop only when it is comfortable; red: stop unless it is physically too late.
-                    limit = driver.b_comf if phase == PHASE_AMBER else 3.2
-                    too_late = (to_line < 0.5 and v > 1.0) or (required > limit and v > 3.0)
+                    # Red: stop unless it is physically too late. Amber: stop when it is comfortable; else go
+                    # if the line is reached before red at the current speed, and otherwise (the dilemma
+                    # zone, which a reaction time widens) stop harder unless that too is physically too late.
+                    too_late = (to_line < 0.5 and v > 1.0) or (required > MAX_STOP_DECEL and v > 3.0)
+                    if phase == PHASE_AMBER and not too_late and v > 3.0 and required > driver.b_comf:
+                        too_late = to_line / v <= inter.amber_left(time)
                     (self.going if too_late else self.stopping).add(idx)
                 if idx in self.stopping and to_line < gap:
                     gap, lead_v = to_line, 0.0
@@ -354,13 +404,17 @@ def _simulate_agent(
     return s_arr, v_arr, a_arr
 
 
-WORLD_VERSION = 3
+WORLD_VERSION = 4
 """Bumped whenever the world's logic changes, so cached datasets keyed by config hash are regenerated."""
 
 
-def _driver(rng: np.random.Generator, sporty_fraction: float, reaction_range: tuple[float, float]) -> Driver:
+def _driver(rng: np.random.Generator, sporty_fraction: float, reaction_range: tuple[float, float],
+            reaction_rng: np.random.Generator, stop_reaction_range: tuple[float, float]) -> Driver:
+    """A driver's parameters. The stop reaction (world v4) comes from its own generator, so every other
+    draw of the sequence is the one world v3 made."""
     sporty = rng.random() < sporty_fraction
     return Driver(
+        stop_reaction_s=reaction_rng.uniform(*stop_reaction_range),
         a_max=rng.uniform(2.6, 3.4) if sporty else rng.uniform(1.0, 2.0),
         b_comf=rng.uniform(1.5, 2.5),
         headway=rng.uniform(1.0, 1.8),
@@ -374,6 +428,7 @@ def _driver(rng: np.random.Generator, sporty_fraction: float, reaction_range: tu
 def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
     """Simulate sequence ``index`` of the world seeded by ``seed``; deterministic in (seed, index)."""
     rng = np.random.default_rng([seed, index])
+    reaction_rng = np.random.default_rng([seed, index, 2])
     steps = int(round(config.duration_s / DT))
     speed_limit = rng.uniform(*config.speed_limit_range)
     ds = 0.5
@@ -413,7 +468,8 @@ def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
         inter.dark = False
         inter.phase_s = inter.green_s + inter.amber_s + rng.uniform(0.0, inter.red_s * 0.8)
         s_ego0 = inter.s_line - rng.uniform(1.0, 1.6)
-    ego_driver = _driver(rng, config.sporty_driver_fraction, config.reaction_range_s)
+    ego_driver = _driver(rng, config.sporty_driver_fraction, config.reaction_range_s, reaction_rng,
+                         config.stop_reaction_range_s)
     v_init = 0.0 if start_at_red else speed_limit * rng.uniform(0.5, 1.0)
 
     leaders: list[tuple[np.ndarray, np.ndarray]] = []
@@ -423,7 +479,8 @@ def simulate_sequence(seed: int, index: int, config: WorldConfig) -> Sequence:
         if rng.random() < config.lead_hard_brake_prob:
             t_b = int(rng.integers(20, steps - 40))
             brake = (t_b, t_b + int(rng.integers(8, 20)), -rng.uniform(5.0, 7.0))
-        lead_driver = _driver(rng, config.sporty_driver_fraction, config.reaction_range_s)
+        lead_driver = _driver(rng, config.sporty_driver_fraction, config.reaction_range_s, reaction_rng,
+                              config.stop_reaction_range_s)
         lead_s0 = s_ego0 + rng.uniform(18.0, 45.0)
         lead_s, _, _ = _simulate_agent(road, intersections, lead_s0, v_init, lead_driver, steps, [], brake)
         leaders.append((lead_s, np.ones(steps, dtype=bool)))
@@ -525,15 +582,18 @@ def frame_indices(rng: np.random.Generator, steps: int, count: int) -> list[int]
     return [int(first + k * spacing + rng.integers(0, max(1, int(spacing) - 4))) for k in range(count)]
 
 
-def ego_state_vectors(seq: Sequence, t: np.ndarray):
-    """World-frame velocity and acceleration vectors of the ego at steps t: (len(t), 2) each."""
-    _, heading, kappa = seq.road.at(seq.ego_s[t])
-    v, a = seq.ego_v[t], seq.ego_a[t]
-    tangent = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
-    vel = tangent * v[:, None]
-    acc = tangent * a[:, None] + normal * (v * v * kappa)[:, None]
-    return vel, acc
+def ego_velocity_vectors(seq: Sequence, t: np.ndarray) -> np.ndarray:
+    """World-frame velocity vectors (len(t), 2) m/s of the ego at steps t (along the road's tangent)."""
+    _, heading, _ = seq.road.at(seq.ego_s[t])
+    return np.stack([np.cos(heading), np.sin(heading)], axis=-1) * seq.ego_v[t][:, None]
+
+
+def ego_history_at(seq: Sequence, t0: int) -> np.ndarray:
+    """The contract's ``ego_history`` (16, 4) at step t0 (>= 16), measured from the logged past only
+    (``redlight.data.history``): speeds and road headings at steps t0 - 16 .. t0."""
+    k = np.arange(t0 - STATES_NEEDED + 1, t0 + 1)
+    _, heading, _ = seq.road.at(seq.ego_s[k])
+    return history_from_speeds(seq.ego_v[k], heading)
 
 
 def ego_light_index(seq: Sequence, t: int, config: WorldConfig) -> int | None:
@@ -553,14 +613,19 @@ def cut_frames(seq: Sequence, rng: np.random.Generator, sequence_id: str,
     """``(t0, sample)`` for each contract frame of a simulated sequence: inputs from the ego's motion and the
     road, targets from perception. No images: ``generate.py`` renders them (the light's colour enters only
     there)."""
+    return cut_frames_at(seq, frame_indices(rng, len(seq.ego_s), config.frames_per_sequence), rng, sequence_id,
+                         config)
+
+
+def cut_frames_at(seq: Sequence, t0s: list[int], rng: np.random.Generator, sequence_id: str,
+                  config: WorldConfig) -> list[tuple[int, dict]]:
+    """``cut_frames`` at the given steps t0 (each >= 16), perception noise drawn from ``rng`` in their order."""
     steps = len(seq.ego_s)
     positions, _, _ = seq.road.at(seq.ego_s)
     frames = []
-    for t0 in frame_indices(rng, steps, config.frames_per_sequence):
+    for t0 in t0s:
         origin, heading, _ = seq.road.at(seq.ego_s[t0])
-        hist_t = np.arange(t0 - HISTORY_STEPS + 1, t0 + 1)
-        vel, acc = ego_state_vectors(seq, hist_t)
-        ego_history = np.concatenate([_rotate_to_ego(vel, heading), _rotate_to_ego(acc, heading)], axis=1)
+        ego_history = ego_history_at(seq, t0)
         fut_t = np.arange(t0, t0 + FUTURE_STEPS + 1)
         valid_steps = min(FUTURE_STEPS, steps - 1 - t0)
         pts = _to_ego(positions[np.minimum(fut_t, steps - 1)], origin, heading)

@@ -10,7 +10,7 @@ from torch import Tensor
 from redlight.data.schema import TL_RED
 from redlight.data.targets import capped_stop_line, tl_presence
 from redlight.metrics.functional.config import MetricConfig
-from redlight.metrics.functional.summary import Spec, summarize
+from redlight.metrics.functional.summary import SAMPLED, Spec, sampled_frames, summarize
 
 AUX_SPECS = [
     Spec("aux/tl_presence_acc", "tl_presence_correct", ("has_tl_head",), higher_is_better=True),
@@ -33,7 +33,7 @@ def aux_columns(outputs: dict[str, Tensor], batch: dict, cfg: MetricConfig = Met
     present = tl_presence(batch["tl_state"])
     rho = batch["stop_line_rho"].float()
     capped = capped_stop_line(batch["stop_line_present"], rho, cfg.targets)
-    cols = {"tl_present": present, "sl_capped": capped}
+    cols = {"tl_present": present, "sl_capped": capped, SAMPLED: sampled_frames(batch, present)}
     has_tl = "tl_presence_logit" in outputs
     has_sl = "sl_presence_logit" in outputs
     cols["has_tl_head"] = torch.full((b,), has_tl, dtype=torch.bool, device=device)

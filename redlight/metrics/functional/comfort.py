@@ -6,7 +6,7 @@ from torch import Tensor
 
 from redlight.kinematics import DT, speeds_with_v0
 from redlight.metrics.functional.config import MetricConfig
-from redlight.metrics.functional.summary import Spec, horizon_valid, summarize, tl_slice
+from redlight.metrics.functional.summary import SAMPLED, Spec, horizon_valid, sampled_frames, summarize, tl_slice
 
 COMFORT_SPECS = [
     Spec(f"comfort/{sl}/{who}_{what}", f"{who}_{what}", ("comfort_valid", sl))
@@ -30,7 +30,7 @@ def comfort_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricC
     tl = tl_slice(batch, cfg.targets)
     return {"pred_jerk_rms": pj, "pred_max_decel": pd, "gt_jerk_rms": gj, "gt_max_decel": gd,
             "comfort_valid": horizon_valid(batch["future_mask"].bool(), cfg.rule_horizon_s), "tl": tl,
-            "nontl": ~tl}
+            "nontl": ~tl, SAMPLED: sampled_frames(batch, v0)}
 
 
 def comfort(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConfig()) -> dict[str, Tensor]:

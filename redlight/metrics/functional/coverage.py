@@ -8,7 +8,7 @@ from torch import Tensor
 from redlight.data.schema import TL_RED
 from redlight.data.targets import capped_stop_line
 from redlight.metrics.functional.config import MetricConfig
-from redlight.metrics.functional.summary import Spec, summarize
+from redlight.metrics.functional.summary import SAMPLED, Spec, sampled_frames, summarize
 from redlight.reweighting import trigger_masks
 
 COVERAGE_WEIGHTERS = ("dccl", "accl", "rule", "lateral")
@@ -34,6 +34,7 @@ def coverage_columns(batch: dict, cfg: MetricConfig = MetricConfig()) -> dict[st
     cols["fires/near_stop_line"] = capped_stop_line(batch["stop_line_present"], batch["stop_line_rho"].float(),
                                                     cfg.targets).float()
     cols["tl_relevant"], cols["tl_not_relevant"] = relevant, ~relevant
+    cols[SAMPLED] = sampled_frames(batch, relevant)
     return cols
 
 

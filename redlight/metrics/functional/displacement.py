@@ -7,7 +7,7 @@ from torch import Tensor
 
 from redlight.kinematics import DT, history_curvature, positions, step_curvature
 from redlight.metrics.functional.config import MetricConfig
-from redlight.metrics.functional.summary import Spec, horizon_valid, summarize, tl_slice
+from redlight.metrics.functional.summary import SAMPLED, Spec, horizon_valid, sampled_frames, summarize, tl_slice
 from redlight.reweighting import trigger_masks
 
 BUCKETS = ("stationary", "low_speed", "medium_speed", "high_speed", "low_curvature", "high_curvature",
@@ -74,6 +74,7 @@ def displacement_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = Me
     cols["tl"], cols["nontl"] = tl, ~tl
     for name, member in scenario_buckets(batch, cfg).items():
         cols[f"bucket/{name}"] = member
+    cols[SAMPLED] = sampled_frames(batch, tl)
     return cols
 
 

@@ -20,7 +20,7 @@ from redlight.data.schema import TL_GREEN, TL_RED
 from redlight.kinematics import DT, step_speeds
 from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.rules import rule_columns
-from redlight.metrics.functional.summary import Spec, horizon_valid, summarize
+from redlight.metrics.functional.summary import SAMPLED, Spec, horizon_valid, summarize
 
 H = "@5s"
 PROBE_SPECS = [
@@ -34,18 +34,36 @@ PROBE_SPECS = [
     Spec("probe/aux_p_red/green", "p_red_original", ("probe_green", "has_tl_head")),
     Spec("probe/aux_p_red/green_swapped", "p_red_swapped", ("probe_green", "has_tl_head"), higher_is_better=True),
     # The decision slice (moving, not yet braking: rules.EGO_STATES): where only the light tells stop from go.
+    # They count the extra decision frames of synthetic val/test too (population "all").
     Spec(f"probe/decision/travel_delta{H}", "travel_green_minus_red", ("probe_valid", "probe_decision"),
-         higher_is_better=True),
-    Spec("probe/decision/red_overshoot/original", "overshoot_original", ("probe_overshoot_eligible", "probe_decision")),
+         higher_is_better=True, population="all"),
+    Spec("probe/decision/red_overshoot/original", "overshoot_original", ("probe_overshoot_eligible", "probe_decision"),
+         population="all"),
     Spec("probe/decision/red_overshoot/swapped", "overshoot_swapped", ("probe_overshoot_eligible", "probe_decision"),
-         higher_is_better=True),
+         higher_is_better=True, population="all"),
+    Spec("probe/decision/keep_speed_crosses", "keep_speed_crosses", ("probe_overshoot_eligible", "probe_decision"),
+         population="all"),
 ]
 """``travel_delta@5s``: predicted 5 s path length with the light green minus with it red (m).
 ``red_overshoot/original`` vs ``/swapped``: red-overshoot rate on the eligible red frames as rendered, and
 with the light shown green. ``decision_flip``: the share of frames whose stop/go decision (stop = the
-predicted speed drops below ``stop_speed`` within 5 s) differs between the two. ``aux_color_flip``: the share
-whose predicted colour (red if the colour logit > 0) differs. ``aux_p_red/*``: mean predicted red
-probability on red (resp. green) frames as rendered and swapped."""
+plan ends the 5 s horizon at rest: ``plan_ends_at_rest``) differs between the two.
+``decision/keep_speed_crosses``: the share of the decision slice's eligible frames that driving on at v0 would
+cross (what ``decision/red_overshoot/swapped`` of a policy that goes on green should approach).
+``aux_color_flip``: the share whose predicted colour (red if the colour logit > 0) differs.
+``aux_p_red/*``: mean predicted red probability on red (resp. green) frames as rendered and swapped."""
+
+
+END_WINDOW_STEPS = 5
+"""The stop/go decision reads the plan's mean speed over its last 0.5 s."""
+
+
+def plan_ends_at_rest(delta: Tensor, cfg: MetricConfig) -> Tensor:
+    """(B,) bool: the plan (B, T, 2) m ends the horizon at rest (mean speed over its last ``END_WINDOW_STEPS``
+    below ``stop_speed``). A plan that starts at rest and launches is a "go"; before, "stop" meant "drops
+    below stop_speed at any step", which every plan from rest does at its first step, so a red wait that
+    launches only when shown green never counted as a flip."""
+    return step_speeds(delta)[:, -END_WINDOW_STEPS:].mean(dim=1) < cfg.stop_speed
 
 
 def probe_columns(preds: dict[str, Tensor], batch: dict, cfg: MetricConfig = MetricConfig()) -> dict[str, Tensor]:
@@ -63,8 +81,7 @@ def probe_columns(preds: dict[str, Tensor], batch: dict, cfg: MetricConfig = Met
     valid = has & horizon_valid(batch["future_mask"].bool(), cfg.rule_horizon_s) & (red | green)
     travel_o = step_speeds(original[:, :steps]).sum(1) * DT
     travel_s = step_speeds(swapped[:, :steps]).sum(1) * DT
-    stop_o = step_speeds(original[:, :steps]).amin(1) < cfg.stop_speed
-    stop_s = step_speeds(swapped[:, :steps]).amin(1) < cfg.stop_speed
+    stop_o, stop_s = plan_ends_at_rest(original[:, :steps], cfg), plan_ends_at_rest(swapped[:, :steps], cfg)
     rules_o, rules_s = rule_columns(original, batch, cfg), rule_columns(swapped, batch, cfg)
     cols = {
         "probe_valid": valid,
@@ -76,6 +93,8 @@ def probe_columns(preds: dict[str, Tensor], batch: dict, cfg: MetricConfig = Met
         "overshoot_original": rules_o["red_overshoot"],
         "overshoot_swapped": rules_s["red_overshoot"],
         "decision_flip": (stop_o != stop_s).float(),
+        "keep_speed_crosses": rules_o["keep_speed_crosses"],
+        SAMPLED: rules_o[SAMPLED],
     }
     has_head = "tl_color_logit" in preds and "swapped_tl_color_logit" in preds
     cols["has_tl_head"] = torch.full((b,), has_head, dtype=torch.bool, device=device)

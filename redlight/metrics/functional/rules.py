@@ -10,7 +10,7 @@ from redlight.data.schema import TL_GREEN, TL_RED
 from redlight.data.targets import capped_stop_line, signed_distance_past_line
 from redlight.kinematics import DT, history_backward_accelerations, positions, step_speeds
 from redlight.metrics.functional.config import MetricConfig
-from redlight.metrics.functional.summary import Spec, horizon_valid, summarize
+from redlight.metrics.functional.summary import SAMPLED, Spec, horizon_valid, sampled_frames, summarize
 
 EGO_STATES = ("at_rest", "braking", "decision")
 """The ego's state at t0, from its inputs only: at rest (v0 below ``stop_speed``), moving and already braking
@@ -19,10 +19,14 @@ RULE_SPECS = [
     Spec("rule/red_overshoot", "red_overshoot", ("red_overshoot_eligible",)),
     Spec("rule/green_false_stop", "green_false_stop", ("green_false_stop_eligible",)),
     Spec("rule/stopline_vel_err", "stopline_vel_err", ("stopline_vel_eligible",)),
-    # Decision slices: where the ego's own history does not already hold the outcome.
-    Spec("rule/decision/red_overshoot", "red_overshoot", ("red_overshoot_eligible", "state_decision")),
-    Spec("rule/decision/green_false_stop", "green_no_launch", ("green_launch_eligible",)),
-    Spec("rule/red_wait_creep", "red_wait_creep", ("red_wait_eligible",)),
+    # Decision slices: where the ego's own history does not already hold the outcome. They count the extra
+    # decision frames of synthetic val/test too (population "all"), which exist to fill them.
+    Spec("rule/decision/red_overshoot", "red_overshoot", ("red_overshoot_eligible", "state_decision"),
+         population="all"),
+    Spec("rule/decision/green_false_stop", "green_no_launch", ("green_launch_eligible",), population="all"),
+    Spec("rule/red_wait_creep", "red_wait_creep", ("red_wait_eligible",), population="all"),
+    Spec("rule/decision/keep_speed_crosses", "keep_speed_crosses", ("red_overshoot_eligible", "state_decision"),
+         population="all"),
     # The breakdown by state behind them (the report's explanations).
     *[Spec(f"rule/state/{state}/red_overshoot", "red_overshoot", ("red_overshoot_eligible", f"state_{state}"))
       for state in EGO_STATES],
@@ -48,8 +52,12 @@ def rule_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConf
       history's velocities), else ``decision``.
     - Green launch (decision green false stop): eligible if green, at rest at t0 and the ground truth reaches
       ``stop_speed`` within the horizon; event if the prediction never does.
-    - Red-wait creep: eligible if red, at rest at t0 and the ground truth stays below ``stop_speed`` for the
-      whole horizon; event if the predicted travel over the horizon exceeds ``creep_travel_m``.
+    - Red-wait creep: eligible if red, at rest at t0 and the ground truth holds: it stays below
+      ``stop_speed`` for the whole horizon and travels at most ``creep_travel_m`` (below ``stop_speed`` alone
+      the expert still rolls up to its line on 21% of world v4's test frames: it would "creep" itself); event
+      if the predicted travel over the horizon exceeds ``creep_travel_m``.
+    - ``keep_speed_crosses``: whether driving on at v0 straight ahead for the horizon would cross the line
+      (the share a policy that ignores the light would overshoot; the bar for a swapped-light probe).
     """
     steps = int(round(cfg.rule_horizon_s / DT))
     gt_delta = batch["future_delta"].float()[:, :steps]
@@ -75,20 +83,26 @@ def rule_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConf
     braking = ~at_rest & (history_backward_accelerations(batch["ego_history"])[:, -recent:]
                           < cfg.decision_brake_accel).any(dim=1)
     gt_launches = (gt_speed >= cfg.stop_speed).any(dim=1)
+    # The baseline a decision is judged against: carry on at v0 straight ahead for the horizon.
+    ahead = batch["v0"].float()[:, None] * DT * torch.arange(1, steps + 1, device=rho.device, dtype=rho.dtype)
+    keep_speed = torch.stack([ahead, torch.zeros_like(ahead)], dim=-1)
+    keep_speed_crosses = (signed_distance_past_line(keep_speed, rho, sincos) > 0).any(dim=1)
     return {
         "state_at_rest": at_rest,
         "state_braking": braking,
         "state_decision": ~at_rest & ~braking,
         "green_launch_eligible": valid & green & at_rest & gt_launches,
         "green_no_launch": (pr_speed < cfg.stop_speed).all(dim=1).float(),
-        "red_wait_eligible": valid & red & at_rest & ~gt_launches,
+        "red_wait_eligible": valid & red & at_rest & ~gt_launches & (gt_speed.sum(dim=1) * DT <= cfg.creep_travel_m),
         "red_wait_creep": (pr_speed.sum(dim=1) * DT > cfg.creep_travel_m).float(),
         "red_overshoot_eligible": valid & red & line_ahead & ~gt_crosses,
         "red_overshoot": (pr_past > 0).any(dim=1).float(),
+        "keep_speed_crosses": keep_speed_crosses.float(),
         "green_false_stop_eligible": valid & green & (gt_speed.amin(dim=1) >= cfg.stop_speed),
         "green_false_stop": (pr_speed < cfg.stop_speed).any(dim=1).float(),
         "stopline_vel_eligible": valid & line_ahead,
         "stopline_vel_err": vel_err,
+        SAMPLED: sampled_frames(batch, at_rest),
     }
 
 

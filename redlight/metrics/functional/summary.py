@@ -10,23 +10,47 @@ from torch import Tensor
 from redlight.data.targets import capped_stop_line
 from redlight.kinematics import DT
 
+SAMPLED = "sampled_frame"
+"""The population column: True on the evenly spread frames, False on the extra decision frames of synthetic
+val/test (``decision_frame``). Every columns function provides it (``sampled_frames``)."""
+
 
 @dataclass(frozen=True)
 class Spec:
-    """A reported number: mean of column ``value`` over the frames where every ``masks`` column is True.
+    """A reported number: mean of column ``value`` over the frames where every mask column is True.
 
-    ``higher_is_better`` orients paired comparisons.
+    ``population`` "sampled" (the default) also requires ``SAMPLED``: the overall metrics keep the evenly
+    spread frames as their population. "all" counts the decision frames too (the decision slices, which
+    those frames exist for). ``higher_is_better`` orients paired comparisons.
     """
 
     key: str
     value: str
     masks: tuple[str, ...]
     higher_is_better: bool = False
+    population: str = "sampled"
+
+    def __post_init__(self):
+        if self.population not in ("sampled", "all"):
+            raise ValueError(f"metric {self.key}: population {self.population!r}, expected 'sampled' or 'all'")
+
+    @property
+    def mask_columns(self) -> tuple[str, ...]:
+        """Every column the frame must have True: ``masks`` and, for the sampled population, ``SAMPLED``."""
+        return self.masks + ((SAMPLED,) if self.population == "sampled" else ())
+
+
+def sampled_frames(batch: dict, like: Tensor) -> Tensor:
+    """(B,) bool: not a decision frame. A batch without ``decision_frame`` (a hand-built one) is all sampled."""
+    flag = batch.get("decision_frame")
+    if flag is None:
+        return torch.ones(like.shape[0], dtype=torch.bool, device=like.device)
+    return ~flag.to(like.device).bool()
 
 
 def spec_mask(columns: dict[str, Tensor], spec: Spec) -> Tensor:
     mask = torch.ones_like(columns[spec.value], dtype=torch.bool)
-    for name in spec.masks:
+    for name in spec.mask_columns:
         mask = mask & columns[name].bool()
     return mask
 
