@@ -16,7 +16,7 @@ CLOSED_LOOP ?= 100
 SEEDS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test docs lint bench data sweep-2x2 sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
+.PHONY: help install test docs lint bench data sweep-2x2 sweep-recovery sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
         sweep-rule-tokens sweep-data-scaling sweep-weighters sweep-decoder report clean
 
 help: ## list the targets
@@ -52,6 +52,11 @@ data: install ## generate (or reuse) the default synthetic dataset that training
 
 sweep-2x2: install ## the main job: Baseline, BR, AUX, Full and the bounds on the tiny CPU model, closed loop, then the report
 	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) \
+	    $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/2x2 --print
+
+sweep-recovery: install ## the 2x2 and its bounds trained with recovery frames, into runs/2x2 beside them; then the report
+	$(BIN)/redlight sweep sweeps/recovery.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) \
 	    $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/2x2 --print
 

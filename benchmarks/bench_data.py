@@ -1,5 +1,6 @@
 """Data: generation time of the default-size dataset, with the counterfactual (light-swapped) frames against
-without (target <= 1.5x), and the loader's rate.
+without (target <= 1.5x), with world v4's decision frames against without them (the issue's "before vs
+after"), and the loader's rate.
 
 Generation is timed on ``--sequences`` (default 2,000) with 2 workers; the loader rate is samples/s of the
 training DataLoader (batch 32) including decoding and collation."""
@@ -17,12 +18,14 @@ from common import bench_dataset, write_result
 def main(sequences: int = 2000) -> dict:
     from redlight.data.datamodule import DrivingDataModule
     from redlight.data.synthetic.generate import generate_dataset
-    from redlight.data.synthetic.world import WorldConfig
+    from redlight.data.synthetic.world import DecisionFrameConfig, WorldConfig
 
     times = {}
     tmp = tempfile.mkdtemp()
+    no_decision = WorldConfig(decision_frames=DecisionFrameConfig(0, 0, 0))
     try:
-        for name, world in (("without", WorldConfig(counterfactual_frames=False)), ("with", WorldConfig())):
+        for name, world in (("without", WorldConfig(counterfactual_frames=False)), ("with", WorldConfig()),
+                            ("without_decision_frames", no_decision)):
             t = time.perf_counter()
             generate_dataset(f"{tmp}/{name}", sequences=sequences, seed=5, config=world, workers=2, progress=False)
             times[name] = time.perf_counter() - t
@@ -39,6 +42,8 @@ def main(sequences: int = 2000) -> dict:
     return write_result("data", {"sequences": sequences, "generate_seconds": round(gen_s, 2),
                                  "generate_without_counterfactual_seconds": round(times["without"], 2),
                                  "counterfactual_over_without": round(gen_s / times["without"], 3),
+                                 "generate_without_decision_frames_seconds": round(times["without_decision_frames"], 2),
+                                 "decision_frames_over_without": round(gen_s / times["without_decision_frames"], 3),
                                  "generate_under_2_min": gen_s < 120, "loader_samples_per_s": round(rate, 1)})
 
 

@@ -34,6 +34,29 @@ def _synthetic_batches(total: int, batch_size: int = 1000):
     return out
 
 
+def _decision_slice_cost(batches) -> dict:
+    """Rule metrics over the batches with and without the decision and state specs, update + compute."""
+    from redlight.metrics.functional.rules import RULE_SPECS
+    from redlight.metrics.rules import RuleComplianceMetrics
+
+    class OverallRules(RuleComplianceMetrics):
+        def specs(self, cfg):
+            return [s for s in RULE_SPECS if not s.key.startswith(("rule/decision/", "rule/state/", "rule/red_wait"))]
+
+    def run(metric_class) -> float:
+        metric = metric_class()
+        t = time.perf_counter()
+        for pred, batch in batches:
+            metric.update(pred, batch)
+        metric.compute()
+        return time.perf_counter() - t
+
+    run(RuleComplianceMetrics)  # warm-up
+    with_s, without_s = min(run(RuleComplianceMetrics) for _ in range(3)), min(run(OverallRules) for _ in range(3))
+    return {"rules_with_decision_slices_seconds": round(with_s, 3), "rules_without_seconds": round(without_s, 3),
+            "decision_slices_over_without": round(with_s / without_s, 3)}
+
+
 def main(samples: int = 100_000) -> dict:
     from redlight.data.datamodule import DrivingDataModule
     from redlight.metrics.bootstrap import BootstrapConfig
@@ -42,6 +65,7 @@ def main(samples: int = 100_000) -> dict:
     from redlight.model.vla import VLA
 
     batches = _synthetic_batches(samples)
+    slices = _decision_slice_cost(batches)
     collection = metric_template().clone(prefix="test/")
     t = time.perf_counter()
     for pred, batch in batches:
@@ -74,7 +98,7 @@ def main(samples: int = 100_000) -> dict:
     without = min(epoch(False) for _ in range(3))
     with_m = min(epoch(True) for _ in range(3))
     return write_result("metrics", {
-        "samples": samples, "keys": len(results), "update_seconds": round(t_update, 2),
+        "samples": samples, "keys": len(results), **slices, "update_seconds": round(t_update, 2),
         "compute_with_bootstrap_seconds": round(t_compute, 2), "total_seconds": round(t_update + t_compute, 2),
         "under_5_s": t_update + t_compute < 5.0,
         "eval_epoch_frames": sum(len(b["sample_id"]) for b in eval_batches),

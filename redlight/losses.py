@@ -28,12 +28,21 @@ class PrimaryLossConfig:
         accel_ce: cross-entropy over the acceleration bins.
         heading_ce: cross-entropy over the heading-change bins.
         smooth_l1_beta: SmoothL1 transition point (m).
+        recovery_weight: factor on the trajectory terms' sample weight of a recovery frame
+            (``recovery_frame``; WorldConfig.recovery). 1 treats it as any logged frame; ChauffeurNet
+            down-weights its perturbed examples' imitation loss (1/10) so they teach the way back without
+            outweighing the log.
     """
 
     displacement: float = 1.0
     accel_ce: float = 0.1
     heading_ce: float = 0.1
     smooth_l1_beta: float = 0.1
+    recovery_weight: float = 1.0
+
+    def __post_init__(self):
+        if self.recovery_weight < 0:
+            raise ConfigError(f"loss.primary.recovery_weight={self.recovery_weight}: must be >= 0")
 
 
 @dataclass
@@ -138,6 +147,9 @@ def total_loss(out: dict, batch: dict, cfg: LossConfig, decoder: DecoderConfig) 
     """L = Σ λ·primary + Σ λ·aux. Returns ``loss``, each unscaled component, and ``weights`` (B,)."""
     weights = behavior_weights(batch["future_delta"].float(), batch["future_mask"], batch["v0"].float(),
                                cfg.reweighting, fields=batch)
+    if cfg.primary.recovery_weight != 1.0 and "recovery_frame" in batch:
+        recovery = batch["recovery_frame"].to(weights.device).bool()
+        weights = torch.where(recovery, weights * cfg.primary.recovery_weight, weights)
     parts = primary_losses(out, batch, weights, cfg.primary, decoder)
     loss = (cfg.primary.displacement * parts["displacement"] + cfg.primary.accel_ce * parts["accel_ce"]
             + cfg.primary.heading_ce * parts["heading_ce"])

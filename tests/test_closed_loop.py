@@ -301,6 +301,78 @@ def test_time_to_collision_collision_and_route_completion():
     assert m["driving_score"][0] == pytest.approx(completion * 0.6)
 
 
+def test_leads_replay_their_log_with_a_cut_in_ahead_of_them():
+    # The log's IDM lead follows no other vehicle; in closed loop it must not follow the cut-in car either
+    # (before, it did, and its drive left its log).
+    # The sequences whose lead diverged from its log with the ego replaying it (5 of 2,000; 3 here).
+    cases = [scenarios(1, start=index)[0] for index in (20, 539, 720)]
+    assert all({a.kind for a in sc.seq.agents} == {"idm", "cut_in"} for sc in cases)
+    result = run_closed_loop(ExpertReplayPolicy(), cases)
+    for sc in cases:
+        tr = result.traces[sc.scenario_id]
+        j = next(i for i, a in enumerate(sc.seq.agents) if a.kind == "idm")
+        np.testing.assert_allclose(tr["others_s"][j], sc.seq.others_s[j][tr["step"]], atol=1e-9)
+
+
+def test_a_collision_is_counted_and_the_drive_goes_on():
+    # Constant velocity into a lead that brakes: the drive collides, keeps going to the end of its window, and
+    # the score takes the collision penalty once per collision (CARLA's leaderboard: no route truncation).
+    result = run_closed_loop(ConstantVelocityPolicy(), scenarios(60), ClosedLoopConfig(lateral="lane"))
+    hit = [r for r in result.scenarios if r["collisions"] > 0]
+    assert hit, "constant velocity collides somewhere in 60 scenarios"
+    for row in hit:
+        assert row["ended"] != "collision"
+        score, _ = row["metrics"]["driving_score"]
+        completion, _ = row["metrics"]["route_completion"]
+        assert score == pytest.approx(completion * 0.7 ** row["red_light_violations"] * 0.6 ** row["collisions"])
+    assert result.summary["collision_rate"]["value"] == pytest.approx(len(hit) / 60)
+
+
+def test_a_creep_over_a_red_line_after_resting_and_the_share_of_waits_that_launch():
+    # Red for 100 s. The ego rolls to rest 2 m before the line, waits 3 s, then creeps over at 0.5 m/s.
+    red = light(50.0, green_s=5.0, red_s=100.0, phase_s=5.0)
+    n = 120
+    v = np.zeros(n)
+    v[:10] = np.linspace(4.5, 0.5, 10)
+    v[40:] = 0.5
+    s = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.1)])
+    s += 48.0 - s[10]
+    m = drive_metrics(trace(s, v, [red]))
+    assert m["red_violation_rate"] == (1, 1) and m["red_creep_violations"] == (1, 1)
+    assert m["red_wait_launch_share"] == (0, 0)  # the light never turned green: neither a launch nor a stall
+    # Running the red at speed is a violation but no creep (it never rested before the line).
+    fast = drive_metrics(trace(10.0 * 0.1 * np.arange(100), np.full(100, 10.0), [red]))
+    assert fast["red_violation_rate"] == (1, 1) and fast["red_creep_violations"] == (0, 0)
+    # A wait whose light turns green and that never moves is a stall: no violation, no launch.
+    turns = light(50.0, green_s=20.0, red_s=3.0, phase_s=20.0)
+    stall = drive_metrics(trace(s[:40], v[:40], [turns], expert_s=s[:40] + 5.0))
+    assert stall["red_violation_rate"] == (0, 1) and stall["red_wait_launch_share"] == (0, 1)
+
+
+def test_false_stops_at_green_count_approaches_so_the_rate_never_exceeds_one():
+    green = light(40.0, green_s=100.0, red_s=10.0, phase_s=10.0)
+    n = 120
+    v = np.zeros(n)
+    v[30:40] = 1.0  # two stops (3 s and 8 s) before the same green line, 30 m and 29 m before it
+    s = 10.0 + np.concatenate([[0.0], np.cumsum(v[:-1] * 0.1)])
+    m = drive_metrics(trace(s, v, [green], expert_s=np.linspace(10, 90, n), expert_v=np.full(n, 8.0)))
+    assert m["false_stops"] == (2, 1.0)
+    assert m["false_stop_rate_at_green"] == (1, 1)  # before: (2, 1), a rate of 2
+
+
+def test_the_experts_launch_delay_counts_only_waits_first_in_line_like_the_egos():
+    # Red until 3 s, then green; the expert waits 2 m before the line behind nothing, or behind a logged car.
+    inter = light(50.0, green_s=20.0, red_s=3.0, phase_s=20.0)
+    n = 80
+    v = np.zeros(n)
+    v[38:] = np.minimum(0.5 * np.arange(1, n - 38 + 1), 10.0)
+    s = 48.0 + np.concatenate([[0.0], np.cumsum(v[:-1] * 0.1)])
+    alone = drive_metrics(trace(s, v, [inter]))
+    assert alone["expert_green_launch_delay_s"][1] == 1
+    queued = drive_metrics(trace(s, v, [inter], expert_others_s=[s + 4.5 + 3.0]))  # a car's rear 3 m ahead
+    assert queued["expert_green_launch_delay_s"][1] == 0
+
+
 def test_ratio_intervals_known_answer_and_the_metric_matches_its_functional_twin():
     point, low, high = ratio_intervals(torch.tensor([[1.0], [3.0]]), torch.tensor([[1.0], [1.0]]),
                                        BootstrapConfig(resamples=200))

@@ -374,22 +374,27 @@ def test_decision_slices_and_the_state_breakdown_on_hand_built_frames():
         frame([0.0] * 50, tl_state=2, rho=3.0, present=True, sid="red_wait"),  # waits; the expert holds
         frame([0.0] * 10 + [2.0] * 40, tl_state=1, sid="green_launch", v0=0.0),  # launches after 1 s
         frame([0.0] * 50, tl_state=1, sid="green_stays", v0=0.0),  # the expert does not launch: no slice
+        # Below 1 m/s throughout, but the expert rolls 4.5 m to its line: it does not hold, so no red wait
+        # (counted, it would make the expert itself a creeper).
+        frame([0.9] * 50, tl_state=2, rho=6.0, present=True, sid="rolling_up", v0=0.9),
     ]
     batch = batch_of(frames)
     # The leaked command of main's last history row must not decide the state: braking only from velocities.
     batch["ego_history"][0, -1, 2] = -6.0
     pred = torch.stack([deltas([10.0] * 50), deltas([10.0] * 50), deltas([0.3] * 50), deltas([0.0] * 50),
-                        deltas([0.0] * 50)])
+                        deltas([0.0] * 50), deltas([0.9] * 50)])
     cols = rule_columns(pred, batch)
-    assert cols["state_decision"].tolist() == [True, False, False, False, False]
-    assert cols["state_braking"].tolist() == [False, True, False, False, False]
-    assert cols["state_at_rest"].tolist() == [False, False, True, True, True]
-    assert cols["red_wait_eligible"].tolist() == [False, False, True, False, False]
-    assert cols["green_launch_eligible"].tolist() == [False, False, False, True, False]
+    assert cols["state_decision"].tolist() == [True, False, False, False, False, False]
+    assert cols["state_braking"].tolist() == [False, True, False, False, False, False]
+    assert cols["state_at_rest"].tolist() == [False, False, True, True, True, True]
+    assert cols["red_wait_eligible"].tolist() == [False, False, True, False, False, False]
+    assert cols["green_launch_eligible"].tolist() == [False, False, False, True, False, False]
+    # Driving on at v0 for 5 s: 50 m crosses the lines 20 m ahead; 4.5 m does not reach the one 6 m ahead.
+    assert cols["keep_speed_crosses"].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0]
     res = rule_compliance(pred, batch)
     assert res["rule/decision/red_overshoot"].item() == 1.0 and res["rule/decision/red_overshoot/n"].item() == 1
     assert res["rule/state/braking/red_overshoot/n"].item() == 1
-    assert res["rule/state/at_rest/red_overshoot/n"].item() == 1  # the red wait, 3 m before its line
+    assert res["rule/state/at_rest/red_overshoot/n"].item() == 2  # the red wait and the roll-up
     # The wait's plan travels 0.3 m/s x 5 s = 1.5 m > 0.5 m: a creep, though it stays short of the line 3 m ahead.
     assert res["rule/red_wait_creep"].item() == 1.0 and res["rule/red_wait_creep/n"].item() == 1
     assert res["rule/decision/green_false_stop"].item() == 1.0  # the plan never launches

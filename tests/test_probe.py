@@ -91,3 +91,31 @@ def test_the_module_reruns_only_counterfactual_rows_and_swaps_perception_for_the
     assert torch.equal(out["swapped_future_delta"][~rows], out["future_delta"][~rows])
     # The oracle reads perception, so it responds to the counterfactual; its rows differ.
     assert not torch.allclose(out["swapped_future_delta"][rows], out["future_delta"][rows])
+
+
+def test_a_red_wait_that_launches_only_when_shown_green_is_a_decision_flip():
+    # At rest 2 m before a red line; as rendered the plan waits, shown green it launches. Before the fix "stop"
+    # meant "below 1 m/s at some step", which a plan from rest always is: the flip read 0.
+    wait = frame([0.0] * 50, tl_state=TL_RED, rho=2.0, present=True, sid="wait")
+    batch = batch_of([wait])
+    batch["has_swapped"] = torch.tensor([True])
+    launch = [0.0] * 10 + [min(0.2 * k, 8.0) for k in range(40)]
+    preds = {"future_delta": deltas([0.0] * 50)[None], "swapped_future_delta": deltas(launch)[None]}
+    res = counterfactual_probe(preds, batch)
+    assert res["probe/decision_flip"].item() == 1.0
+    same = counterfactual_probe({"future_delta": deltas([0.0] * 50)[None],
+                                 "swapped_future_delta": deltas([0.0] * 50)[None]}, batch)
+    assert same["probe/decision_flip"].item() == 0.0
+
+
+def test_keep_speed_share_on_the_decision_slice():
+    # Moving without braking toward red lines that the expert stops for: keeping 10 m/s for 5 s (50 m) crosses
+    # a line 30 m ahead; keeping 6 m/s (30 m) does not reach one 35 m ahead.
+    fast = frame([10.0] * 10 + [5.0] * 10 + [0.0] * 30, tl_state=TL_RED, rho=30.0, present=True, sid="fast")
+    slow = frame([6.0] * 10 + [3.0] * 10 + [0.0] * 30, tl_state=TL_RED, rho=35.0, present=True, sid="slow")
+    batch = batch_of([fast, slow])
+    batch["has_swapped"] = torch.tensor([True, True])
+    plans = torch.stack([fast["future_delta"], slow["future_delta"]])
+    res = counterfactual_probe({"future_delta": plans, "swapped_future_delta": plans}, batch)
+    assert res["probe/decision/keep_speed_crosses/n"].item() == 2
+    assert res["probe/decision/keep_speed_crosses"].item() == pytest.approx(0.5)

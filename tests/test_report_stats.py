@@ -161,3 +161,27 @@ def test_weight_shares_partition_the_frames_and_the_weight(tiny_dataset):
     assert rows[("none", "red")][2] == pytest.approx(1.0) or rows[("none", "red")][0] == 0  # unfired: weight 1
     red_rest = int(((batch["tl_state"] == 2) & (batch["v0"] < 1.0)).sum())
     assert rows[("red wait, launches", "red")][0] + rows[("red wait, stays", "red")][0] == red_rest
+
+
+def test_recovery_conditions_are_paired_with_the_same_condition_without_recovery(tmp_path):
+    from redlight.report.build import RunRecord
+    from redlight.report.paired import comparisons
+
+    def run(name, vla=None, weighters=(), recovery=0.0):
+        model = {"vla": vla or {}, "loss": {"reweighting": {"weighters": list(weighters)}}}
+        config = {"seed_everything": 0, "model": model,
+                  "data": {"init_args": {"world": {"recovery": {"share": recovery}}}}}
+        return RunRecord(f"{name}-seed0", tmp_path / name, {}, config, "finished")
+
+    blind = {"vision": {"enabled": False}}
+    runs = [run("blind", blind), run("baseline"), run("full", {"aux": {"tl": True, "sl": True}}, ["dccl", "accl"]),
+            run("blind_recovery", blind, recovery=0.5), run("baseline_recovery", recovery=0.5),
+            run("full_recovery", {"aux": {"tl": True, "sl": True}}, ["dccl", "accl"], recovery=0.5)]
+    pairs = comparisons(runs)
+    for name in ("blind", "baseline", "full"):
+        assert (name, f"{name}_recovery") in pairs
+    assert ("baseline", "full") in pairs and ("blind", "full") in pairs
+    # A recovery-trained run is never the Baseline, the floor or compared with a plain reference.
+    assert not any(ref.endswith("_recovery") for ref, _ in pairs)
+    expected = [(n, f"{n}_recovery") for n in ("blind", "baseline", "full")]
+    assert [p for p in pairs if p[1].endswith("_recovery")] == expected

@@ -16,8 +16,8 @@ import torch
 
 from redlight.closed_loop.drive import Drive
 from redlight.data.history import STATES_NEEDED, history_from_speeds
-from redlight.data.schema import IMAGE_FRAMES, ROUTE_POINTS, ROUTE_SPACING_M
-from redlight.data.synthetic.world import IMAGE_STRIDE, _to_ego, perceive_at
+from redlight.data.schema import IMAGE_FRAMES
+from redlight.data.synthetic.world import IMAGE_STRIDE, perceive_at, route_and_goal_at
 from redlight.data.targets import perception_targets
 from redlight.kinematics import DT
 
@@ -36,11 +36,7 @@ def ego_history(drive: Drive, t: int) -> np.ndarray:
 def route_and_goal(drive: Drive, t: int) -> tuple[np.ndarray, np.ndarray]:
     """The route polyline (20, 2) and goal (2,) in the ego frame at step t (m), from the road ahead of the
     ego's projection."""
-    road, s = drive.seq.road, float(drive.s[t])
-    origin, heading = drive.xy[t], float(drive.heading[t])
-    route_xy, _, _ = road.at(s + ROUTE_SPACING_M * np.arange(ROUTE_POINTS))
-    goal_xy, _, _ = road.at(s + ROUTE_SPACING_M * ROUTE_POINTS)
-    return _to_ego(route_xy, origin, heading), _to_ego(goal_xy, origin, heading)
+    return route_and_goal_at(drive.seq, float(drive.s[t]), drive.xy[t], float(drive.heading[t]))
 
 
 def perception(drive: Drive, t: int, rng: np.random.Generator | None) -> dict[str, np.ndarray]:

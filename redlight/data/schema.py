@@ -15,7 +15,8 @@ from redlight.errors import ConfigError, ConfigKeyError, RedlightError
 
 SCHEMA_VERSION = 2
 """2: ``ego_history`` is measured from the past only (``redlight.data.history``; before, the synthetic world's
-last row carried the expert's next command), and ``decision_frame`` marks extra val/test frames."""
+last row carried the expert's next command), ``decision_frame`` marks extra val/test frames and
+``recovery_frame`` perturbed training frames."""
 HISTORY_STEPS = 16
 FUTURE_STEPS = 50
 IMAGE_FRAMES = 5
@@ -64,6 +65,9 @@ FIELDS: tuple[Field, ...] = (
     Field("decision_frame", (), np.dtype(np.bool_), "-",
           "an extra frame sampled at a decision point (synthetic val/test, world v4): only the decision slices "
           "count it, so the overall metrics keep the evenly spread frames as their population"),
+    Field("recovery_frame", (), np.dtype(np.bool_), "-",
+          "a training frame whose ego starts from a perturbed pose, labelled with the expert's plan back "
+          "(synthetic train split, WorldConfig.recovery)"),
 )
 FIELDS_BY_NAME = {f.name: f for f in FIELDS}
 ARRAY_FIELDS = tuple(f.name for f in FIELDS)
@@ -131,7 +135,8 @@ def validate_sample(sample: dict) -> dict:
 def make_sample(sample_id: str, sequence_id: str, **fields) -> dict:
     """A contract sample from arrays of any float/int/bool type: each field is cast to its contract dtype,
     and ``v0`` is set to the exact float32 norm of the last ``ego_history`` velocity. Every data source (the
-    synthetic world, the ScenarioNet adapter) builds its samples here. ``decision_frame`` defaults to False."""
+    synthetic world, the ScenarioNet adapter) builds its samples here. ``decision_frame`` and
+    ``recovery_frame`` default to False."""
     unknown = set(fields) - set(FIELDS_BY_NAME)
     if unknown:
         raise ConfigKeyError(f"sample {sample_id!r}: fields {sorted(unknown)} are not in the contract")
@@ -140,6 +145,7 @@ def make_sample(sample_id: str, sequence_id: str, **fields) -> dict:
         sample[name] = np.asarray(value, dtype=FIELDS_BY_NAME[name].dtype)
     sample["v0"] = np.float32(np.linalg.norm(sample["ego_history"][-1, :2]))
     sample.setdefault("decision_frame", np.bool_(False))
+    sample.setdefault("recovery_frame", np.bool_(False))
     return sample
 
 

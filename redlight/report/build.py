@@ -79,8 +79,13 @@ class RunRecord:
         return self.is_oracle or self.is_blind
 
     @property
+    def is_recovery(self) -> bool:
+        """Trained with recovery frames (``WorldConfig.recovery``): compared with the plain Baseline."""
+        return float(self.get("data.init_args.world.recovery.share", 0.0) or 0.0) > 0.0
+
+    @property
     def is_baseline(self) -> bool:
-        return not self.weighters and not any(self.aux) and not self.is_bound
+        return not self.weighters and not any(self.aux) and not self.is_bound and not self.is_recovery
 
     @property
     def is_full(self) -> bool:
@@ -123,7 +128,7 @@ def collect_runs(sweep_dir: str | Path) -> list[RunRecord]:
 
 def _order(runs: list[RunRecord]) -> list[RunRecord]:
     rank = {"blind": 0, "baseline": 1, "br": 2, "aux": 3, "full": 4, "oracle": 5}
-    return sorted(runs, key=lambda r: (rank.get(r.name.split("-")[0], 9), r.name))
+    return sorted(runs, key=lambda r: (r.is_recovery, rank.get(r.name.split("-")[0].split("_")[0], 9), r.name))
 
 
 def _baseline(runs: list[RunRecord]) -> RunRecord | None:
@@ -288,8 +293,8 @@ def _bounds(runs: list[RunRecord], out: Path) -> list[str]:
     for r in runs:
         if not r.is_bound:
             conditions.setdefault(_condition(r), []).append(r.metrics)
-    floor = [r.metrics for r in runs if r.is_blind] or None
-    ceiling = [r.metrics for r in runs if r.is_oracle] or None
+    floor = [r.metrics for r in runs if r.is_blind and not r.is_recovery] or None
+    ceiling = [r.metrics for r in runs if r.is_oracle and not r.is_recovery] or None
     metrics = [(label, key) for label, key in HEADLINE_KEYS
                if any(PREFIX + key in m for ms in conditions.values() for m in ms)]
 

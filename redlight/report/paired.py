@@ -2,7 +2,8 @@
 power lines and the paired-differences figure.
 
 Each condition is compared with the Baseline of the same seed, and every condition with the blind floor
-and the oracle ceiling of the same seed. Runs are grouped by condition (the run name without ``-seedN``);
+and the oracle ceiling of the same seed; a condition trained with recovery frames with the same condition
+trained without them. Runs are grouped by condition (the run name without ``-seedN``);
 a seed one side lacks is named and left out of that pair.
 """
 
@@ -36,22 +37,33 @@ def _by_condition(runs) -> dict[str, dict[int, object]]:
     return out
 
 
+RECOVERY_SUFFIX = "_recovery"
+"""A condition trained with recovery frames is named after its condition plus this (``experiments/*_recovery``)
+and compared with that condition only."""
+
+
 def comparisons(runs) -> list[tuple[str, str]]:
     """(reference condition, condition) pairs: each method condition vs Baseline, every non-floor condition vs
-    the floor, every non-ceiling condition vs the ceiling."""
+    the floor, every non-ceiling condition vs the ceiling, and each recovery-trained condition vs the same
+    condition trained without recovery frames."""
     groups = _by_condition(runs)
     first = {name: next(iter(g.values())) for name, g in groups.items()}
-    baseline = [n for n, r in first.items() if r.is_baseline]
-    floor = [n for n, r in first.items() if r.is_blind]
-    ceiling = [n for n, r in first.items() if r.is_oracle]
-    method = [n for n, r in first.items() if not r.is_bound]
+    plain = [n for n, r in first.items() if not r.is_recovery]
+    baseline = [n for n in plain if first[n].is_baseline]
+    floor = [n for n in plain if first[n].is_blind]
+    ceiling = [n for n in plain if first[n].is_oracle]
+    method = [n for n in plain if not first[n].is_bound]
     out = []
     for ref in baseline[:1]:
         out += [(ref, n) for n in method if n != ref]
     for ref in floor[:1]:
-        out += [(ref, n) for n in groups if n != ref and not first[n].is_blind]
+        out += [(ref, n) for n in plain if n != ref and not first[n].is_blind]
     for ref in ceiling[:1]:
-        out += [(n, ref) for n in groups if n != ref and not first[n].is_oracle]  # ceiling - condition
+        out += [(n, ref) for n in plain if n != ref and not first[n].is_oracle]  # ceiling - condition
+    for name, run in first.items():
+        without = name.removesuffix(RECOVERY_SUFFIX)
+        if run.is_recovery and without != name and without in groups:
+            out.append((without, name))
     return out
 
 

@@ -20,7 +20,9 @@ from tqdm import tqdm
 from redlight.data.schema import IMAGE_FRAMES, SCHEMA_VERSION, TL_NONE
 from redlight.data.shards import SPLITS, clear_incomplete, write_manifest, write_split
 from redlight.data.synthetic.decision_frames import decision_frames
-from redlight.data.synthetic.render import lamp_in_view, render_frame
+from redlight.data.synthetic.expert import controller_states
+from redlight.data.synthetic.recovery import draw_perturbation, recovery_sample
+from redlight.data.synthetic.render import lamp_in_view, render_frame, render_view
 from redlight.data.synthetic.world import (
     IMAGE_STRIDE,
     VISIBILITY_RANGE_M,
@@ -32,6 +34,7 @@ from redlight.data.synthetic.world import (
     simulate_sequence,
 )
 from redlight.errors import ConfigError
+from redlight.kinematics import DT
 
 DEFAULT_SEQUENCES = 5000
 """Total sequences of the default dataset: 2,000 train and 1,500 each for val and test, so that every
@@ -62,19 +65,51 @@ def make_samples_with_visibility(seed: int, index: int, config: WorldConfig,
     if counterfactual:  # val/test: the decision frames (their own noise stream, so the others keep their bytes)
         frames += decision_frames(seq, np.random.default_rng([seed, index, 3]), f"synth-{sequence_id}", config,
                                   taken={t0 for t0, _ in frames})
+    poses = {}
+    if not counterfactual and config.recovery.share > 0.0:  # train: recovery frames replace some frames
+        frames, poses = _with_recovery_frames(seq, frames, np.random.default_rng([seed, index, 4]), config)
     counts = {"frames": 0, "visible": 0}
     for t0, sample in frames:
         light = ego_light_index(seq, t0, config)
         resolved = light is not None and int(sample["tl_state"]) != TL_NONE
         near = resolved and seq.intersections[light].s_line - seq.ego_s[t0] <= VISIBILITY_RANGE_M
-        if near and not sample["decision_frame"]:
+        if near and not sample["decision_frame"] and t0 not in poses:  # the logged pose's view only
             counts["frames"] += 1
             counts["visible"] += int(lamp_in_view(seq, t0, light, config))
         if config.render_images:
-            sample["images"] = render_history(seq, t0, config)
+            sample["images"] = (render_history(seq, t0, config) if t0 not in poses
+                                else render_poses(seq, t0, poses[t0], config))
             if counterfactual and config.counterfactual_frames and resolved:
                 sample["images_swapped"] = render_history(seq, t0, config, swap=light)
     return [sample for _, sample in frames], counts
+
+
+def _with_recovery_frames(seq: Sequence, frames: list[tuple[int, dict]], rng: np.random.Generator,
+                          config: WorldConfig) -> tuple[list[tuple[int, dict]], dict[int, list]]:
+    """Replace each frame with probability ``recovery.share`` by its recovery frame (same t0 and id).
+    Returns the frames and, per replaced t0, the poses its camera frames are rendered from."""
+    states, out, poses = None, [], {}
+    for t0, sample in frames:
+        if rng.random() >= config.recovery.share:
+            out.append((t0, sample))
+            continue
+        states = states or controller_states(seq)
+        p = draw_perturbation(rng, float(sample["v0"]), config.recovery)
+        perturbed, poses[t0] = recovery_sample(seq, t0, p, states[t0], rng, sample["sample_id"],
+                                               sample["sequence_id"], config)
+        out.append((t0, perturbed))
+    return out, poses
+
+
+def render_poses(seq: Sequence, t0: int, poses: list, config: WorldConfig) -> np.ndarray:
+    """The 5 camera frames ending at t0 from the given 17 poses of steps t0 - 16 .. t0 (``recovery.Pose``):
+    (5, 3, H, W) uint8, oldest first, with the other vehicles where the log has them."""
+    images = []
+    for k in range(IMAGE_FRAMES - 1, -1, -1):
+        step, pose = t0 - IMAGE_STRIDE * k, poses[-1 - IMAGE_STRIDE * k]
+        others = [other_s[step] for other_s, valid in zip(seq.others_s, seq.others_valid) if valid[step]]
+        images.append(render_view(seq, config, step * DT, pose.s, pose.origin, pose.heading, others))
+    return np.stack(images)
 
 
 def make_samples(seed: int, index: int, config: WorldConfig, counterfactual: bool = False) -> list[dict]:

@@ -72,6 +72,26 @@ class DecisionFrameConfig:
 
 
 @dataclass
+class RecoveryConfig:
+    """Recovery frames (``recovery.py``): training frames whose ego starts from a perturbed pose, labelled
+    with the expert's plan back from there (ChauffeurNet's perturbations; TransFuser++ shifts its camera by
+    U[-1, 1] m and U[-5, 5] deg and uses the shifted frame with p = 0.5). Train split only; val and test
+    stay unperturbed.
+
+    Attributes:
+        share: probability that a training frame is perturbed (0 = none).
+        lateral_m: the offset from the lane centre is drawn from U[-lateral_m, lateral_m] (m).
+        heading_deg: the heading error from U[-heading_deg, heading_deg] (deg).
+        speed_fraction: the speed error from U[-f, f] x v0 (a stopped car stays stopped).
+    """
+
+    share: float = 0.0
+    lateral_m: float = 1.0
+    heading_deg: float = 5.0
+    speed_fraction: float = 0.1
+
+
+@dataclass
 class WorldConfig:
     """Knobs of the synthetic world. Defaults were tuned so that 2,000 sequences hit the target statistics.
 
@@ -122,6 +142,7 @@ class WorldConfig:
         targets: the target rules (corridor, angle, cap) that turn perception into targets.
         decision_frames: extra val/test frames at decision points (world v4), marked ``decision_frame``;
             only the decision slices of the rule metrics count them.
+        recovery: perturbed training frames labelled with the expert's way back, marked ``recovery_frame``.
     """
 
     duration_s: float = 20.0
@@ -155,6 +176,7 @@ class WorldConfig:
     counterfactual_frames: bool = True
     targets: TargetConfig = field(default_factory=TargetConfig)
     decision_frames: DecisionFrameConfig = field(default_factory=DecisionFrameConfig)
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -386,18 +408,26 @@ def _simulate_agent(
 
     A leader's speed is its logged forward difference (the world knows the whole log; on the last step there
     is none, and the controller keeps the previous candidate's)."""
-    s_arr, v_arr, a_arr = np.zeros(steps), np.zeros(steps), np.zeros(steps)
     controller = LongitudinalController(road, lights, driver, hard_brake)
-    s, v = s_init, v_init
-    for t in range(steps):
+    return integrate_controller(controller, s_init, v_init, 0, steps, leaders, log_steps=steps)
+
+
+def integrate_controller(controller: LongitudinalController, s: float, v: float, t_start: int, steps: int,
+                         leaders: list[tuple[np.ndarray, np.ndarray]], log_steps: int):
+    """Drive ``controller`` from arc length ``s`` (m) and speed ``v`` (m/s) at step ``t_start`` for ``steps``
+    steps among ``leaders`` (logged arc length and validity arrays of ``log_steps`` steps; a step past the log
+    has none). Returns (s, v, a) per step, shape (steps,); the controller keeps its decisions."""
+    s_arr, v_arr, a_arr = np.zeros(steps), np.zeros(steps), np.zeros(steps)
+    for k in range(steps):
+        t = t_start + k
         ahead = []
         for lead_s, lead_valid in leaders:
-            if lead_valid[t]:
-                nxt = min(t + 1, steps - 1)
+            if t < log_steps and lead_valid[t]:
+                nxt = min(t + 1, log_steps - 1)
                 ahead.append((lead_s[t] - s - VEHICLE_LENGTH_M,
                               (lead_s[nxt] - lead_s[t]) / DT if nxt > t else None))
         a = controller.accel(t, s, v, ahead)
-        s_arr[t], v_arr[t], a_arr[t] = s, v, a
+        s_arr[k], v_arr[k], a_arr[k] = s, v, a
         v_next = v + a * DT
         s += 0.5 * (v + v_next) * DT
         v = v_next
@@ -596,6 +626,14 @@ def ego_history_at(seq: Sequence, t0: int) -> np.ndarray:
     return history_from_speeds(seq.ego_v[k], heading)
 
 
+def route_and_goal_at(seq: Sequence, s: float, origin: np.ndarray, heading: float) -> tuple[np.ndarray, np.ndarray]:
+    """The route (20, 2) and goal (2,) in the ego frame of the pose ``origin`` (2,) m, ``heading`` rad, from the
+    road ahead of arc length ``s`` (m, where the pose projects): a pose off the centre sees it offset."""
+    route_xy, _, _ = seq.road.at(s + ROUTE_SPACING_M * np.arange(ROUTE_POINTS))
+    goal_xy, _, _ = seq.road.at(s + ROUTE_SPACING_M * ROUTE_POINTS)
+    return _to_ego(route_xy, origin, heading), _to_ego(goal_xy, origin, heading)
+
+
 def ego_light_index(seq: Sequence, t: int, config: WorldConfig) -> int | None:
     """Index of the intersection whose light is the ego-relevant one perception reports at step t (the
     nearest non-dark light with its stop line between 3 m behind and ``light_range_m`` ahead), or None."""
@@ -632,12 +670,11 @@ def cut_frames_at(seq: Sequence, t0s: list[int], rng: np.random.Generator, seque
         future_delta = np.diff(pts, axis=0)
         future_mask = np.arange(FUTURE_STEPS) < valid_steps
         future_delta[~future_mask] = 0.0
-        route_xy, _, _ = seq.road.at(seq.ego_s[t0] + ROUTE_SPACING_M * np.arange(ROUTE_POINTS))
-        goal_xy, _, _ = seq.road.at(seq.ego_s[t0] + ROUTE_SPACING_M * ROUTE_POINTS)
+        route, goal = route_and_goal_at(seq, float(seq.ego_s[t0]), origin, heading)
         lights, lines = perceive(seq, t0, rng, config)
         frames.append((t0, make_sample(
             f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=ego_history, future_delta=future_delta,
-            future_mask=future_mask, route=_to_ego(route_xy, origin, heading), goal=_to_ego(goal_xy, origin, heading),
+            future_mask=future_mask, route=route, goal=goal,
             **perception_targets(lights, lines, config.targets),
         )))
     return frames
