@@ -14,9 +14,11 @@ CLOSED_LOOP ?= 100
 # Seeds of sweep-2x2 (comma-separated): one seed by default; `make sweep-2x2 SEEDS=0,1,2` runs and reports three,
 # with the paired verdicts of the report's first section.
 SEEDS ?=
+# DAgger rounds of sweep-dagger (redlight dagger's other defaults: 100 train scenarios and 200 steps a round).
+DAGGER_ROUNDS ?= 2
 
 .DEFAULT_GOAL := help
-.PHONY: help install test docs lint bench data sweep-2x2 sweep-recovery sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
+.PHONY: help install test docs lint bench data sweep-2x2 sweep-recovery sweep-dagger sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
         sweep-rule-tokens sweep-data-scaling sweep-weighters sweep-decoder report clean
 
 help: ## list the targets
@@ -58,6 +60,11 @@ sweep-2x2: install ## the main job: Baseline, BR, AUX, Full and the bounds on th
 sweep-recovery: install ## the 2x2 and its bounds trained with recovery frames, into runs/2x2 beside them; then the report
 	$(BIN)/redlight sweep sweeps/recovery.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) \
 	    $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
+	$(BIN)/redlight report $(RUNS)/2x2 --print
+
+sweep-dagger: install ## the 2x2 (fitted if missing), then $(DAGGER_ROUNDS) DAgger rounds per run as <condition>_dagger runs; the report
+	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) \
+	    --dagger $(DAGGER_ROUNDS) $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/2x2 --print
 
 sweep-4x4: install ## reweighting {off, DCCL, ACCL, both} x aux {off, TL, SL, both}

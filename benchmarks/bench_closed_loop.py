@@ -1,6 +1,7 @@
 """Closed-loop speed: simulated scenario-seconds per wall-clock second with the tiny model on this machine
 (target >= 50 on 2 cores), the share of the time spent in the policy, and the cost per planning frame
-against open-loop evaluation of the same number of frames (dataset loader + rollout). The tiny model is the
+against open-loop evaluation of the same number of frames (dataset loader + rollout), and one DAgger
+round's collection rate (the same drives with the expert labelling every replan) against the plain drive. The tiny model is the
 default ``VLAConfig`` (random weights: speed does not depend on them)."""
 
 from __future__ import annotations
@@ -45,6 +46,12 @@ def main(scenarios: int = 64, batch_size: int = 64, ckpt: str | None = None) -> 
     other = run_closed_loop(policy, cases, ClosedLoopConfig(batch_size=batch_size,
                                                             lateral="lane" if ckpt else "policy"))
     expert = run_closed_loop(ExpertReplayPolicy(), cases, ClosedLoopConfig(batch_size=batch_size))
+    # One DAgger round's collection: the same drives with the expert labelling every replan.
+    from redlight.dagger.labeller import ExpertLabeller
+
+    labeller = ExpertLabeller("bench")
+    labelled = run_closed_loop(policy, cases, config, keep_frames=0, recorder=labeller)
+    plain = run_closed_loop(policy, cases, config, keep_frames=0)
     # Open loop over the same number of frames: the test loader and the batched rollout.
     loader = DrivingDataModule(str(path), batch_size=batch_size).test_dataloader()
     frames, t = 0, time.perf_counter()
@@ -69,6 +76,9 @@ def main(scenarios: int = 64, batch_size: int = 64, ckpt: str | None = None) -> 
         "policy_share_of_wall": round(calls["seconds"] / result.wall_seconds, 3),
         "planning_frames": calls["frames"],
         "closed_over_open_loop_per_frame": round(closed_per_frame / open_loop, 3),
+        "dagger_collection_sim_s_per_wall_s": round(labelled.sim_seconds / labelled.wall_seconds, 1),
+        "dagger_labelled_frames": labeller.frames,
+        "dagger_collection_over_plain_drive": round(labelled.wall_seconds / plain.wall_seconds, 3),
     })
 
 

@@ -1,6 +1,6 @@
 """Data: generation time of the default-size dataset, with the counterfactual (light-swapped) frames against
-without (target <= 1.5x), with world v4's decision frames against without them (the issue's "before vs
-after"), and the loader's rate.
+without (target <= 1.5x), with world v4's decision frames against without them, with recovery frames
+(half the training frames perturbed) against without, and the loader's rate.
 
 Generation is timed on ``--sequences`` (default 2,000) with 2 workers; the loader rate is samples/s of the
 training DataLoader (batch 32) including decoding and collation."""
@@ -18,14 +18,15 @@ from common import bench_dataset, write_result
 def main(sequences: int = 2000) -> dict:
     from redlight.data.datamodule import DrivingDataModule
     from redlight.data.synthetic.generate import generate_dataset
-    from redlight.data.synthetic.world import DecisionFrameConfig, WorldConfig
+    from redlight.data.synthetic.world import DecisionFrameConfig, RecoveryConfig, WorldConfig
 
     times = {}
     tmp = tempfile.mkdtemp()
     no_decision = WorldConfig(decision_frames=DecisionFrameConfig(0, 0, 0))
     try:
         for name, world in (("without", WorldConfig(counterfactual_frames=False)), ("with", WorldConfig()),
-                            ("without_decision_frames", no_decision)):
+                            ("without_decision_frames", no_decision),
+                            ("with_recovery_frames", WorldConfig(recovery=RecoveryConfig(share=0.5)))):
             t = time.perf_counter()
             generate_dataset(f"{tmp}/{name}", sequences=sequences, seed=5, config=world, workers=2, progress=False)
             times[name] = time.perf_counter() - t
@@ -44,6 +45,8 @@ def main(sequences: int = 2000) -> dict:
                                  "counterfactual_over_without": round(gen_s / times["without"], 3),
                                  "generate_without_decision_frames_seconds": round(times["without_decision_frames"], 2),
                                  "decision_frames_over_without": round(gen_s / times["without_decision_frames"], 3),
+                                 "generate_with_recovery_frames_seconds": round(times["with_recovery_frames"], 2),
+                                 "recovery_frames_over_without": round(times["with_recovery_frames"] / gen_s, 3),
                                  "generate_under_2_min": gen_s < 120, "loader_samples_per_s": round(rate, 1)})
 
 

@@ -1,5 +1,5 @@
 """One CLI: ``redlight fit|validate|test|predict --config ...`` (LightningCLI) and the project's own verbs
-``data``, ``calibrate``, ``evaluate``, ``sweep``, ``report``, ``closed-loop``.
+``data``, ``calibrate``, ``evaluate``, ``sweep``, ``report``, ``closed-loop``, ``dagger``.
 
 Lightning >= 2.5.1 ships no ``lightning fit`` command (that name belongs to lightning-sdk), so the
 project's form of ``lightning fit --config X`` is ``redlight fit --config X``.
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-PROJECT_VERBS = ("data", "calibrate", "evaluate", "sweep", "report", "closed-loop")
+PROJECT_VERBS = ("data", "calibrate", "evaluate", "sweep", "report", "closed-loop", "dagger")
 
 
 def stage_config_name(stage) -> str:

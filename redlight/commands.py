@@ -1,4 +1,4 @@
-"""The project's own verbs (argparse): data, calibrate, evaluate, sweep, report, closed-loop."""
+"""The project's own verbs (argparse): data, calibrate, evaluate, sweep, report, closed-loop, dagger."""
 
 from __future__ import annotations
 
@@ -156,6 +156,9 @@ def _sweep_parser(sub) -> None:
     sw.add_argument("--closed-loop", type=int, default=None, metavar="N",
                     help="after test, drive each run's best checkpoint through N test scenarios in closed loop "
                          "(both the full loop and --lateral lane)")
+    sw.add_argument("--dagger", type=int, default=None, metavar="ROUNDS",
+                    help="after test (and closed loop), fine-tune each run with ROUNDS of DAgger and evaluate it as "
+                         "the run <condition>_dagger-seed<S> beside it (redlight dagger's defaults otherwise)")
     sw.add_argument("--slurm", action="store_true", help="write runs/<sweep>/sweep.sbatch instead of running")
     sw.add_argument("--slurm-gpus", type=int, default=1, help="GPUs per run per node under SLURM")
     sw.add_argument("--slurm-nodes", type=int, default=1, help="nodes per run under SLURM")
@@ -174,7 +177,8 @@ def _run_sweep(args) -> int:
 
     from redlight.sweep import dry_run, load_sweep, run_sweep, write_slurm
 
-    sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds), closed_loop=args.closed_loop)
+    sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds), closed_loop=args.closed_loop,
+                       dagger=args.dagger)
     if args.dry_run:
         dry_run(sweep, args.devices)
         return 0
@@ -216,9 +220,22 @@ def _run_closed_loop(args) -> int:
     return run(args)
 
 
-PARSERS = [_data_parser, _calibrate_parser, _evaluate_parser, _sweep_parser, _report_parser, _closed_loop_parser]
+def _dagger_parser(sub) -> None:
+    from redlight.dagger.command import add_parser
+
+    add_parser(sub)
+
+
+def _run_dagger(args) -> int:
+    from redlight.dagger.command import run
+
+    return run(args)
+
+
+PARSERS = [_data_parser, _calibrate_parser, _evaluate_parser, _sweep_parser, _report_parser, _closed_loop_parser,
+           _dagger_parser]
 RUNNERS = {"data": _run_data, "calibrate": _run_calibrate, "evaluate": _run_evaluate, "sweep": _run_sweep,
-           "report": _run_report, "closed-loop": _run_closed_loop}
+           "report": _run_report, "closed-loop": _run_closed_loop, "dagger": _run_dagger}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -88,6 +88,8 @@ class Sweep:
     seeds: list[int] | None = None
     closed_loop: int | None = None
     """Scenarios each run drives in closed loop after its test (``--closed-loop N``); None = no closed loop."""
+    dagger: int | None = None
+    """DAgger rounds each run is fine-tuned with after its test (``--dagger ROUNDS``); None = none."""
 
 
 def drive_request(sweep: Sweep) -> DriveRequest:
@@ -117,11 +119,33 @@ def closed_loop_callback_args(sweep: Sweep) -> list[str]:
             f"--trainer.callbacks.split={request.split}"]
 
 
+def dagger_folder(run: Run) -> Path:
+    """Where a run's DAgger-fine-tuned model is evaluated: the run ``<condition>_dagger-...`` beside it
+    (``full-seed0`` -> ``full_dagger-seed0``; a run named without its condition gets it in front)."""
+    if run.name.startswith(run.condition):
+        return run.folder.parent / f"{run.condition}_dagger{run.name[len(run.condition):]}"
+    return run.folder.parent / f"{run.condition}_dagger-{run.name}"
+
+
+def dagger_command(sweep: Sweep, run: Run) -> list[str]:
+    """``redlight dagger`` on the run's fit config and tested checkpoint: rounds into ``<run>/dagger``, the
+    final model tested and driven (``--closed-loop`` scenarios, else 100) as the run ``dagger_folder``."""
+    return [sys.executable, "-m", "redlight", "dagger", "--config", str(run.folder / "config.yaml"),
+            "--ckpt_path", str(run.tested_checkpoint), "--rounds", str(sweep.dagger),
+            "--out", str(run.folder / "dagger"), "--evaluate", str(dagger_folder(run)),
+            "--closed-loop", str(sweep.closed_loop or 100)]
+
+
+def _dagger_done(sweep: Sweep, run: Run) -> bool:
+    return not sweep.dagger or (dagger_folder(run) / "metrics.json").is_file()
+
+
 def run_complete(sweep: Sweep, run: Run) -> bool:
-    """Tested, and driven in closed loop when the sweep asks for it (with this ``--closed-loop N``)."""
+    """Tested, driven in closed loop when the sweep asks for it (with this ``--closed-loop N``), and
+    fine-tuned with DAgger when it asks for that."""
     if not run.finished:
         return False
-    return sweep.closed_loop is None or not _missing_modes(sweep, run)
+    return (sweep.closed_loop is None or not _missing_modes(sweep, run)) and _dagger_done(sweep, run)
 
 
 def _missing_modes(sweep: Sweep, run: Run) -> list[str]:
@@ -168,10 +192,11 @@ def format_arg(key: str, value) -> str:
 
 
 def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int] | None = None,
-               closed_loop: int | None = None) -> Sweep:
+               closed_loop: int | None = None, dagger: int | None = None) -> Sweep:
     """Parse and expand a sweep YAML. ``seeds`` adds (or replaces) a ``seed_everything`` axis; ``closed_loop``
-    (scenarios) adds the closed-loop stages after test. It is a flag, not a YAML key: W&B validates sweep
-    YAMLs against its schema, which allows no additional top-level keys."""
+    (scenarios) adds the closed-loop stages after test, ``dagger`` (rounds) the DAgger stage after those.
+    They are flags, not YAML keys: W&B validates sweep YAMLs against its schema, which allows no additional
+    top-level keys."""
     path = Path(path)
     try:
         spec = yaml.safe_load(path.read_text())
@@ -200,8 +225,10 @@ def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int
     name = str(spec.get("name") or path.stem)
     if closed_loop is not None and closed_loop < 1:
         raise SweepError(f"{path}: --closed-loop needs a positive number of scenarios, got {closed_loop}")
+    if dagger is not None and dagger < 1:
+        raise SweepError(f"{path}: --dagger needs a positive number of rounds, got {dagger}")
     sweep = Sweep(name=name, path=path, command=[str(c) for c in command], parameters=axes,
-                  seeds=list(seeds) if seeds is not None else None, closed_loop=closed_loop)
+                  seeds=list(seeds) if seeds is not None else None, closed_loop=closed_loop, dagger=dagger)
     root = Path(runs_root) / name
     keys = list(axes)
     seen = set()
@@ -341,6 +368,11 @@ def _closed_loop_stages(sweep: Sweep, run: Run, env: dict, children: list, stopp
         cmd = extra["closed_loop_command"] = closed_loop_command(sweep, run, missing, int(threads) if threads else None)
         ended = _stage(sweep, run, "closed-loop", cmd, env, children, stopping,
                        done=lambda: not _missing_modes(sweep, run))
+        if ended:
+            return ended
+    if global_rank() == 0 and not _dagger_done(sweep, run):
+        cmd = extra["dagger_command"] = dagger_command(sweep, run)
+        ended = _stage(sweep, run, "dagger", cmd, env, children, stopping, done=lambda: _dagger_done(sweep, run))
         if ended:
             return ended
     _write_status(run, "finished", **({"fit_command": fit_cmd, "test_command": test_cmd} if fit_cmd else {}), **extra)

@@ -185,3 +185,10 @@ def test_recovery_conditions_are_paired_with_the_same_condition_without_recovery
     assert not any(ref.endswith("_recovery") for ref, _ in pairs)
     expected = [(n, f"{n}_recovery") for n in ("blind", "baseline", "full")]
     assert [p for p in pairs if p[1].endswith("_recovery")] == expected
+    # A DAgger run folder (its marker file) pairs with the condition it was fine-tuned from.
+    dagger = run("baseline_dagger")
+    dagger.folder.mkdir(parents=True)
+    (dagger.folder / "dagger.json").write_text("{}")
+    pairs = comparisons([*runs, dagger])
+    assert ("baseline", "baseline_dagger") in pairs and not any(ref == "baseline_dagger" for ref, _ in pairs)
+    assert ("baseline_dagger", "full") not in pairs

@@ -244,3 +244,38 @@ def test_under_slurm_only_global_rank_zero_drives(tmp_path, monkeypatch):
     fresh = stage_command(sweep, sweep.runs[1], "test")
     assert "--trainer.callbacks+=redlight.closed_loop.callback.ClosedLoopAfterTest" in fresh
     assert "--trainer.callbacks.scenarios=3" in fresh
+
+
+def test_the_dagger_stage_runs_after_test_into_a_sibling_run_and_resumes(tmp_path, monkeypatch):
+    import redlight.sweep as sweep_module
+
+    commands = []
+
+    def fake_stage(cmd, log, env, children):
+        commands.append(cmd)
+        if "dagger" in cmd:  # what `redlight dagger --evaluate DIR` leaves: DIR as a finished run
+            target = Path(cmd[cmd.index("--evaluate") + 1])
+            target.mkdir(parents=True, exist_ok=True)
+            (target / "metrics.json").write_text("{}")
+        return 0
+
+    monkeypatch.setattr(sweep_module, "_run_stage", fake_stage)
+    path, runs = stub_sweep(tmp_path), tmp_path / "runs"
+    sweep = load_sweep(path, runs, dagger=2)
+    run = sweep.runs[0]
+    run.folder.mkdir(parents=True)
+    (run.folder / "metrics.json").write_text("{}")  # tested
+    assert not sweep_module.run_complete(sweep, run)
+    assert sweep_module.execute_run(sweep, run, None, dict(os.environ), [], lambda: False) == "finished"
+    (cmd,) = commands
+    assert cmd[3] == "dagger" and cmd[cmd.index("--rounds") + 1] == "2"
+    assert cmd[cmd.index("--out") + 1] == str(run.folder / "dagger")
+    target = sweep_module.dagger_folder(run)
+    assert target.parent == run.folder.parent and target.name == "stub_dagger-seed0"
+    named = sweep_module.Run("full-seed0", {}, tmp_path / "full-seed0", "full")
+    assert sweep_module.dagger_folder(named).name == "full_dagger-seed0"
+    assert sweep_module.run_complete(sweep, run)
+    assert sweep_module.execute_run(sweep, run, None, dict(os.environ), [], lambda: False) == "finished"
+    assert len(commands) == 1  # done: a rerun repeats nothing
+    with pytest.raises(sweep_module.SweepError, match="--dagger"):
+        load_sweep(path, runs, dagger=0)

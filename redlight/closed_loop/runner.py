@@ -117,7 +117,7 @@ def _collided(drive: Drive, t: int, lateral_limit: float) -> bool:
 
 
 def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig, with_images: bool,
-               keep_frames: set[str]):
+               keep_frames: set[str], recorder=None):
     end_default = min(len(sc.seq.ego_s) for sc in scenarios) - 1
     end = end_default if cfg.end_step is None else cfg.end_step
     drives = [Drive(sc, cfg.start_step, min(end, len(sc.seq.ego_s) - 1), with_images,
@@ -138,6 +138,8 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
         tau = (t - cfg.start_step) % replan_every
         if tau == 0:
             batch = build_batch([drives[i] for i in active], t, with_images, noise_seed)
+            if recorder is not None:  # before eviction: the recorder may keep this observation's frames
+                recorder([drives[i] for i in active], batch, t)
             for i in active:  # the next observation shows nothing older than this
                 drives[i].evict_frames(t + replan_every - CAMERA_SPAN_STEPS)
             plan, red = _plan_array(policy(batch), len(active))
@@ -238,13 +240,15 @@ def policy_needs_images(policy: Policy, scenarios: list[Scenario]) -> bool:
 
 
 def run_closed_loop(policy: Policy, scenarios: list[Scenario], config: ClosedLoopConfig = ClosedLoopConfig(),  # noqa: B008
-                    keep_frames: int = 1) -> ClosedLoopResult:
+                    keep_frames: int = 1, recorder=None) -> ClosedLoopResult:
     """Drive ``policy`` through ``scenarios`` (in batches of ``config.batch_size``) and score every drive.
 
     Args:
         policy: any callable ``policy(batch) -> plan`` (see ``redlight.closed_loop.policies``).
         keep_frames: keep every camera frame of this many scenarios (the first whose logged expert approaches
             a red light, for the report's strip); the others hold only the frames their next observation needs.
+        recorder: called at every replan with (the active drives, their observation batch, the step t) before
+            the policy plans (DAgger's labeller, ``redlight.dagger``); None records nothing.
     """
     if not scenarios:
         raise ConfigError("closed loop: no scenarios to run")
@@ -260,7 +264,7 @@ def run_closed_loop(policy: Policy, scenarios: list[Scenario], config: ClosedLoo
     rows, traces, frames, peak = [], {}, {}, 0
     for lo in range(0, len(scenarios), config.batch_size):
         chunk = scenarios[lo : lo + config.batch_size]
-        r, tr, fr, held = _run_batch(policy, chunk, config, with_images, wanted)
+        r, tr, fr, held = _run_batch(policy, chunk, config, with_images, wanted, recorder)
         rows += r
         traces.update(tr)
         frames.update(fr)

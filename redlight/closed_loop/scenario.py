@@ -10,7 +10,14 @@ from pathlib import Path
 
 from redlight.data.shards import SPLITS, read_manifest
 from redlight.data.synthetic.generate import split_assignment
-from redlight.data.synthetic.world import WORLD_VERSION, Sequence, WorldConfig, simulate_sequence
+from redlight.data.synthetic.world import (
+    WORLD_VERSION,
+    DecisionFrameConfig,
+    RecoveryConfig,
+    Sequence,
+    WorldConfig,
+    simulate_sequence,
+)
 from redlight.data.targets import TargetConfig
 from redlight.errors import ConfigError, ConfigKeyError
 
@@ -38,8 +45,9 @@ def world_config_from_manifest(config: dict) -> WorldConfig:
     unknown = set(config) - fields
     if unknown:
         raise ConfigKeyError(f"the manifest's generator config has keys {sorted(unknown)} that WorldConfig lacks")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k != "targets"}
-    return WorldConfig(**values, targets=TargetConfig(**config.get("targets", {})))
+    nested = {"targets": TargetConfig, "decision_frames": DecisionFrameConfig, "recovery": RecoveryConfig}
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k not in nested}
+    return WorldConfig(**values, **{k: cls(**config[k]) for k, cls in nested.items() if k in config})
 
 
 def sequence_id(seed: int, index: int) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
 
 from redlight.data.schema import collate
 from redlight.data.shards import SplitData
@@ -135,6 +135,9 @@ class DrivingDataModule(L.LightningDataModule):
         camera_less: drop ``images`` even when the dataset has them.
         val_max_frames: use only the first N validation frames during fit (None = all); ``test`` always
             uses the whole split.
+        extra_train: dataset directories whose ``train`` splits join the training set (``redlight dagger``'s
+            aggregated rounds); their frames are appended after this dataset's, ``train_fraction`` does not
+            apply to them.
     """
 
     def __init__(
@@ -150,8 +153,10 @@ class DrivingDataModule(L.LightningDataModule):
         predict_split: str = "test",
         camera_less: bool = False,
         val_max_frames: int | None = None,
+        extra_train: list[str] | None = None,
     ):
         super().__init__()
+        self.extra_train = list(extra_train or [])
         self.path = path
         self.batch_size = batch_size
         self.num_workers = num_workers
@@ -217,12 +222,16 @@ class DrivingDataModule(L.LightningDataModule):
             per_lightning_epoch = per_epoch if float(limit) >= 1.0 else int(per_epoch * float(limit))
         return divmod(taken, max(1, per_lightning_epoch))
 
-    def train_dataset(self) -> FrameDataset:
+    def train_dataset(self) -> Dataset:
         data = self.split("train")
         indices = None
         if self.train_fraction < 1.0:
             indices = nested_fraction_indices(data.sequence_index(), self.train_fraction, self.fraction_seed)
-        return FrameDataset(data, indices, drop_images=self.camera_less)
+        own = FrameDataset(data, indices, drop_images=self.camera_less)
+        if not self.extra_train:
+            return own
+        return ConcatDataset([own] + [FrameDataset(SplitData(Path(p), "train"), drop_images=self.camera_less)
+                                      for p in self.extra_train])
 
     def train_dataloader(self) -> DataLoader:
         dataset = self.train_dataset()
@@ -278,11 +287,12 @@ class SyntheticDataModule(DrivingDataModule):
         shuffle_seed: int | None = None,
         camera_less: bool = False,
         val_max_frames: int | None = None,
+        extra_train: list[str] | None = None,
     ):
         super().__init__(
             path=cache_dir, batch_size=batch_size, num_workers=num_workers, train_fraction=train_fraction,
             fraction_seed=fraction_seed, shuffle_seed=shuffle_seed, camera_less=camera_less,
-            val_max_frames=val_max_frames,
+            val_max_frames=val_max_frames, extra_train=extra_train,
         )
         self.cache_dir, self.sequences, self.seed, self.world = cache_dir, sequences, seed, copy.deepcopy(world)
         self.val_fraction, self.test_fraction = val_fraction, test_fraction

@@ -84,8 +84,18 @@ class RunRecord:
         return float(self.get("data.init_args.world.recovery.share", 0.0) or 0.0) > 0.0
 
     @property
+    def is_dagger(self) -> bool:
+        """Fine-tuned with DAgger (``redlight dagger --evaluate`` wrote this folder): compared with its condition."""
+        return (self.folder / "dagger.json").is_file()
+
+    @property
+    def is_variant(self) -> bool:
+        """Recovery-trained or DAgger-fine-tuned: compared with the same condition without, never a reference."""
+        return self.is_recovery or self.is_dagger
+
+    @property
     def is_baseline(self) -> bool:
-        return not self.weighters and not any(self.aux) and not self.is_bound and not self.is_recovery
+        return not self.weighters and not any(self.aux) and not self.is_bound and not self.is_variant
 
     @property
     def is_full(self) -> bool:
@@ -128,7 +138,8 @@ def collect_runs(sweep_dir: str | Path) -> list[RunRecord]:
 
 def _order(runs: list[RunRecord]) -> list[RunRecord]:
     rank = {"blind": 0, "baseline": 1, "br": 2, "aux": 3, "full": 4, "oracle": 5}
-    return sorted(runs, key=lambda r: (r.is_recovery, rank.get(r.name.split("-")[0].split("_")[0], 9), r.name))
+    return sorted(runs, key=lambda r: (r.is_recovery, r.is_dagger, rank.get(r.name.split("-")[0].split("_")[0], 9),
+                                       r.name))
 
 
 def _baseline(runs: list[RunRecord]) -> RunRecord | None:
@@ -293,8 +304,8 @@ def _bounds(runs: list[RunRecord], out: Path) -> list[str]:
     for r in runs:
         if not r.is_bound:
             conditions.setdefault(_condition(r), []).append(r.metrics)
-    floor = [r.metrics for r in runs if r.is_blind and not r.is_recovery] or None
-    ceiling = [r.metrics for r in runs if r.is_oracle and not r.is_recovery] or None
+    floor = [r.metrics for r in runs if r.is_blind and not r.is_variant] or None
+    ceiling = [r.metrics for r in runs if r.is_oracle and not r.is_variant] or None
     metrics = [(label, key) for label, key in HEADLINE_KEYS
                if any(PREFIX + key in m for ms in conditions.values() for m in ms)]
 

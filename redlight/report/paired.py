@@ -2,8 +2,8 @@
 power lines and the paired-differences figure.
 
 Each condition is compared with the Baseline of the same seed, and every condition with the blind floor
-and the oracle ceiling of the same seed; a condition trained with recovery frames with the same condition
-trained without them. Runs are grouped by condition (the run name without ``-seedN``);
+and the oracle ceiling of the same seed; a condition trained with recovery frames, or fine-tuned with
+DAgger, with the same condition without. Runs are grouped by condition (the run name without ``-seedN``);
 a seed one side lacks is named and left out of that pair.
 """
 
@@ -37,18 +37,19 @@ def _by_condition(runs) -> dict[str, dict[int, object]]:
     return out
 
 
-RECOVERY_SUFFIX = "_recovery"
-"""A condition trained with recovery frames is named after its condition plus this (``experiments/*_recovery``)
-and compared with that condition only."""
+VARIANT_SUFFIXES = ("_recovery", "_dagger")
+"""A condition trained with recovery frames (``experiments/*_recovery``) or fine-tuned with DAgger
+(``redlight dagger --evaluate``) is named after its condition plus one of these and compared with that
+condition only."""
 
 
 def comparisons(runs) -> list[tuple[str, str]]:
     """(reference condition, condition) pairs: each method condition vs Baseline, every non-floor condition vs
-    the floor, every non-ceiling condition vs the ceiling, and each recovery-trained condition vs the same
-    condition trained without recovery frames."""
+    the floor, every non-ceiling condition vs the ceiling, and each variant (recovery-trained, DAgger
+    fine-tuned) vs the same condition without."""
     groups = _by_condition(runs)
     first = {name: next(iter(g.values())) for name, g in groups.items()}
-    plain = [n for n, r in first.items() if not r.is_recovery]
+    plain = [n for n, r in first.items() if not r.is_variant]
     baseline = [n for n in plain if first[n].is_baseline]
     floor = [n for n in plain if first[n].is_blind]
     ceiling = [n for n in plain if first[n].is_oracle]
@@ -61,9 +62,10 @@ def comparisons(runs) -> list[tuple[str, str]]:
     for ref in ceiling[:1]:
         out += [(n, ref) for n in plain if n != ref and not first[n].is_oracle]  # ceiling - condition
     for name, run in first.items():
-        without = name.removesuffix(RECOVERY_SUFFIX)
-        if run.is_recovery and without != name and without in groups:
-            out.append((without, name))
+        for suffix in VARIANT_SUFFIXES:
+            without = name.removesuffix(suffix)
+            if run.is_variant and without != name and without in groups:
+                out.append((without, name))
     return out
 
 
