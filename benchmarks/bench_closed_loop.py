@@ -1,8 +1,8 @@
 """Closed-loop speed: simulated scenario-seconds per wall-clock second with the tiny model on this machine
 (target >= 50 on 2 cores), the share of the time spent in the policy, and the cost per planning frame
 against open-loop evaluation of the same number of frames (dataset loader + rollout), and one DAgger
-round's collection rate (the same drives with the expert labelling every replan) against the plain drive. The tiny model is the
-default ``VLAConfig`` (random weights: speed does not depend on them)."""
+round's collection rate (the same drives with the expert labelling every replan) against the plain drive.
+The tiny model is the default ``VLAConfig`` (random weights: speed does not depend on them)."""
 
 from __future__ import annotations
 
