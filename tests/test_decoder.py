@@ -110,3 +110,20 @@ def test_kinematic_output_is_jerk_bounded_whatever_the_network_says():
     moving = (speeds[:, 2:] > 1e-3) & (speeds[:, 1:-1] > 1e-3)  # a stop ends the deceleration at once
     assert jerk[moving].abs().max() <= 4.0 + 1e-3
     assert accel.min() >= -8.0 - 1e-4 and accel.max() <= 4.0 + 1e-4
+
+
+def test_rest_hold_turns_a_slow_roll_from_rest_into_a_hold_and_nothing_else():
+    from redlight.errors import ConfigError
+
+    roll = torch.zeros(3, 50, 2)
+    roll[:, :, 0] = 0.014  # 0.14 m/s: 0.7 m in 5 s
+    roll[2, :, 0] = 0.5  # a launch: 25 m
+    v0 = torch.tensor([0.0, 5.0, 0.0])  # at rest, moving, at rest
+    off = ActionDecoder(DecoderConfig(), memory_dim=8)
+    assert torch.equal(off.hold_at_rest(roll, v0), roll)  # the default keeps every plan
+    on = ActionDecoder(DecoderConfig(rest_hold_m=1.0), memory_dim=8)
+    held = on.hold_at_rest(roll, v0)
+    assert torch.equal(held[0], torch.zeros(50, 2))  # the roll from rest holds
+    assert torch.equal(held[1], roll[1]) and torch.equal(held[2], roll[2])  # moving, or launching: unchanged
+    with pytest.raises(ConfigError, match="rest_hold_m"):
+        DecoderConfig(rest_hold_m=-1.0)

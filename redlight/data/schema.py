@@ -67,7 +67,7 @@ FIELDS: tuple[Field, ...] = (
           "count it, so the overall metrics keep the evenly spread frames as their population"),
     Field("recovery_frame", (), np.dtype(np.bool_), "-",
           "a training frame whose ego starts from a perturbed pose, labelled with the expert's plan back "
-          "(synthetic train split, WorldConfig.recovery)"),
+          "(synthetic train split, WorldConfig.recovery); absent = False", optional=True),
 )
 FIELDS_BY_NAME = {f.name: f for f in FIELDS}
 ARRAY_FIELDS = tuple(f.name for f in FIELDS)

@@ -44,6 +44,8 @@ from redlight.errors import ConfigError
 from redlight.kinematics import DT, headings, history_curvature, speeds_with_v0, wrap_angle
 from redlight.model.encoders import SPEED_SCALE
 
+REST_SPEED = 1.0
+"""m/s: below it the ego is at rest (the metrics' ``stop_speed``), where ``rest_hold_m`` applies."""
 DecoderTraining = Literal["teacher_forcing", "noisy_teacher", "rollout", "context_only"]
 DecoderOutput = Literal["delta", "kinematic"]
 
@@ -70,6 +72,11 @@ class DecoderConfig:
         jerk_max: ``kinematic``: the most the acceleration moves per second (m/s³).
         curvature_rate_max: ``kinematic``: the most the curvature moves per second (1/(m·s)).
         curvature_range: ``kinematic``: bounds of the path curvature (1/m).
+        rest_hold_m: inference only: a plan from rest (v0 below 1 m/s) whose 5 s travel is below this (m)
+            becomes a hold (no motion). Where the inputs leave "hold" and a rare "launch soon" apart (a red
+            wait the policy cannot time), the regression plans their mean, a slow roll (measured: median
+            0.69 m in 5 s at red waits the expert holds), which the closed loop follows over the line; this
+            chooses the hold mode instead. 0 (the default) keeps every plan as regressed.
     """
 
     chunk_len: int = 5
@@ -87,6 +94,7 @@ class DecoderConfig:
     jerk_max: float = 4.0
     curvature_rate_max: float = 0.2
     curvature_range: tuple[float, float] = (-0.2, 0.2)
+    rest_hold_m: float = 0.0
 
     def __post_init__(self):
         if self.training not in ("teacher_forcing", "noisy_teacher", "rollout", "context_only"):
@@ -94,6 +102,8 @@ class DecoderConfig:
                              "noisy_teacher, rollout or context_only")
         if self.output not in ("delta", "kinematic"):
             raise ConfigError(f"model.vla.decoder.output={self.output!r}: expected delta or kinematic")
+        if self.rest_hold_m < 0:
+            raise ConfigError(f"model.vla.decoder.rest_hold_m={self.rest_hold_m}: must be >= 0")
 
 
 def _bin(values: Tensor, low: float, high: float, bins: int) -> Tensor:
@@ -234,9 +244,18 @@ class ActionDecoder(nn.Module):
         chunk = self.cfg.chunk_len
         if self.cfg.training == "context_only":
             zeros = torch.zeros(b, self.n_chunks, chunk, 2, device=memory.device, dtype=mem.dtype)
-            return self._decode(self._embed(zeros, v0), mem, v0, start)["delta"].float()
+            return self.hold_at_rest(self._decode(self._embed(zeros, v0), mem, v0, start)["delta"].float(), v0)
         chunks = torch.zeros(b, 1, chunk, 2, device=memory.device, dtype=mem.dtype)
         for _ in range(self.n_chunks):
             step = self._decode(self._embed(chunks, v0), mem, v0, start)["delta"][:, -chunk:]
             chunks = torch.cat([chunks, step.reshape(b, 1, chunk, 2).to(chunks.dtype)], dim=1)
-        return chunks[:, 1:].reshape(b, FUTURE_STEPS, 2).float()
+        return self.hold_at_rest(chunks[:, 1:].reshape(b, FUTURE_STEPS, 2).float(), v0)
+
+    def hold_at_rest(self, delta: Tensor, v0: Tensor) -> Tensor:
+        """``rest_hold_m``: plans (B, 50, 2) m from rest (v0 (B,) below 1 m/s) that travel less than it become
+        holds (zeros); every other plan is returned unchanged (all of them when it is 0)."""
+        if self.cfg.rest_hold_m <= 0:
+            return delta
+        travel = torch.linalg.vector_norm(delta, dim=-1).sum(dim=1)
+        hold = (v0.to(delta.device) < REST_SPEED) & (travel < self.cfg.rest_hold_m)
+        return torch.where(hold[:, None, None], torch.zeros_like(delta), delta)
