@@ -137,7 +137,10 @@ def dagger_command(sweep: Sweep, run: Run) -> list[str]:
 
 
 def _dagger_done(sweep: Sweep, run: Run) -> bool:
-    return not sweep.dagger or (dagger_folder(run) / "metrics.json").is_file()
+    """No DAgger asked for, or its run folder complete (``dagger.json`` is written after test and closed loop)."""
+    from redlight.dagger.command import DAGGER_MARKER
+
+    return not sweep.dagger or (dagger_folder(run) / DAGGER_MARKER).is_file()
 
 
 def run_complete(sweep: Sweep, run: Run) -> bool:

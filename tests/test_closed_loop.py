@@ -494,3 +494,22 @@ def test_real_logs_and_other_world_versions_are_refused(tiny_dataset, tmp_path):
         (folder / "manifest.json").write_text(json.dumps({**manifest, "generator": generator}))
         with pytest.raises(ConfigError, match="synthetic-world dataset" if name == "real" else "world version 2"):
             load_scenarios(folder, "test")
+
+
+def test_a_wait_that_sits_through_green_and_creeps_on_the_next_red_is_no_launch():
+    # Red until 3 s, green 3-7 s, red 7-17 s, green again from 17 s. The ego rests 2 m before the line through
+    # the red and the whole green, creeps over on the next red and drives off: a creep, not a launch (before,
+    # its speed in the green from 17 s counted as one).
+    inter = light(50.0, green_s=4.0, red_s=10.0, phase_s=11.0)
+    assert [inter.phase(t) for t in (2.9, 3.0, 6.9, 7.0, 16.9, 17.0)] == [2, 0, 0, 2, 2, 0]
+    n = 200
+    v = np.zeros(n)
+    v[:10] = np.linspace(4.5, 0.5, 10)
+    v[80:] = np.minimum(0.05 * np.arange(1, n - 80 + 1), 6.0)  # moves from 8 s, during the second red
+    s = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.1)])
+    s += 48.0 - s[10]
+    phases = [inter.phase(k * 0.1) for k in range(n)]
+    crossing = int(np.nonzero(s >= 50.0)[0][0])
+    assert phases[crossing] == 2 and v[170] >= 1.0  # it crosses on red, and is moving in the green from 17 s
+    m = drive_metrics(trace(s, v, [inter]))
+    assert m["red_creep_violations"][0] >= 1 and m["red_wait_launch_share"] == (0, 1)

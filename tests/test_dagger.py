@@ -130,3 +130,22 @@ def test_bad_knobs_are_named():
         DaggerConfig(rounds=0)
     with pytest.raises(ConfigError, match="--lateral"):
         DaggerConfig(lateral="sideways")
+
+
+@pytest.mark.slow
+def test_more_rounds_keep_the_finished_ones_and_a_redone_round_redoes_the_next(tiny_dataset, tmp_path):
+    ckpt = write_checkpoint(tmp_path / "model.ckpt")
+    config = str(write_config(tmp_path / "config.yaml", tiny_dataset, wandb=False))
+    out, lines = tmp_path / "dagger", []
+    run_dagger([config], ckpt, DaggerConfig(rounds=1, scenarios=2, steps=2, batch_size=4), out, log=lines.append)
+    first = (out / "round-1" / "model.ckpt").read_bytes()
+    lines.clear()
+    run_dagger([config], ckpt, DaggerConfig(rounds=2, scenarios=2, steps=2, batch_size=2), out, log=lines.append)
+    assert any("round 1: finished, skipped" in line for line in lines)  # --rounds 2 after 1: round 1 kept
+    assert (out / "round-1" / "model.ckpt").read_bytes() == first
+    # Round 1's model replaced by other bytes: round 2 was made from the old one, so it is redone.
+    (out / "round-1" / "model.ckpt").write_bytes((out / "round-2" / "model.ckpt").read_bytes())
+    lines.clear()
+    run_dagger([config], ckpt, DaggerConfig(rounds=2, scenarios=2, steps=2, batch_size=4), out, log=lines.append)
+    assert any("round 1: finished, skipped" in line for line in lines)
+    assert not any("round 2: finished, skipped" in line for line in lines)

@@ -146,3 +146,14 @@ def test_a_negative_recovery_weight_is_refused_naming_the_key():
 
     with pytest.raises(ConfigError, match="loss.primary.recovery_weight"):
         PrimaryLossConfig(recovery_weight=-1.0)
+
+
+def test_a_manifests_world_config_round_trips_with_its_nested_configs():
+    import json
+    from dataclasses import asdict
+
+    from redlight.closed_loop.scenario import world_config_from_manifest
+    from redlight.data.synthetic.world import DecisionFrameConfig
+
+    world = WorldConfig(recovery=RecoveryConfig(share=0.5), decision_frames=DecisionFrameConfig(3, 2, 1))
+    assert world_config_from_manifest(json.loads(json.dumps(asdict(world)))) == world

@@ -257,6 +257,7 @@ def test_the_dagger_stage_runs_after_test_into_a_sibling_run_and_resumes(tmp_pat
             target = Path(cmd[cmd.index("--evaluate") + 1])
             target.mkdir(parents=True, exist_ok=True)
             (target / "metrics.json").write_text("{}")
+            (target / "dagger.json").write_text("{}")  # last: the folder is complete
         return 0
 
     monkeypatch.setattr(sweep_module, "_run_stage", fake_stage)

@@ -152,6 +152,18 @@ def _launch_delays(s, v, steps, inter, others_s, cfg) -> tuple[list[float], int]
     return delays, stalled
 
 
+def _launched(v: np.ndarray, phases: np.ndarray, crossed: np.ndarray, rest: int, green: int, cfg) -> bool:
+    """Whether the wait that came to rest at index ``rest`` ended in a launch on the green that began at index
+    ``green``: it crossed the line during that green (the first crossing after the rest: one on red is a creep,
+    whatever follows), or, never crossing before the drive ended, it reached ``launch_speed`` during it."""
+    after = [int(k) + 1 for k in crossed if k >= rest]  # the step at which the front is past the line
+    window = np.arange(green, len(phases))
+    window = window[: int(np.argmax(phases[window] != PHASE_GREEN)) or len(window)] if len(window) else window
+    if after:
+        return after[0] in set(window.tolist())
+    return bool(len(window) and np.any(v[window] >= cfg.launch_speed))
+
+
 def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMetricConfig()) -> dict:  # noqa: B008
     """``{name: (numerator, denominator)}`` of one scenario for every name in ``METRIC_NAMES``, plus the
     scenario's own events under ``events``."""
@@ -189,10 +201,7 @@ def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMet
             green_after = np.nonzero(phases[ego_rest:] == PHASE_GREEN)[0]
             if len(green_after):  # the wait had its chance to end in a launch
                 waits_decided += 1
-                g = ego_rest + int(green_after[0])
-                first_cross = next((int(k) for k in crossed if k >= ego_rest), n)
-                waits_launched += int(first_cross >= g and np.any((v[g:] >= cfg.launch_speed)
-                                                                  & (phases[g:] == PHASE_GREEN)))
+                waits_launched += int(_launched(v, phases, crossed, ego_rest, ego_rest + int(green_after[0]), cfg))
         ego_stop = _rest_before(s, v, phases, inter.s_line, cfg, after_moving=True)
         exp_stop = _rest_before(trace.expert_s, trace.expert_v, _phases(inter, exp_steps), inter.s_line, cfg,
                                 after_moving=True)

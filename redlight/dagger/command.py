@@ -20,7 +20,8 @@ from redlight.atomic import atomic_write_json
 from redlight.errors import InputNotFoundError
 
 DAGGER_MARKER = "dagger.json"
-"""A run folder made by ``--evaluate``: the report reads it as the condition fine-tuned with DAgger."""
+"""A run folder made by ``--evaluate``, written after its test and both closed-loop modes (so it marks the
+folder complete): the report reads the folder as the condition fine-tuned with DAgger."""
 
 
 def add_parser(sub) -> None:
@@ -65,10 +66,8 @@ def evaluate(configs: list[str], ckpt: Path, rounds_folder: Path, folder: Path, 
     from redlight.module import RedLightModule
 
     folder.mkdir(parents=True, exist_ok=True)
+    (folder / DAGGER_MARKER).unlink(missing_ok=True)  # written last: its presence marks the folder complete
     shutil.copyfile(configs[0], folder / "config.yaml")
-    rounds = sorted(rounds_folder.glob("round-*/round.json"), key=lambda p: int(p.parent.name.split("-")[1]))
-    atomic_write_json(folder / DAGGER_MARKER, {"checkpoint": str(ckpt), "source_configs": configs,
-                                               "rounds": [json.loads(p.read_text()) for p in rounds]})
     datamodule = load_datamodule(configs)
     module = RedLightModule.load_from_checkpoint(str(ckpt), map_location="cpu")
     module.metrics_path = str(folder / "metrics.json")
@@ -79,6 +78,9 @@ def evaluate(configs: list[str], ckpt: Path, rounds_folder: Path, folder: Path, 
     trainer.test(module, datamodule=datamodule, verbose=False)
     request = DriveRequest(split="test", scenarios=scenarios, ids=None, lateral=("policy", "lane"))
     drive_module(module, datamodule, request, lambda lateral: folder / MODE_FOLDERS[lateral], log=log)
+    rounds = sorted(rounds_folder.glob("round-*/round.json"), key=lambda p: int(p.parent.name.split("-")[1]))
+    atomic_write_json(folder / DAGGER_MARKER, {"checkpoint": str(ckpt), "source_configs": configs,
+                                               "rounds": [json.loads(p.read_text()) for p in rounds]})
 
 
 def run(args) -> int:

@@ -14,7 +14,7 @@ import math
 
 from redlight.closed_loop.drive import Drive
 from redlight.data.schema import make_sample
-from redlight.data.synthetic.expert import controller_states, expert_plan
+from redlight.data.synthetic.expert import expert_plan, logged_controller
 from redlight.data.synthetic.world import LongitudinalController
 
 INPUT_FIELDS = ("ego_history", "route", "goal", "images", "tl_state", "tl_any_raw", "tl_ego_relevant_raw",
@@ -39,7 +39,7 @@ class ExpertLabeller:
         """The riding expert's controller before step t, advanced over the driven states since last asked."""
         sid = drive.scenario.scenario_id
         if sid not in self._riding:
-            self._riding[sid] = (controller_states(drive.seq)[drive.start], drive.start)
+            self._riding[sid] = (logged_controller(drive.seq, drive.start), drive.start)
         controller, upto = self._riding[sid]
         for k in range(upto, t):  # decisions only: they depend on the lights, the position and the speed
             controller.accel(k, float(drive.s[k]), float(drive.v[k]), [])

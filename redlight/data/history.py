@@ -7,7 +7,7 @@ last row is t0) holds, in the t0 ego frame:
 - the velocity at step k (m/s);
 - the acceleration as a backward difference over (k - 1, k]: longitudinal (||v_k|| - ||v_{k-1}||) / DT along
   the heading at k, and lateral ||v_k|| * yaw rate with the yaw rate wrap(psi_k - psi_{k-1}) / DT along its
-  left normal (m/s²).
+  left normal (m/s²); 0 below 0.5 m/s, where a logged heading is noise.
 
 So the last row's ax is exactly the backward difference of the last two speeds, and no row ever carries a
 command applied at or after t0 (before schema version 2 the synthetic world filled it with the expert's next
@@ -21,6 +21,8 @@ import numpy as np
 from redlight.data.schema import HISTORY_STEPS
 from redlight.kinematics import DT
 
+YAW_MIN_SPEED = 0.5
+"""m/s: below it a row's lateral acceleration is 0 (a heading measured at standstill says nothing)."""
 STATES_NEEDED = HISTORY_STEPS + 1
 """States a history is measured from: the 16 rows and the one before the oldest (for its difference)."""
 
@@ -47,7 +49,8 @@ def measured_history(velocity: np.ndarray, heading: np.ndarray) -> np.ndarray:
     speed = np.linalg.norm(velocity, axis=1)
     along = np.diff(speed) / DT
     yaw_rate = np.angle(np.exp(1j * np.diff(heading))) / DT  # wrapped to (-pi, pi] per step
-    across = speed[1:] * yaw_rate
+    # A logged heading is noise (or flips by pi) at standstill: no lateral acceleration below YAW_MIN_SPEED.
+    across = np.where(speed[1:] < YAW_MIN_SPEED, 0.0, speed[1:] * yaw_rate)
     h = heading[1:]
     tangent = np.stack([np.cos(h), np.sin(h)], axis=-1)
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)

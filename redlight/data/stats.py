@@ -34,12 +34,16 @@ def _rows(batch: dict, keep: torch.Tensor) -> dict:
 
 def split_statistics(batch: dict, cfg: MetricConfig = MetricConfig()) -> dict:
     """Table 1 columns, target figures and coverage for one split (fractions in [0, 1]), over the evenly
-    spread frames; ``decision_frames`` counts the extra decision frames, and ``decision_slices`` the frames
-    of each decision slice with them (what the decision metrics' n will be)."""
+    spread, logged frames; ``decision_frames`` counts the extra frames left out (decision frames of val/test,
+    recovery frames of train), and ``decision_slices`` the frames of each decision slice with the decision
+    frames (what the decision metrics' n will be)."""
     everything = batch
-    flags = batch.get("decision_frame")
-    if flags is not None and bool(flags.any()):
-        batch = _rows(batch, ~flags.bool())
+    extra = torch.zeros(len(batch["sample_id"]), dtype=torch.bool)
+    for name in ("decision_frame", "recovery_frame"):  # neither is a logged, evenly spread frame
+        if name in batch:
+            extra |= batch[name].bool()
+    if bool(extra.any()):
+        batch = _rows(batch, ~extra)
     slices = rule_compliance(everything["future_delta"], everything, cfg)
     decision = {name: int(slices[f"{key}/n"]) for name, key in (
         ("red_decision", "rule/decision/red_overshoot"), ("green_launch", "rule/decision/green_false_stop"),

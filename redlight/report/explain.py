@@ -83,7 +83,8 @@ def state_table(runs) -> list[str]:
     md = ["### Rule metrics by the ego's state at t0", "",
           "The same frames as the rule table, split by what the ego's own history shows at t0 (mean over seeds; "
           "n = frames). Only the decision frames need the light: at rest or already braking, the history "
-          "alone predicts the outcome.", "",
+          "alone predicts the outcome. The last two rows are decision slices, which also count the extra "
+          "decision frames of synthetic val/test (so their n is larger than the state rows').", "",
           "| metric | state | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for metric, states in (("red overshoot", EGO_STATES), ("green false stop", EGO_STATES[1:])):
         key = "red_overshoot" if metric == "red overshoot" else "green_false_stop"

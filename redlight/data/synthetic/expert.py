@@ -44,15 +44,24 @@ class ExpertConfig:
     return_min_m: float = 8.0
 
 
-def controller_states(seq: Sequence) -> list[LongitudinalController]:
-    """The logged expert's controller before each step t (its light decisions so far), one copy per step:
-    replaying the log's own calls makes the same decisions the log was made with. (steps,) list."""
+def fork(controller: LongitudinalController) -> LongitudinalController:
+    """A copy whose light decisions evolve apart from the original's (the road and lights are shared: read
+    only), at the cost of two small sets, not the road's arrays."""
+    twin = copy.copy(controller)
+    twin.going, twin.stopping = set(controller.going), set(controller.stopping)
+    return twin
+
+
+def controller_states(seq: Sequence, upto: int | None = None) -> list[LongitudinalController]:
+    """The logged expert's controller before each step t (its light decisions so far), one fork per step:
+    replaying the log's own calls makes the same decisions the log was made with. (steps,) list, or the
+    steps 0..upto with ``upto``."""
     steps = len(seq.ego_s)
     controller = LongitudinalController(seq.road, seq.intersections, seq.ego_driver)
     leaders = list(zip(seq.others_s, seq.others_valid))
     states = []
-    for t in range(steps):
-        states.append(copy.deepcopy(controller))
+    for t in range(steps if upto is None else upto + 1):
+        states.append(fork(controller))
         ahead = []
         for lead_s, lead_valid in leaders:
             if lead_valid[t]:
@@ -61,6 +70,11 @@ def controller_states(seq: Sequence) -> list[LongitudinalController]:
                               (lead_s[nxt] - lead_s[t]) / DT if nxt > t else None))
         controller.accel(t, float(seq.ego_s[t]), float(seq.ego_v[t]), ahead)
     return states
+
+
+def logged_controller(seq: Sequence, t: int) -> LongitudinalController:
+    """The logged expert's controller before step t (``controller_states(seq)[t]`` without the other steps)."""
+    return controller_states(seq, upto=t)[-1]
 
 
 def return_distance(offset: float, heading_error: float, speed: float, cfg: ExpertConfig = ExpertConfig()) -> float:
@@ -108,7 +122,7 @@ def expert_plan(seq: Sequence, t0: int, s0: float, offset: float, heading_error:
     """
     steps = len(seq.ego_s)
     leaders = list(zip(seq.others_s, seq.others_valid))
-    s, _, _ = integrate_controller(copy.deepcopy(controller), s0, speed, t0, FUTURE_STEPS + 1, leaders, steps)
+    s, _, _ = integrate_controller(fork(controller), s0, speed, t0, FUTURE_STEPS + 1, leaders, steps)
     centre, heading, _ = seq.road.at(s)
     normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
     length = return_distance(offset, heading_error, speed, cfg)

@@ -361,8 +361,8 @@ class LongitudinalController:
             phase = inter.phase(time)
             if phase is not None and phase != PHASE_GREEN:
                 undecided = idx not in self.going and idx not in self.stopping
-                if undecided and inter.phase(time - driver.stop_reaction_s) == PHASE_GREEN:
-                    break  # the light left green less than the reaction time ago: not perceived yet
+                if undecided and v >= 0.5 and inter.phase(time - driver.stop_reaction_s) == PHASE_GREEN:
+                    break  # moving, and the light left green less than the reaction time ago: not perceived yet
                 if undecided:
                     required = v * v / (2.0 * max(to_line - 1.0, 0.1))
                     # Red: stop unless it is physically too late. Amber: stop when it is comfortable; else go
