@@ -60,3 +60,15 @@ def test_synthetic_datamodule_generates_once_into_a_config_keyed_cache(tmp_path)
                                 test_fraction=0.34, world=WorldConfig(render_images=False))
     assert other.dataset_path() != path
     assert len(np.unique(SplitData(path, "train").sequence_ids)) == 2
+
+
+def test_a_process_that_was_never_seeded_still_loads_batches(tiny_dataset):
+    # torch.initial_seed() of an unseeded process can be any 64-bit number (before: an overflow in the sampler).
+    from redlight.data.datamodule import DrivingDataModule
+
+    torch.manual_seed(2**64 - 5)
+    loader = DrivingDataModule(str(tiny_dataset), batch_size=4).train_dataloader()
+    assert len(next(iter(loader))["sample_id"]) == 4
+    torch.manual_seed(7)
+    seeded = DrivingDataModule(str(tiny_dataset), batch_size=4)
+    assert seeded.order_seed() == 7  # a seed_everything seed is used as it is

@@ -37,6 +37,9 @@ from redlight.data.synthetic.generate import (
 from redlight.data.synthetic.world import WorldConfig
 from redlight.errors import ConfigError
 
+SEED_MODULUS = 2**40
+"""Data-order seeds are reduced modulo this, so ``seed * 1_000_003 + epoch`` stays within a signed 64-bit seed."""
+
 
 class FrameDataset(Dataset):
     """Map-style view of a split restricted to ``indices`` (rows of the split)."""
@@ -203,7 +206,9 @@ class DrivingDataModule(L.LightningDataModule):
         ``seed_everything`` sets; the model's build restores it, ``model/init.py``)."""
         from redlight.model.init import run_seed
 
-        return run_seed(self.shuffle_seed)
+        # torch.initial_seed() of an unseeded process is any 64-bit number; the samplers' seed arithmetic and
+        # torch.Generator take at most 2^63 - 1. Every seed_everything seed (< 2^32) passes through unchanged.
+        return run_seed(self.shuffle_seed) % SEED_MODULUS
 
     def _train_position(self, per_epoch: int) -> tuple[int, int]:
         """(epoch, batch within it) of the next training batch, from Lightning's own loop state.
