@@ -12,8 +12,10 @@ from redlight.data.scenarionet import convert_scenario
 
 TRIGGERS = ("dccl/sustained_decel", "dccl/hard_brake", "dccl/general_slowing", "accl/launch_from_rest",
             "accl/hard_accel", "accl/speed_up")
-MAIN_WOMD_DIGEST = "677b747ed672559876e72680d245d26a9f24d72dca87b6d486bc62a81ccc4264"
-"""sha256 of the 99 samples main converts from the shared WOMD scenes (every field, sorted keys)."""
+MAIN_WOMD_DIGEST = "fdb97fb5da8da47a863a6f62fe4ac5eb7e18f8a09741154c45b8436feb6c6cbf"
+"""sha256 of the 99 samples main (aa509a4) converts from the shared WOMD scenes: every field (sorted keys)
+except what schema 2 changed, the history's acceleration columns (now ``redlight.data.history``'s backward
+differences) and the two new flags."""
 
 
 def glitched(index: int, kind: str) -> dict:
@@ -145,7 +147,7 @@ def test_the_summary_counts_what_it_repaired(tmp_path):
 
 
 @needs_real
-def test_the_shared_womd_scenes_convert_exactly_as_on_main():
+def test_the_shared_womd_scenes_convert_exactly_as_on_main_but_for_the_history_accelerations():
     import hashlib
 
     from redlight.data.scenarionet import load_scenario
@@ -153,8 +155,8 @@ def test_the_shared_womd_scenes_convert_exactly_as_on_main():
     digest, n = hashlib.sha256(), 0
     for path in sorted(REAL.glob("*.pkl")):
         for sample in convert_scenario(load_scenario(path), path.name):
-            for key in sorted(sample):
-                value = sample[key]
+            for key in sorted(set(sample) - {"decision_frame", "recovery_frame"}):
+                value = sample[key] if key != "ego_history" else np.asarray(sample[key])[:, :2]
                 digest.update(key.encode())
                 digest.update(value.encode() if isinstance(value, str) else np.asarray(value).tobytes())
             n += 1
