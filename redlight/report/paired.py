@@ -66,7 +66,7 @@ def comparisons(runs) -> list[tuple[str, str]]:
             without = name.removesuffix(suffix)
             if run.is_variant and without != name and without in groups:
                 out.append((without, name))
-    return out
+    return list(dict.fromkeys(out))  # the floor-ceiling pair comes from both loops: once is enough
 
 
 def _cell(value: float, digits: int = 3) -> str:
