@@ -175,10 +175,11 @@ def test_recovery_conditions_are_paired_with_the_same_condition_without_recovery
 
     blind = {"vision": {"enabled": False}}
     runs = [run("blind", blind), run("baseline"), run("full", {"aux": {"tl": True, "sl": True}}, ["dccl", "accl"]),
+            run("oracle", {"oracle": {"enabled": True}}),
             run("blind_recovery", blind, recovery=0.5), run("baseline_recovery", recovery=0.5),
             run("full_recovery", {"aux": {"tl": True, "sl": True}}, ["dccl", "accl"], recovery=0.5)]
     pairs = comparisons(runs)
-    assert len(pairs) == len(set(pairs))  # the floor vs ceiling pair once (it came from both loops)
+    assert len(pairs) == len(set(pairs)) and ("blind", "oracle") in pairs  # once (it came from both loops)
     for name in ("blind", "baseline", "full"):
         assert (name, f"{name}_recovery") in pairs
     assert ("baseline", "full") in pairs and ("blind", "full") in pairs
