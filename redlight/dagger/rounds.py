@@ -18,7 +18,6 @@ third of the CPU sweep's fit (200 of 600 steps) at 0.3x its peak LR, with the ru
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import shutil
 import time
@@ -26,6 +25,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from redlight.atomic import atomic_write_json
+from redlight.data.shards import file_sha256
 from redlight.errors import ConfigError, InputNotFoundError
 
 ROUND_FILE = "round.json"
@@ -87,20 +87,12 @@ def check_source(datamodule, module) -> Path:
     return path
 
 
-def _file_digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _record(cfg: DaggerConfig, policy: Path, round_index: int, configs: list[str]) -> dict:
     """What makes a round the same round: its policy (path and bytes, so a redone round r invalidates r + 1),
     the run's configs and every knob that changes its frames or its fine-tune (not ``rounds``: asking for
     more rounds keeps the finished ones; not ``batch_size``: scenarios driven together give the same drives)."""
     knobs = {k: v for k, v in asdict(cfg).items() if k not in ("rounds", "batch_size")}
-    return {"round": round_index, "policy": str(policy), "policy_sha256": _file_digest(policy),
+    return {"round": round_index, "policy": str(policy), "policy_sha256": file_sha256(policy),
             "configs": [str(c) for c in configs], "dagger": knobs}
 
 
