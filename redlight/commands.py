@@ -37,6 +37,29 @@ def _data_parser(sub) -> None:
     conv.add_argument("--smooth", choices=("auto", "none", "rts"), default="auto",
                       help="ego-track smoothing: auto = only tracks that fail the plausibility rule (more than 2%% of "
                            "steps with |a| > 8 m/s² or |jerk| > 50 m/s³); none; rts = always (RTS smoother)")
+    c123 = dsub.add_parser("convert-123d", help="convert 123D logs (py123d: nuPlan, nuScenes, Waymo, AV2, CARLA, ...) "
+                                             "with their front camera into the on-disk format")
+    c123.add_argument("--src", required=True, help="a 123D data root (logs/ and maps/) or any folder of 123D logs")
+    c123.add_argument("--out", required=True, help="dataset directory to write")
+    c123.add_argument("--camera", default="pcam_f0", help="the camera, as py123d names it (pcam_f0: the front one)")
+    c123.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=[64, 128],
+                      help="frames are resized to this (bilinear; untouched at their native size); the paper's is "
+                           "480 960")
+    c123.add_argument("--no-images", action="store_true", help="camera-less dataset (no camera needed)")
+    c123.add_argument("--frame-stride", type=int, default=10, help="steps of 0.1 s between frames cut from a log")
+    c123.add_argument("--val-fraction", type=float, default=0.2)
+    c123.add_argument("--test-fraction", type=float, default=0.2)
+    c123.add_argument("--seed", type=int, default=0)
+    c123.add_argument("--smooth", choices=("auto", "none", "rts"), default="auto",
+                      help="ego-track smoothing, as for convert-scenarionet")
+    e123 = dsub.add_parser("export-123d", help="write synthetic-world sequences as 123D logs (py123d's writers), "
+                                             "e.g. to view them in py123d's viewer")
+    e123.add_argument("--out", required=True, help="123D data root to write (logs/ inside)")
+    e123.add_argument("--sequences", type=int, default=10)
+    e123.add_argument("--seed", type=int, default=0)
+    e123.add_argument("--split", default="redlight_test", help="py123d split name of the logs")
+    e123.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
+                      help="rendered frame size (default 64 128)")
 
 
 def _run_data(args) -> int:
@@ -72,6 +95,30 @@ def _run_data(args) -> int:
         print("\n".join(format_quality(summary["quality"], f"\nEgo-track quality per source (--smooth {args.smooth})")))
         for warning in summary["warnings"]:
             print(f"warning: {warning}", file=sys.stderr)
+        return 0
+    if args.data_verb == "convert-123d":
+        from redlight.data.ego_track import TrackConditioning
+        from redlight.data.py123d_logs import convert_directory as convert_123d
+        from redlight.data.quality import format_quality
+
+        summary = convert_123d(args.src, args.out, camera=None if args.no_images else args.camera,
+                               image_size=tuple(args.image_size), frame_stride=args.frame_stride,
+                               val_fraction=args.val_fraction, test_fraction=args.test_fraction, seed=args.seed,
+                               conditioning=TrackConditioning(smooth=args.smooth))
+        print(json.dumps(summary, indent=2))
+        print("\n".join(format_quality(summary["quality"], f"\nEgo-track quality per source (--smooth {args.smooth})")))
+        for warning in summary["warnings"]:
+            print(f"warning: {warning}", file=sys.stderr)
+        return 0
+    if args.data_verb == "export-123d":
+        from redlight.data.synthetic.export_123d import export_world
+        from redlight.data.synthetic.world import WorldConfig
+
+        world = WorldConfig()
+        if args.image_size:
+            world.image_height, world.image_width = args.image_size
+        logs = export_world(args.out, args.sequences, args.seed, world, split=args.split)
+        print(f"wrote {len(logs)} logs under {args.out}/logs/{args.split}")
         return 0
     raise AssertionError(args.data_verb)
 

@@ -119,9 +119,12 @@ def aux_losses(out: dict, batch: dict, cfg: AuxLossConfig, targets: TargetConfig
     (DDP) denominator; with no positives anywhere they are a zero that still depends on the head output, so
     every rank runs the same collectives and every head parameter receives a (zero) gradient."""
     losses: dict[str, Tensor] = {}
+    # A frame converted without a map has unknown light and stop-line targets: no aux term reads it.
+    known = batch.get("rules_known")
     if "tl_presence_logit" in out:
         present = tl_presence(batch["tl_state"])
-        everyone = _all(present.shape[0], present.device)
+        everyone = _all(present.shape[0], present.device) if known is None else known.to(present.device).bool()
+        present = present & everyone
         bce_p = F.binary_cross_entropy_with_logits(out["tl_presence_logit"], present.float(), reduction="none")
         bce_c = F.binary_cross_entropy_with_logits(out["tl_color_logit"], tl_is_red(batch["tl_state"]),
                                                    reduction="none")
@@ -130,7 +133,8 @@ def aux_losses(out: dict, batch: dict, cfg: AuxLossConfig, targets: TargetConfig
     if "sl_presence_logit" in out:
         rho = batch["stop_line_rho"].float()
         capped = capped_stop_line(batch["stop_line_present"], rho, targets)
-        everyone = _all(capped.shape[0], capped.device)
+        everyone = _all(capped.shape[0], capped.device) if known is None else known.to(capped.device).bool()
+        capped = capped & everyone
         bce = F.binary_cross_entropy_with_logits(out["sl_presence_logit"], capped.float(), reduction="none")
         dist = F.smooth_l1_loss(out["sl_rho_hat"], rho / targets.cap_distance, reduction="none")
         orient_hat = out["sl_orient_hat"]

@@ -141,6 +141,8 @@ class DrivingDataModule(L.LightningDataModule):
         extra_train: dataset directories whose ``train`` splits join the training set (``redlight dagger``'s
             aggregated rounds); their frames are appended after this dataset's, ``train_fraction`` does not
             apply to them.
+        image_size: the camera frames' [H, W] this config expects (None: whatever the dataset holds). A dataset
+            whose frames have another size is refused, naming both (``convert-123d --image-size`` sets it).
     """
 
     def __init__(
@@ -157,8 +159,12 @@ class DrivingDataModule(L.LightningDataModule):
         camera_less: bool = False,
         val_max_frames: int | None = None,
         extra_train: list[str] | None = None,
+        image_size: list[int] | None = None,
     ):
         super().__init__()
+        if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
+            raise ConfigError(f"data.init_args.image_size={image_size}: expected [H, W], two positive integers")
+        self.image_size = None if image_size is None else [int(v) for v in image_size]
         self.extra_train = list(extra_train or [])
         self.path = path
         self.batch_size = batch_size
@@ -183,7 +189,15 @@ class DrivingDataModule(L.LightningDataModule):
 
     def split(self, name: str) -> SplitData:
         if name not in self._splits:
-            self._splits[name] = SplitData(self.dataset_path(), name)
+            data = SplitData(self.dataset_path(), name)
+            if self.image_size is not None and data.has_images and not self.camera_less:
+                size = [int(v) for v in data.image_shape[-2:]]
+                if size != self.image_size:
+                    raise ConfigError(f"data.init_args.image_size={self.image_size} but {self.dataset_path()} "
+                                      f"({name} split) holds {size[0]}x{size[1]} frames; convert the logs again "
+                                      f"with --image-size {self.image_size[0]} {self.image_size[1]}, or set "
+                                      f"data.init_args.image_size: {size}")
+            self._splits[name] = data
         return self._splits[name]
 
     def _world(self) -> tuple[int, int]:

@@ -38,19 +38,15 @@ from pathlib import Path
 import numpy as np
 
 from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track
-from redlight.data.history import STATES_NEEDED, measured_history
+from redlight.data.lane_graph import Lanes, to_ego_frame
+from redlight.data.log_frames import ego_frame, frame_steps, split_logs
 from redlight.data.schema import (
-    FUTURE_STEPS,
-    HISTORY_STEPS,
-    ROUTE_POINTS,
-    ROUTE_SPACING_M,
     TL_GREEN,
     TL_NONE,
     TL_RED,
     make_sample,
 )
 from redlight.data.shards import clear_incomplete, write_manifest, write_split
-from redlight.data.synthetic.generate import split_assignment
 from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
 from redlight.errors import InputNotFoundError, RedlightError
 from redlight.kinematics import DT
@@ -84,14 +80,10 @@ WOMD_INT_CODES = ["LANE_STATE_UNKNOWN", "LANE_STATE_ARROW_STOP", "LANE_STATE_ARR
 """WOMD's TrafficSignalLaneState enum: integer code i means WOMD_INT_CODES[i]."""
 TURN_THRESHOLD_DEG = 30.0
 """The route turns (so arrow states apply) if its heading changes by more than this within 40 m."""
-LANE_MATCH_M, LANE_MATCH_DEG = 3.0, 45.0
 LIGHT_RANGE_M = 80.0
 DATABASE_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
 """A ScenarioNet database's index files (not scenarios); skipped when walking ``--src``."""
 STOP_LINE_HALF_M = 2.0
-FORK_REACHED_M = 5.0
-"""At a fork the route follows the exit the logged path takes once the path comes within this of the fork;
-a log that never gets there leaves the straightest exit."""
 
 
 class ScenarioError(RedlightError, ValueError):
@@ -138,108 +130,6 @@ def is_known_state(name: str) -> bool:
 def map_light_state(value, ego_turns: bool) -> int:
     state, arrow = TL_STATE_TABLE.get(decode_state(value), (TL_NONE, False))
     return TL_NONE if arrow and not ego_turns else state
-
-
-def _to_ego(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
-    c, s = math.cos(heading), math.sin(heading)
-    d = np.asarray(points, dtype=np.float64)[..., :2] - origin[:2]
-    return np.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c], axis=-1)
-
-
-def _resample(path: np.ndarray, spacing: float, count: int) -> np.ndarray:
-    """Points every ``spacing`` m along a polyline (N, 2), extended straight past its end."""
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-6])
-    path = path[keep]
-    if len(path) < 2:
-        path = np.stack([path[0], path[0] + np.array([1.0, 0.0])])
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    direction = path[-1] - path[-2]
-    direction = direction / max(np.linalg.norm(direction), 1e-9)
-    targets = spacing * np.arange(count)
-    out = np.stack([np.interp(targets, cum, path[:, 0]), np.interp(targets, cum, path[:, 1])], axis=-1)
-    beyond = targets > cum[-1]
-    out[beyond] = path[-1] + (targets[beyond] - cum[-1])[:, None] * direction
-    return out
-
-
-class Lanes:
-    """The scenario's lanes: polylines (world, (N, 2)) and exit lanes."""
-
-    def __init__(self, map_features: dict):
-        self.polylines, self.exits = {}, {}
-        for fid, feat in map_features.items():
-            if str(feat.get("type", "")).startswith("LANE") and "polyline" in feat:
-                poly = np.asarray(feat["polyline"], dtype=np.float64)[:, :2]
-                if len(poly) >= 2:
-                    self.polylines[str(fid)] = poly
-                    self.exits[str(fid)] = [str(e) for e in feat.get("exit_lanes", [])]
-
-    def locate(self, xy: np.ndarray, heading: float) -> tuple[str, int] | None:
-        """(lane id, point index) of the nearest lane point within LANE_MATCH_M whose direction matches."""
-        best, best_d = None, LANE_MATCH_M
-        for fid, poly in self.polylines.items():
-            d = np.linalg.norm(poly - xy, axis=1)
-            i = int(d.argmin())
-            if d[i] >= best_d:
-                continue
-            j = min(i + 1, len(poly) - 1)
-            k = max(j - 1, 0)
-            direction = poly[j] - poly[k]
-            lane_heading = math.atan2(direction[1], direction[0])
-            diff = abs(math.degrees(math.atan2(math.sin(lane_heading - heading), math.cos(lane_heading - heading))))
-            if diff <= LANE_MATCH_DEG:
-                best, best_d = (fid, i), d[i]
-        return best
-
-    def heading_at(self, fid: str, xy: np.ndarray) -> float:
-        poly = self.polylines[fid]
-        i = int(np.linalg.norm(poly - xy, axis=1).argmin())
-        j, k = min(i + 1, len(poly) - 1), max(min(i + 1, len(poly) - 1) - 1, 0)
-        d = poly[j] - poly[k]
-        return math.atan2(d[1], d[0])
-
-    @staticmethod
-    def _turn(lane: np.ndarray, exit_lane: np.ndarray) -> float:
-        """|heading change| (rad) from a lane's last segment to an exit's first 30 m."""
-        a = lane[-1] - lane[-2]
-        far = exit_lane[min(len(exit_lane) - 1, int(np.searchsorted(np.concatenate([[0.0], np.cumsum(
-            np.linalg.norm(np.diff(exit_lane, axis=0), axis=1))]), 30.0)))] - exit_lane[0]
-        return abs(math.atan2(a[0] * far[1] - a[1] * far[0], a[0] * far[0] + a[1] * far[1]))
-
-    @staticmethod
-    def _divergence(lane: np.ndarray, driven: np.ndarray, near: float = 5.0, far: float = 30.0) -> float:
-        """How far a lane's stretch from ``near`` to ``far`` metres after its start strays from the driven path:
-        the mean distance of those lane points to the nearest driven position (m). Every exit of a fork starts
-        at the fork, so their nearest points tie; their stretches beyond it tell them apart."""
-        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=1))])
-        stretch = lane[(along >= near) & (along <= far)]
-        stretch = stretch if len(stretch) else lane[-1:]
-        return float(np.linalg.norm(stretch[:, None] - driven[None], axis=-1).min(axis=1).mean())
-
-    def route(self, start: tuple[str, int], driven: np.ndarray, length: float) -> tuple[np.ndarray, list[str]]:
-        """Lane-graph path from ``start`` (world, (N, 2)) and its lane ids; forks follow ``driven``."""
-        fid, i = start
-        pieces, lanes, total = [self.polylines[fid][i:]], [fid], 0.0
-        total += float(np.linalg.norm(np.diff(pieces[0], axis=0), axis=1).sum())
-        while total < length:
-            exits = [e for e in self.exits.get(fid, []) if e in self.polylines]
-            if not exits:
-                break
-            if len(exits) > 1 and len(driven):
-                fork = self.polylines[exits[0]][0]
-                if float(np.linalg.norm(driven - fork, axis=1).min()) <= FORK_REACHED_M:
-                    fid = min(exits, key=lambda e: self._divergence(self.polylines[e], driven))
-                else:  # the log never reaches the fork: carry on as straight as the map allows
-                    fid = min(exits, key=lambda e, here=self.polylines[fid]: self._turn(here, self.polylines[e]))
-            else:
-                fid = exits[0]
-            if fid in lanes:
-                break
-            lanes.append(fid)
-            pieces.append(self.polylines[fid])
-            total += float(np.linalg.norm(np.diff(self.polylines[fid], axis=0), axis=1).sum())
-        return np.concatenate(pieces), lanes
 
 
 def _light_entries(scenario: dict):
@@ -303,44 +193,23 @@ def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int 
             raise ScenarioError(f"{source}: steps of {median:.3f} s; redlight needs {DT} s (resample with "
                                 "ScenarioNet first)")
     pos, heading, vel, valid, report = condition_track(ts, pos, heading, vel, valid, conditioning)
-    lanes = Lanes(scenario["map_features"])
+    lanes = Lanes.from_scenarionet(scenario["map_features"])
     lights = list(_light_entries(scenario))
     scenario_id = str(scenario.get("id", meta.get("scenario_id", Path(source).stem)))
     dataset = str(meta.get("dataset", "scenarionet"))
     sequence_id = f"{dataset}-{scenario_id}"
     samples = []
-    steps = len(valid)
-    for t0 in range(HISTORY_STEPS, steps - 1, frame_stride):
-        hist = np.arange(t0 - HISTORY_STEPS + 1, t0 + 1)
-        if not valid[hist].all() or not valid[t0 + 1] or not valid[t0 - HISTORY_STEPS]:
-            continue
-        origin, h0 = pos[t0], float(heading[t0])
-        measured = np.arange(t0 - STATES_NEEDED + 1, t0 + 1)
-        ego_history = measured_history(vel[measured], heading[measured])
-        fut = np.arange(t0, min(t0 + FUTURE_STEPS, steps - 1) + 1)
-        ok = np.cumprod(valid[fut]).astype(bool)
-        pts = _to_ego(pos[fut], origin, h0)
-        n_valid = int(ok.sum()) - 1
-        future_delta = np.zeros((FUTURE_STEPS, 2))
-        future_delta[:n_valid] = np.diff(pts[: n_valid + 1], axis=0)
-        future_mask = np.arange(FUTURE_STEPS) < n_valid
-        driven = pos[t0:][valid[t0:]]
-        start = lanes.locate(origin, h0)
-        if start is not None:
-            path, route_lanes = lanes.route(start, driven, ROUTE_SPACING_M * (ROUTE_POINTS + 1))
-        else:
-            path, route_lanes = driven, []
-        route_world = _resample(path, ROUTE_SPACING_M, ROUTE_POINTS + 1)
-        route = _to_ego(route_world, origin, h0)
-        turn = _turn_angle(route)
-        ego_turns = abs(turn) > TURN_THRESHOLD_DEG
+    for t0 in frame_steps(valid, frame_stride):
+        frame = ego_frame(pos, heading, vel, valid, t0, lanes)
+        origin, h0, route_lanes = frame.origin, frame.heading, frame.route_lanes
+        ego_turns = abs(frame.turn_deg) > TURN_THRESHOLD_DEG
         observations, lines = [], []
         controlled = set(route_lanes[:3])
         for lane, states, stop in lights:
             stop_xy = None if stop is None else np.asarray(_at(stop, t0))[:2]
             if stop_xy is None or not np.isfinite(stop_xy).all():
                 continue
-            stop_ego = _to_ego(stop_xy, origin, h0)
+            stop_ego = to_ego_frame(stop_xy, origin, h0)
             distance = float(np.hypot(*stop_ego))
             state_value = states[min(t0, len(states) - 1)]
             if not is_known_state(decode_state(state_value)):
@@ -357,18 +226,11 @@ def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int 
                 lines.append(RoadLine(seg, "solid"))
         visible = [o for o in observations if not o.ego_relevant or o.distance >= -2.0]
         samples.append(make_sample(
-            f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=ego_history,
-            future_delta=future_delta, future_mask=future_mask, route=route[:ROUTE_POINTS], goal=route[ROUTE_POINTS],
+            f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=frame.ego_history,
+            future_delta=frame.future_delta, future_mask=frame.future_mask, route=frame.route, goal=frame.goal,
             **perception_targets(visible, lines, targets),
         ))
     return ScenarioResult(samples, report, unknown, skipped=None if samples else "too short")
-
-
-def _turn_angle(route: np.ndarray, within: float = 40.0) -> float:
-    """Heading change (deg) of an ego-frame route over its first ``within`` metres."""
-    n = max(2, int(within / ROUTE_SPACING_M) + 1)
-    d = route[n - 1] - route[n - 2]
-    return math.degrees(math.atan2(d[1], d[0]))
 
 
 def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.2, test_fraction: float = 0.2,
@@ -413,9 +275,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
                             f"ego steps: {len(skipped['no valid steps'])})")
     out.mkdir(parents=True, exist_ok=True)
     clear_incomplete(out)
-    assignment = split_assignment(len(per_file), seed, val_fraction, test_fraction)
-    if len(per_file) >= 3 and not all(assignment.values()):
-        assignment = _at_least_one_each(len(per_file))
+    assignment = split_logs(len(per_file), seed, val_fraction, test_fraction)
     splits = {}
     for split, indices in assignment.items():
         if not indices:
@@ -443,7 +303,3 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
             "trigger_rates_after": {source: trigger_rates(as_tensors(samples)) if samples else {}
                                     for source, samples in sorted(after.items())},
             "warnings": noisy_trigger_warnings(rates, implausible=implausible)}
-
-
-def _at_least_one_each(n: int) -> dict[str, list[int]]:
-    return {"val": [n - 2], "test": [n - 1], "train": list(range(n - 2))}

@@ -38,6 +38,8 @@ class Field:
     unit: str
     meaning: str
     optional: bool = False
+    default: object = None
+    """An optional field's value for samples without it, where a batch mixes both (None: dropped instead)."""
 
 
 FIELDS: tuple[Field, ...] = (
@@ -68,6 +70,10 @@ FIELDS: tuple[Field, ...] = (
     Field("recovery_frame", (), np.dtype(np.bool_), "-",
           "a training frame whose ego starts from a perturbed pose, labelled with the expert's plan back "
           "(synthetic train split, WorldConfig.recovery); absent = False", optional=True),
+    Field("rules_known", (), np.dtype(np.bool_), "-",
+          "the light and stop-line targets come from a map; False for a real log converted without one, whose "
+          "light relevance and stop lines are unknown (the aux losses skip the frame); absent = True",
+          optional=True, default=True),
 )
 FIELDS_BY_NAME = {f.name: f for f in FIELDS}
 ARRAY_FIELDS = tuple(f.name for f in FIELDS)
@@ -167,6 +173,10 @@ def collate(samples: list[dict]) -> dict:
         if f.name == "images_swapped":
             continue
         if f.optional and not all(f.name in s for s in samples):
+            if f.default is None or not any(f.name in s for s in samples):
+                continue
+            batch[f.name] = torch.from_numpy(np.stack([np.asarray(s.get(f.name, f.default), dtype=f.dtype)
+                                                       for s in samples]))
             continue
         batch[f.name] = torch.from_numpy(np.stack([np.asarray(s[f.name]) for s in samples]))
     return batch

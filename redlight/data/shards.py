@@ -82,7 +82,12 @@ def samples_to_table(samples: list[dict]) -> pa.Table:
             metadata["images_shape"] = json.dumps(list(shape))
             metadata["images_encoding"] = IMAGE_ENCODING
             continue
-        values = np.stack([np.asarray(s[f.name], dtype=f.dtype) for s in samples])
+        if f.optional and not all(f.name in s for s in samples):
+            if not any(f.name in s for s in samples):
+                continue
+            if f.default is None:
+                raise DatasetError(f"either every sample in a shard has {f.name} or none does")
+        values = np.stack([np.asarray(s.get(f.name, f.default), dtype=f.dtype) for s in samples])
         arrow_type = pa.from_numpy_dtype(f.dtype)
         if values.ndim == 1:
             columns[f.name] = pa.array(values, arrow_type)
@@ -179,6 +184,8 @@ class SplitData:
             if f.name in ("images", "images_swapped") or f.name not in table.column_names:
                 continue
             col = table.column(f.name).combine_chunks()
+            if col.null_count and f.default is not None:  # shards written without the field: its default
+                col = col.fill_null(pa.scalar(f.default, pa.from_numpy_dtype(f.dtype)))
             if f.shape:
                 values = col.values.to_numpy(zero_copy_only=False)
                 self.columns[f.name] = values.astype(f.dtype).reshape(len(col), *_numeric_shape(f.name))

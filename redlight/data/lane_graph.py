@@ -1,0 +1,166 @@
+"""Lane graphs of real logs: lanes as polylines with their exits, the lane the ego drives, and the route a
+navigation system knows (the lane-graph path ahead, taking at a fork the exit the log takes). The ScenarioNet
+and the py123d adapters share this, so both build routes, and find the ego's lane, by the same rules.
+
+Also the geometry both need: world points into the t0 ego frame, a polyline resampled at a fixed spacing, the
+route's turn, and a point's signed arc length along a path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from redlight.data.schema import ROUTE_SPACING_M
+
+LANE_MATCH_M, LANE_MATCH_DEG = 3.0, 45.0
+"""The ego's lane: the nearest lane point within this distance (m) whose direction is within this angle."""
+FORK_REACHED_M = 5.0
+"""At a fork the route follows the exit the logged path takes once the path comes within this of the fork;
+a log that never gets there leaves the straightest exit."""
+
+
+def to_ego_frame(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
+    c, s = math.cos(heading), math.sin(heading)
+    d = np.asarray(points, dtype=np.float64)[..., :2] - origin[:2]
+    return np.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c], axis=-1)
+
+
+def resample_polyline(path: np.ndarray, spacing: float, count: int) -> np.ndarray:
+    """Points every ``spacing`` m along a polyline (N, 2), extended straight past its end."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    path = path[keep]
+    if len(path) < 2:
+        path = np.stack([path[0], path[0] + np.array([1.0, 0.0])])
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    direction = path[-1] - path[-2]
+    direction = direction / max(np.linalg.norm(direction), 1e-9)
+    targets = spacing * np.arange(count)
+    out = np.stack([np.interp(targets, cum, path[:, 0]), np.interp(targets, cum, path[:, 1])], axis=-1)
+    beyond = targets > cum[-1]
+    out[beyond] = path[-1] + (targets[beyond] - cum[-1])[:, None] * direction
+    return out
+
+
+class Lanes:
+    """A map's lanes: centreline polylines (world, (N, 2) m) by lane id, and each lane's exit (successor) ids.
+
+    Args:
+        polylines: lane id -> (N >= 2, 2) centreline points in driving order.
+        exits: lane id -> successor lane ids.
+    """
+
+    def __init__(self, polylines: dict[str, np.ndarray], exits: dict[str, list[str]]):
+        self.polylines = {str(k): np.asarray(v, dtype=np.float64)[:, :2] for k, v in polylines.items()
+                          if len(v) >= 2}
+        self.exits = {str(k): [str(e) for e in exits.get(k, [])] for k in polylines}
+
+    @classmethod
+    def from_scenarionet(cls, map_features: dict) -> Lanes:
+        """The lanes of a ScenarioNet scenario's ``map_features`` (features whose type starts with LANE)."""
+        polylines, exits = {}, {}
+        for fid, feat in map_features.items():
+            if str(feat.get("type", "")).startswith("LANE") and "polyline" in feat:
+                poly = np.asarray(feat["polyline"], dtype=np.float64)[:, :2]
+                if len(poly) >= 2:
+                    polylines[str(fid)] = poly
+                    exits[str(fid)] = [str(e) for e in feat.get("exit_lanes", [])]
+        return cls(polylines, exits)
+
+    def locate(self, xy: np.ndarray, heading: float) -> tuple[str, int] | None:
+        """(lane id, point index) of the nearest lane point within LANE_MATCH_M whose direction matches."""
+        best, best_d = None, LANE_MATCH_M
+        for fid, poly in self.polylines.items():
+            d = np.linalg.norm(poly - xy, axis=1)
+            i = int(d.argmin())
+            if d[i] >= best_d:
+                continue
+            j = min(i + 1, len(poly) - 1)
+            k = max(j - 1, 0)
+            direction = poly[j] - poly[k]
+            lane_heading = math.atan2(direction[1], direction[0])
+            diff = abs(math.degrees(math.atan2(math.sin(lane_heading - heading), math.cos(lane_heading - heading))))
+            if diff <= LANE_MATCH_DEG:
+                best, best_d = (fid, i), d[i]
+        return best
+
+    def heading_at(self, fid: str, xy: np.ndarray) -> float:
+        poly = self.polylines[fid]
+        i = int(np.linalg.norm(poly - xy, axis=1).argmin())
+        j, k = min(i + 1, len(poly) - 1), max(min(i + 1, len(poly) - 1) - 1, 0)
+        d = poly[j] - poly[k]
+        return math.atan2(d[1], d[0])
+
+    @staticmethod
+    def _turn(lane: np.ndarray, exit_lane: np.ndarray) -> float:
+        """|heading change| (rad) from a lane's last segment to an exit's first 30 m."""
+        a = lane[-1] - lane[-2]
+        far = exit_lane[min(len(exit_lane) - 1, int(np.searchsorted(np.concatenate([[0.0], np.cumsum(
+            np.linalg.norm(np.diff(exit_lane, axis=0), axis=1))]), 30.0)))] - exit_lane[0]
+        return abs(math.atan2(a[0] * far[1] - a[1] * far[0], a[0] * far[0] + a[1] * far[1]))
+
+    @staticmethod
+    def _divergence(lane: np.ndarray, driven: np.ndarray, near: float = 5.0, far: float = 30.0) -> float:
+        """How far a lane's stretch from ``near`` to ``far`` metres after its start strays from the driven path:
+        the mean distance of those lane points to the nearest driven position (m). Every exit of a fork starts
+        at the fork, so their nearest points tie; their stretches beyond it tell them apart."""
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=1))])
+        stretch = lane[(along >= near) & (along <= far)]
+        stretch = stretch if len(stretch) else lane[-1:]
+        return float(np.linalg.norm(stretch[:, None] - driven[None], axis=-1).min(axis=1).mean())
+
+    def route(self, start: tuple[str, int], driven: np.ndarray, length: float) -> tuple[np.ndarray, list[str]]:
+        """Lane-graph path from ``start`` (world, (N, 2)) and its lane ids; forks follow ``driven``."""
+        fid, i = start
+        pieces, lanes, total = [self.polylines[fid][i:]], [fid], 0.0
+        total += float(np.linalg.norm(np.diff(pieces[0], axis=0), axis=1).sum())
+        while total < length:
+            exits = [e for e in self.exits.get(fid, []) if e in self.polylines]
+            if not exits:
+                break
+            if len(exits) > 1 and len(driven):
+                fork = self.polylines[exits[0]][0]
+                if float(np.linalg.norm(driven - fork, axis=1).min()) <= FORK_REACHED_M:
+                    fid = min(exits, key=lambda e: self._divergence(self.polylines[e], driven))
+                else:  # the log never reaches the fork: carry on as straight as the map allows
+                    fid = min(exits, key=lambda e, here=self.polylines[fid]: self._turn(here, self.polylines[e]))
+            else:
+                fid = exits[0]
+            if fid in lanes:
+                break
+            lanes.append(fid)
+            pieces.append(self.polylines[fid])
+            total += float(np.linalg.norm(np.diff(self.polylines[fid], axis=0), axis=1).sum())
+        return np.concatenate(pieces), lanes
+
+
+def route_turn_deg(route: np.ndarray, within: float = 40.0) -> float:
+    """Heading change (deg) of an ego-frame route over its first ``within`` metres."""
+    n = max(2, int(within / ROUTE_SPACING_M) + 1)
+    d = route[n - 1] - route[n - 2]
+    return math.degrees(math.atan2(d[1], d[0]))
+
+
+
+
+def arc_position(path: np.ndarray, point: np.ndarray) -> tuple[float, float]:
+    """Where ``point`` (2,) projects onto the polyline ``path`` (N, 2): (signed arc length from the path's
+    start, m; distance from the path, m). Before the start or past the end the first or last segment is
+    extended, so a point behind the start gets a negative arc length."""
+    path = np.asarray(path, dtype=np.float64)
+    seg = np.diff(path, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    keep = length > 1e-9
+    starts, seg, length = path[:-1][keep], seg[keep], length[keep]
+    cum = np.concatenate([[0.0], np.cumsum(length)])
+    t = np.einsum("ij,ij->i", np.asarray(point, dtype=np.float64) - starts, seg) / length**2
+    low = np.zeros_like(t)
+    high = np.ones_like(t)
+    low[0], high[-1] = -np.inf, np.inf
+    t = np.clip(t, low, high)
+    foot = starts + t[:, None] * seg
+    dist = np.linalg.norm(foot - point, axis=1)
+    j = int(dist.argmin())
+    return float(cum[j] + t[j] * length[j]), float(dist[j])

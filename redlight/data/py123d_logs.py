@@ -1,0 +1,434 @@
+"""Real camera logs: py123d's unified 123D log format (nuPlan, nuScenes, Waymo, Argoverse 2, PandaSet, KITTI-360,
+CARLA) converted into the project's on-disk format, with the front camera.
+
+py123d is an optional extra (``pip install -e '.[123d]'``); this module imports it only when a log is read.
+(Named ``py123d_logs`` rather than ``py123d`` so that it never reads as the library itself.)
+
+Per log (a folder under ``--src`` holding ``sync.arrow``; its map is the log's ``map.arrow`` or the dataset's
+map under ``maps/``, as py123d finds it):
+
+- The ego track: py123d's rear-axle poses and body-frame velocities at the log's own timestamps, conditioned
+  by ``redlight.data.ego_track`` (to the exact 0.1 s grid, its glitch repair and its smoother) like every real
+  log; the frame's history, future and route then come from ``redlight.data.log_frames`` (the ScenarioNet
+  adapter's definitions, so the route takes the exit the log takes at a fork and runs the full 95 m).
+- The camera (``--camera``, py123d's name, ``pcam_f0`` by default): for each frame the 5 images 0.4 s apart
+  ending at t0, each the camera frame nearest its time within ``CAMERA_TOLERANCE_S``; a frame missing one is
+  skipped and counted. Images are resized to ``--image-size`` (bilinear), untouched at their native size; the
+  camera's intrinsics (native and scaled) and extrinsics go into the manifest.
+- ``tl_state``: the detections nearest t0 (within ``LIGHT_TOLERANCE_S``). A detection on a lane of the ego's
+  route (the lane it drives and those it will enter) is ego-relevant; one on another lane counts only as a
+  light seen (``tl_any_raw``). A light is perceived while its stop point lies between ``LIGHT_BEHIND_M``
+  behind and ``LIGHT_RANGE_M`` ahead along the route (the synthetic world's perception window); the stop point
+  is the front edge of the stop zone controlling its lane, else the lane's entry. ``STATUS_TABLE`` maps the
+  statuses: YELLOW is red (as CAUTION is for ScenarioNet), OFF is a light seen with no colour; UNKNOWN and any
+  other status are no colour too, and are counted by name.
+- Stop lines: each stop zone's front edge (the edge across its controlled lane furthest along it), perceived
+  from ``LINE_BEHIND_M`` behind to ``LINE_RANGE_M`` ahead, through ``targets.perception_targets`` (the corridor,
+  angle and cap rules of the world and ScenarioNet).
+- A log without a map converts with its route from the driven path, no light relevance and no stop lines:
+  its frames carry ``rules_known`` False (their light and stop-line targets are unknown, and the aux losses
+  skip them), counted in the summary.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track
+from redlight.data.lane_graph import Lanes, arc_position, to_ego_frame
+from redlight.data.log_frames import ego_frame, frame_steps, split_logs
+from redlight.data.schema import IMAGE_FRAMES, TL_GREEN, TL_NONE, TL_RED, make_sample
+from redlight.data.shards import clear_incomplete, write_manifest, write_split
+from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
+from redlight.errors import ConfigError, InputNotFoundError, RedlightError
+from redlight.kinematics import DT
+
+IMAGE_STRIDE_S = 0.4
+"""The contract's camera spacing: 5 frames 0.4 s apart, the newest at t0."""
+CAMERA_TOLERANCE_S = 0.05
+"""A camera frame stands for a wanted time if it is the nearest one and within this (half a 10 Hz period;
+nuScenes' 12 Hz cameras are always within 42 ms of some frame)."""
+LIGHT_TOLERANCE_S = 0.1
+"""The detections used at t0 are those nearest it, if within this."""
+LIGHT_BEHIND_M, LIGHT_RANGE_M = 3.0, 110.0
+"""A light is perceived from this far past its stop point to this far ahead of it, along the route (m)."""
+LIGHT_LATERAL_M = 40.0
+"""A light on another lane counts as seen only if its stop point lies within this of the route (m)."""
+LINE_BEHIND_M, LINE_RANGE_M = 10.0, 60.0
+"""Stop lines are perceived from this far behind to this far ahead (ego-frame x of their centre, m)."""
+TRANSVERSE_DEG = 45.0
+"""A stop zone's front edge runs at least this far off its lane's direction (deg)."""
+STATUS_TABLE: dict[str, int] = {"GREEN": TL_GREEN, "YELLOW": TL_RED, "RED": TL_RED, "OFF": TL_NONE,
+                                "UNKNOWN": TL_NONE}
+"""py123d ``TrafficLightStatus`` name -> contract state. OFF: a dark light (seen, no colour)."""
+KNOWN_STATUSES = {"GREEN", "YELLOW", "RED", "OFF"}
+DEFAULT_CAMERA = "pcam_f0"
+DEFAULT_IMAGE_SIZE = (64, 128)
+
+
+class Log123dError(RedlightError, ValueError):
+    """An unreadable or unusable 123D log; the message names the file, the log or the camera."""
+
+
+def require_py123d():
+    """The py123d package, or a ConfigError saying how to install the extra."""
+    try:
+        import py123d
+    except ImportError as err:
+        raise ConfigError("reading or writing 123D logs needs py123d: pip install -e '.[123d]' (the optional "
+                          f"extra; see the README, 'Real camera logs') ({err})") from err
+    return py123d
+
+
+def check_arrow_files(log_dir: Path) -> None:
+    """Open every ``*.arrow`` file of a log (footer only), so that a corrupt one is named before py123d reads it.
+
+    Raises:
+        Log123dError: naming the first file that is not a readable Arrow IPC file.
+    """
+    import pyarrow as pa
+
+    for path in sorted(log_dir.glob("*.arrow")):
+        try:
+            with pa.memory_map(str(path), "r") as source:
+                pa.ipc.open_file(source)
+        except (pa.ArrowInvalid, OSError) as err:
+            raise Log123dError(f"{path}: not a readable Arrow IPC file ({err})") from err
+
+
+@dataclass
+class StopLine:
+    """A stop zone's front edge: (2, 2) world points, and the lanes its zone controls."""
+
+    edge: np.ndarray
+    lane_ids: list[str]
+
+
+def front_edge(ring: np.ndarray, heading: float | None) -> np.ndarray:
+    """The stop line of a stop-zone outline ``ring`` (N, 2): of the edges running at least ``TRANSVERSE_DEG``
+    off the controlled lane's ``heading`` (rad), the one whose midpoint lies furthest along it. Without a
+    lane heading: the longest edge. Returns (2, 2)."""
+    edges = [(ring[i], ring[i + 1]) for i in range(len(ring) - 1) if np.linalg.norm(ring[i + 1] - ring[i]) > 1e-6]
+    if not edges:
+        raise Log123dError("stop zone with a degenerate outline")
+    if heading is None:
+        a, b = max(edges, key=lambda e: float(np.linalg.norm(e[1] - e[0])))
+        return np.stack([a, b])
+    tangent = np.array([math.cos(heading), math.sin(heading)])
+    limit = math.cos(math.radians(TRANSVERSE_DEG))
+    across = [e for e in edges if abs(float(np.dot((e[1] - e[0]) / np.linalg.norm(e[1] - e[0]), tangent))) <= limit]
+    a, b = max(across or edges, key=lambda e: float(np.dot((e[0] + e[1]) / 2.0, tangent)))
+    return np.stack([a, b])
+
+
+@dataclass
+class LogContent:
+    """What the converter reads from one 123D log.
+
+    Attributes:
+        name: the log's name; dataset: py123d's dataset name.
+        ts_us: (T,) ego timestamps (µs); pos (T, 2) m, heading (T,) rad, vel (T, 2) m/s (world frame).
+        lanes: the map's lanes (None without a map); stop_lines: the map's stop-zone front edges.
+        stop_points: lane id -> its stop point (2,) world m (its zone's front-edge midpoint, else its entry).
+        light_ts_us: (K,) detection timestamps; lights: per timestamp, (lane id, status name) pairs.
+        camera_ts_us: (N,) the camera's frame timestamps (µs), or None for a camera-less conversion.
+    """
+
+    name: str
+    dataset: str
+    ts_us: np.ndarray
+    pos: np.ndarray
+    heading: np.ndarray
+    vel: np.ndarray
+    lanes: Lanes | None
+    stop_lines: list[StopLine]
+    stop_points: dict[str, np.ndarray]
+    light_ts_us: np.ndarray
+    lights: list[list[tuple[str, str]]]
+    camera_ts_us: np.ndarray | None = None
+    camera: dict = field(default_factory=dict)
+    scene: object = None
+    camera_id: object = None
+
+
+def _camera_id(scene, name: str, log_dir: Path):
+    from py123d.datatypes.sensors.base_camera import CameraID
+
+    present = sorted(c.name.lower() for c in scene.available_camera_ids)
+    try:
+        camera_id = CameraID[name.upper()]
+    except KeyError:
+        camera_id = None
+    if camera_id is None or camera_id not in scene.available_camera_ids:
+        raise Log123dError(f"{log_dir}: no camera {name!r} in this log; cameras present: "
+                           f"{', '.join(present) if present else 'none'} (pass one with --camera, or --no-images)")
+    return camera_id
+
+
+def camera_record(metadata, name: str, log_dir: Path) -> dict:
+    """The manifest's record of a pinhole camera: size, intrinsics [fx, fy, cx, cy] (px) and the camera-to-IMU
+    pose [x, y, z, qw, qx, qy, qz] (m; OpenCV camera axes)."""
+    intrinsics = getattr(metadata, "intrinsics", None)
+    if intrinsics is None:
+        raise Log123dError(f"{log_dir}: camera {name!r} has no pinhole intrinsics ({type(metadata).__name__}); "
+                           "redlight needs a pinhole camera")
+    pose = metadata.camera_to_imu_se3
+    return {"name": name, "width": int(metadata.width), "height": int(metadata.height),
+            "intrinsics": [float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy)],
+            "camera_to_imu": [float(v) for v in np.asarray(pose.array, dtype=np.float64).reshape(-1)]}
+
+
+def _map_content(map_api) -> tuple[Lanes | None, list[StopLine], dict[str, np.ndarray]]:
+    from py123d.datatypes.map_objects.map_layer_types import MapLayer
+
+    if map_api is None:
+        return None, [], {}
+    polylines, exits = {}, {}
+    for lane in map_api.get_all_map_objects_in_layer(MapLayer.LANE):
+        polylines[str(lane.object_id)] = np.asarray(lane.centerline.array, dtype=np.float64)[:, :2]
+        exits[str(lane.object_id)] = [str(s) for s in lane.successor_ids]
+    lanes = Lanes(polylines, exits)
+    stop_lines, stop_points = [], {}
+    for zone in map_api.get_all_map_objects_in_layer(MapLayer.STOP_ZONE):
+        ring = np.asarray(zone.outline.array, dtype=np.float64)[:, :2]
+        controlled = [str(i) for i in zone.lane_ids if str(i) in lanes.polylines]
+        heading = lanes.heading_at(controlled[0], ring.mean(axis=0)) if controlled else None
+        edge = front_edge(ring, heading)
+        stop_lines.append(StopLine(edge, controlled))
+        for lane_id in controlled:
+            stop_points.setdefault(lane_id, edge.mean(axis=0))
+    for lane_id, poly in lanes.polylines.items():
+        stop_points.setdefault(lane_id, poly[0])
+    return lanes, stop_lines, stop_points
+
+
+def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | None = DEFAULT_CAMERA) -> LogContent:
+    """Read one 123D log (its ego track, map, detections and camera index). ``camera`` None: camera-less.
+
+    Raises:
+        Log123dError: a corrupt Arrow file (named), a log without ego states, a missing camera (naming the ones
+            present) or a camera without intrinsics.
+    """
+    require_py123d()
+    from py123d.api.scene.arrow.arrow_scene_api import ArrowSceneAPI
+
+    log_dir = Path(log_dir)
+    check_arrow_files(log_dir)
+    scene = ArrowSceneAPI(log_dir=log_dir, maps_root=Path(maps_root) if maps_root else None)
+    stamps = scene.get_all_iteration_timestamps()
+    if len(stamps) < 2:
+        raise Log123dError(f"{log_dir}: fewer than 2 synchronised frames")
+    egos = list(scene.get_modality_between_timestamps(stamps[0], stamps[-1], "ego_state_se3", inclusive="both"))
+    if not egos:
+        raise Log123dError(f"{log_dir}: no ego states (ego_state_se3.arrow)")
+    ts_us = np.array([e.timestamp.time_us for e in egos], dtype=np.int64)
+    pose = np.array([[e.rear_axle_se2.x, e.rear_axle_se2.y, e.rear_axle_se2.yaw] for e in egos], dtype=np.float64)
+    body = np.array([e.dynamic_state_se3.velocity_2d.array if e.dynamic_state_se3 is not None else (np.nan, np.nan)
+                     for e in egos], dtype=np.float64)
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    vel = np.stack([body[:, 0] * c - body[:, 1] * s, body[:, 0] * s + body[:, 1] * c], axis=-1)
+    if not np.isfinite(vel).all():  # a log without dynamics: velocity from the poses
+        vel = np.gradient(pose[:, :2], ts_us / 1e6, axis=0)
+    lanes, stop_lines, stop_points = _map_content(scene.get_map_api())
+    detections = list(scene.get_modality_between_timestamps(stamps[0], stamps[-1], "traffic_light_detections",
+                                                            inclusive="both"))
+    light_ts = np.array([d.timestamp.time_us for d in detections], dtype=np.int64)
+    lights = [[(str(d.lane_id), d.status.name) for d in frame] for frame in detections]
+    content = LogContent(log_dir.name, str(scene.dataset), ts_us, pose[:, :2], pose[:, 2], vel, lanes, stop_lines,
+                         stop_points, light_ts, lights, scene=scene)
+    if camera is not None:
+        content.camera_id = _camera_id(scene, camera, log_dir)
+        content.camera = camera_record(scene.get_camera_metadatas()[content.camera_id], camera, log_dir)
+        content.camera_ts_us = np.array([t.time_us for t in scene.get_all_camera_timestamps(content.camera_id)],
+                                        dtype=np.int64)
+    return content
+
+
+def nearest_frames(frame_ts_us: np.ndarray, wanted_us: np.ndarray, tolerance_s: float) -> np.ndarray:
+    """For each wanted time (µs), the index of the nearest frame in the sorted ``frame_ts_us`` (µs) if it lies
+    within ``tolerance_s``, else -1."""
+    frame_ts_us, wanted_us = np.asarray(frame_ts_us, dtype=np.int64), np.asarray(wanted_us, dtype=np.int64)
+    if not len(frame_ts_us):
+        return np.full(len(wanted_us), -1)
+    right = np.clip(np.searchsorted(frame_ts_us, wanted_us), 0, len(frame_ts_us) - 1)
+    left = np.clip(right - 1, 0, len(frame_ts_us) - 1)
+    pick = np.where(np.abs(frame_ts_us[left] - wanted_us) <= np.abs(frame_ts_us[right] - wanted_us), left, right)
+    ok = np.abs(frame_ts_us[pick] - wanted_us) <= int(round(tolerance_s * 1e6))
+    return np.where(ok, pick, -1)
+
+
+def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 -> (3, h, w) uint8 at ``size`` = (h, w): bilinear, and untouched at the native size."""
+    if image.shape[:2] != tuple(size):
+        from PIL import Image
+
+        image = np.asarray(Image.fromarray(image).resize((size[1], size[0]), Image.BILINEAR))
+    return np.ascontiguousarray(image.transpose(2, 0, 1))
+
+
+@dataclass
+class LogResult:
+    """One log's samples and what converting it found (counts by reason)."""
+
+    samples: list
+    track: TrackReport
+    unknown_statuses: Counter
+    frames: int = 0
+    missing_camera: int = 0
+    rules_unknown: int = 0
+
+
+def _observations(content: LogContent, frame, time_us: int, unknown: Counter) -> list[LightObservation]:
+    if content.lanes is None or not len(content.light_ts_us):
+        return []
+    k = int(np.abs(content.light_ts_us - time_us).argmin())
+    if abs(int(content.light_ts_us[k]) - time_us) > LIGHT_TOLERANCE_S * 1e6:
+        return []
+    ego_arc, _ = arc_position(frame.path, frame.origin)
+    route = set(frame.route_lanes)
+    out = []
+    for lane_id, status in content.lights[k]:
+        stop = content.stop_points.get(lane_id)
+        if stop is None:
+            continue
+        arc, lateral = arc_position(frame.path, stop)
+        distance = arc - ego_arc
+        relevant = lane_id in route
+        if not -LIGHT_BEHIND_M <= distance <= LIGHT_RANGE_M or (not relevant and lateral > LIGHT_LATERAL_M):
+            continue
+        if status not in KNOWN_STATUSES:
+            unknown[status] += 1
+            if not relevant:  # an unresolved light off the route says nothing
+                continue
+        out.append(LightObservation(STATUS_TABLE.get(status, TL_NONE), relevant, distance=distance))
+    return out
+
+
+def _lines(content: LogContent, frame) -> list[RoadLine]:
+    lines = []
+    for line in content.stop_lines:
+        edge = to_ego_frame(line.edge, frame.origin, frame.heading)
+        if -LINE_BEHIND_M <= float(edge[:, 0].mean()) <= LINE_RANGE_M:
+            lines.append(RoadLine(edge, "solid"))
+    return lines
+
+
+def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[int, int] | None = DEFAULT_IMAGE_SIZE,
+                targets: TargetConfig = TargetConfig(),
+                conditioning: TrackConditioning = TrackConditioning()) -> LogResult:
+    """Contract samples of one log, every ``frame_stride`` steps of the 0.1 s grid (``image_size`` None:
+    camera-less)."""
+    ts = (content.ts_us - content.ts_us[0]) / 1e6
+    pos, heading, vel, valid, report = condition_track(ts, content.pos, content.heading, content.vel,
+                                                       np.ones(len(ts), dtype=bool), conditioning)
+    sequence_id = f"{content.dataset}-{content.name}"
+    result = LogResult([], report, Counter())
+    images = image_size is not None and content.camera_ts_us is not None
+    cache: dict[int, np.ndarray] = {}
+    for t0 in frame_steps(valid, frame_stride):
+        result.frames += 1
+        time_us = int(content.ts_us[0]) + int(round(t0 * DT * 1e6))
+        fields = {}
+        if images:
+            wanted = time_us - np.arange(IMAGE_FRAMES - 1, -1, -1) * int(round(IMAGE_STRIDE_S * 1e6))
+            picks = nearest_frames(content.camera_ts_us, wanted, CAMERA_TOLERANCE_S)
+            if (picks < 0).any():
+                result.missing_camera += 1
+                continue
+            for i in picks:
+                if int(i) not in cache:
+                    from py123d.datatypes import Timestamp
+
+                    cam = content.scene.get_camera_at_timestamp(Timestamp.from_us(int(content.camera_ts_us[i])),
+                                                                content.camera_id, criteria="exact")
+                    cache[int(i)] = resize_image(np.asarray(cam.image, dtype=np.uint8), image_size)
+            fields["images"] = np.stack([cache[int(i)] for i in picks])
+        frame = ego_frame(pos, heading, vel, valid, t0, content.lanes, path_length=LIGHT_RANGE_M + 20.0)
+        observations = _observations(content, frame, time_us, result.unknown_statuses)
+        lines = _lines(content, frame)
+        if content.lanes is None:
+            fields["rules_known"] = False
+            result.rules_unknown += 1
+        result.samples.append(make_sample(
+            f"{sequence_id}-t{t0:04d}", sequence_id, ego_history=frame.ego_history, future_delta=frame.future_delta,
+            future_mask=frame.future_mask, route=frame.route, goal=frame.goal,
+            **perception_targets(observations, lines, targets), **fields))
+    return result
+
+
+def find_logs(src: Path) -> tuple[list[Path], Path | None]:
+    """The log folders under ``src`` (those holding ``sync.arrow``, sorted) and the maps root py123d would use
+    (``src/maps`` when ``src`` is a 123D data root with ``logs/`` and ``maps/``)."""
+    if not src.is_dir():
+        raise InputNotFoundError(f"--src {src}: no such directory")
+    logs = sorted(p.parent for p in src.rglob("sync.arrow"))
+    if not logs:
+        raise InputNotFoundError(f"--src {src}: no 123D logs (folders with sync.arrow)")
+    maps = src / "maps" if (src / "maps").is_dir() else None
+    return logs, maps
+
+
+def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEFAULT_CAMERA,
+                      image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, frame_stride: int = 10,
+                      val_fraction: float = 0.2, test_fraction: float = 0.2, seed: int = 0,
+                      targets: TargetConfig = TargetConfig(),
+                      conditioning: TrackConditioning = TrackConditioning()) -> dict:
+    """Convert every 123D log under ``src`` into a dataset at ``out`` (``camera`` None: camera-less). Logs go to
+    splits by the ScenarioNet adapter's seeded rule. Returns the summary: counts, frames skipped for a missing
+    camera frame, the camera coverage, unknown light statuses by name, logs without a map and their frames,
+    the ego-track quality and the trigger rates."""
+    from redlight.data.quality import as_tensors, noisy_trigger_warnings, track_quality, trigger_rates
+
+    src, out = Path(src), Path(out)
+    if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
+        raise ConfigError(f"--image-size {image_size}: expected two positive integers H W")
+    logs, maps_root = find_logs(src)
+    per_log, reports, unknown, cameras = [], [], Counter(), {}
+    counts = Counter()
+    no_map = []
+    for log_dir in logs:
+        content = read_log(log_dir, maps_root, camera)
+        if content.camera:
+            cameras[content.name] = content.camera
+        if content.lanes is None:
+            no_map.append(content.name)
+        result = convert_log(content, frame_stride, image_size if camera else None, targets, conditioning)
+        unknown.update(result.unknown_statuses)
+        counts.update(frames=result.frames, missing_camera=result.missing_camera, rules_unknown=result.rules_unknown)
+        reports.append((content.dataset, result.track))
+        if result.samples:
+            per_log.append((content.name, result.samples))
+        else:
+            counts["logs_without_frames"] += 1
+    if not per_log:
+        raise Log123dError(f"{src}: no log gives a frame ({counts['frames']} candidate frames, "
+                           f"{counts['missing_camera']} without all {IMAGE_FRAMES} camera frames)")
+    out.mkdir(parents=True, exist_ok=True)
+    clear_incomplete(out)
+    assignment = split_logs(len(per_log), seed, val_fraction, test_fraction)
+    splits, coverage = {}, {}
+    for split, indices in assignment.items():
+        if indices:
+            splits[split] = write_split(out, split, (s for i in indices for s in per_log[i][1]))
+    kept = sum(len(samples) for _, samples in per_log)
+    record = {"camera": camera, "image_size": list(image_size) if camera else None,
+              "tolerance_s": CAMERA_TOLERANCE_S, "frames": counts["frames"], "with_images": kept if camera else 0,
+              "skipped_missing_camera": counts["missing_camera"]}
+    coverage = dict(record)
+    write_manifest(out, splits, {"name": "redlight.py123d", "src": str(src), "frame_stride": frame_stride,
+                                 "logs": [name for name, _ in per_log], "seed": seed, "targets": asdict(targets),
+                                 "conditioning": asdict(conditioning), "camera_coverage": coverage,
+                                 "cameras": cameras, "image_size": record["image_size"]})
+    samples = [s for _, log_samples in per_log for s in log_samples]
+    rates = trigger_rates(as_tensors(samples))
+    quality = track_quality(reports, conditioning)
+    return {"logs": len(logs), "converted": len(per_log), "logs_without_frames": counts["logs_without_frames"],
+            "frames": {k: v["frames"] for k, v in splits.items()}, "camera_coverage": coverage,
+            "unknown_light_statuses": dict(sorted(unknown.items())),
+            "logs_without_map": no_map, "frames_rules_unknown": counts["rules_unknown"], "out": str(out),
+            "quality": quality, "trigger_rates": rates, "warnings": noisy_trigger_warnings(rates)}
