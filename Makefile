@@ -18,7 +18,7 @@ SEEDS ?=
 DAGGER_ROUNDS ?= 2
 
 .DEFAULT_GOAL := help
-.PHONY: help install test docs lint bench data sweep-2x2 sweep-recovery sweep-dagger sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
+.PHONY: help install install-123d test docs lint bench data sweep-2x2 sweep-recovery sweep-dagger sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
         sweep-rule-tokens sweep-data-scaling sweep-weighters sweep-decoder report clean
 
 help: ## list the targets
@@ -35,7 +35,14 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/activate
 
 install: $(VENV)/.installed ## create .venv and install redlight with its dev tools
 
-test: install ## run the test suite (CPU only; DDP tests use 2 gloo processes), then build the docs with --strict
+# py123d (the optional extra for real camera logs) is heavy; only the tests and the 123D verbs need it.
+$(VENV)/.installed-123d: $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet -e ".[dev,123d]"
+	touch $@
+
+install-123d: $(VENV)/.installed-123d ## also install the 123d extra (py123d: convert-123d, export-123d)
+
+test: install-123d ## run the test suite (CPU only; DDP tests use 2 gloo processes), then build the docs with --strict
 	$(BIN)/python -m pytest -q
 	$(BIN)/mkdocs build --strict --quiet --site-dir "$$(mktemp -d)"
 

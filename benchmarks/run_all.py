@@ -2,6 +2,7 @@
 
 import bench_closed_loop
 import bench_convert
+import bench_convert_123d
 import bench_data
 import bench_decoder
 import bench_metrics
@@ -13,6 +14,7 @@ import gpu_step
 if __name__ == "__main__":
     bench_data.main()
     bench_convert.main()
+    bench_convert_123d.main()
     bench_reweighting.main()
     bench_train.main()
     bench_decoder.main()

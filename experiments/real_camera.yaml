@@ -6,6 +6,8 @@
 # The paper's resolution: convert with --image-size 480 960, use model/paper.yaml and set image_size to match.
 data:
   class_path: redlight.data.datamodule.DrivingDataModule
+  # The base's SyntheticDataModule arguments (num_workers, val_max_frames) do not carry over.
+  prior_init_args: discard
   init_args:
     path: data/real_camera
     batch_size: 32

@@ -61,8 +61,9 @@ LIGHT_LATERAL_M = 40.0
 """A light on another lane counts as seen only if its stop point lies within this of the route (m)."""
 LINE_BEHIND_M, LINE_RANGE_M = 10.0, 60.0
 """Stop lines are perceived from this far behind to this far ahead (ego-frame x of their centre, m)."""
-TRANSVERSE_DEG = 45.0
-"""A stop zone's front edge runs at least this far off its lane's direction (deg)."""
+TRANSVERSE_DEG = 30.0
+"""A stop zone's front edge runs at least this far off its lane's direction (deg): a line skewed up to 60 deg
+from perpendicular still counts (the world skews up to 50), a strip's sides along the lane do not."""
 STATUS_TABLE: dict[str, int] = {"GREEN": TL_GREEN, "YELLOW": TL_RED, "RED": TL_RED, "OFF": TL_NONE,
                                 "UNKNOWN": TL_NONE}
 """py123d ``TrafficLightStatus`` name -> contract state. OFF: a dark light (seen, no colour)."""

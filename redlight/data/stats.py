@@ -90,7 +90,14 @@ def dataset_statistics(root: str | Path, cfg: MetricConfig = MetricConfig()) -> 
         out[split]["warnings"] = noisy_trigger_warnings(trigger_rates(batch), implausible=implausible)
         if split in visibility:
             out[split]["lamp_visibility"] = dict(visibility[split])
+    for split in manifest["splits"]:
+        known = SplitData(root, split).columns.get("rules_known")
+        out[split]["frames_rules_unknown"] = 0 if known is None else int((~known.astype(bool)).sum())
     out["all"] = split_statistics(concat_batches(batches), cfg)
+    out["all"]["frames_rules_unknown"] = sum(out[s]["frames_rules_unknown"] for s in manifest["splits"])
+    coverage = (manifest.get("generator") or {}).get("camera_coverage")
+    if coverage:
+        out["all"]["camera_coverage"] = dict(coverage)
     out["all"]["swapped_frames"] = sum(out[s]["swapped_frames"] for s in manifest["splits"])
     if visibility:
         out["all"]["lamp_visibility"] = {k: sum(v[k] for v in visibility.values()) for k in ("frames", "visible")}
@@ -145,6 +152,14 @@ def format_statistics(stats: dict) -> str:
         if "quality" in stats[s]:
             lines += [""] + format_quality(stats[s]["quality"], f"Trajectory quality, {s} split (frames' own futures)")
             lines += [f"warning: {w}" for w in stats[s]["warnings"]]
+    coverage = stats.get("all", {}).get("camera_coverage")
+    if coverage:
+        lines += ["", f"Camera coverage ({coverage['camera']}): {coverage['with_images']} of {coverage['frames']} "
+                  f"frames had all 5 camera frames within {1000 * coverage['tolerance_s']:.0f} ms; "
+                  f"{coverage['skipped_missing_camera']} skipped"]
+    if stats.get("all", {}).get("frames_rules_unknown"):
+        lines += ["", "Frames converted without a map (light relevance and stop lines unknown, no aux target): "
+                  + ", ".join(f"{s} {stats[s]['frames_rules_unknown']}" for s in splits)]
     lines += ["", "Counterfactual (light-swapped) frames for the probe: "
               + ", ".join(f"{s} {stats[s].get('swapped_frames', 0)}" for s in splits)]
     lines += ["", "Rule-metric eligible frames", "| metric | " + " | ".join(splits) + " |",
