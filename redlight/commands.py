@@ -62,6 +62,17 @@ def _data_parser(sub) -> None:
                       help="rendered frame size (default 64 128)")
 
 
+def _print_conversion(summary: dict, smooth: str) -> int:
+    """A real-log conversion's summary as JSON, its ego-track quality table, and its warnings on stderr."""
+    from redlight.data.quality import format_quality
+
+    print(json.dumps(summary, indent=2))
+    print("\n".join(format_quality(summary["quality"], f"\nEgo-track quality per source (--smooth {smooth})")))
+    for warning in summary["warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)
+    return 0
+
+
 def _run_data(args) -> int:
     if args.data_verb == "synth":
         from redlight.data.synthetic.generate import generate_dataset
@@ -85,31 +96,21 @@ def _run_data(args) -> int:
         return 0
     if args.data_verb == "convert-scenarionet":
         from redlight.data.ego_track import TrackConditioning
-        from redlight.data.quality import format_quality
         from redlight.data.scenarionet import convert_directory
 
         summary = convert_directory(args.src, args.out, val_fraction=args.val_fraction,
                                     test_fraction=args.test_fraction, seed=args.seed,
                                     frame_stride=args.frame_stride, conditioning=TrackConditioning(smooth=args.smooth))
-        print(json.dumps(summary, indent=2))
-        print("\n".join(format_quality(summary["quality"], f"\nEgo-track quality per source (--smooth {args.smooth})")))
-        for warning in summary["warnings"]:
-            print(f"warning: {warning}", file=sys.stderr)
-        return 0
+        return _print_conversion(summary, args.smooth)
     if args.data_verb == "convert-123d":
         from redlight.data.ego_track import TrackConditioning
         from redlight.data.py123d_logs import convert_directory as convert_123d
-        from redlight.data.quality import format_quality
 
         summary = convert_123d(args.src, args.out, camera=None if args.no_images else args.camera,
                                image_size=tuple(args.image_size), frame_stride=args.frame_stride,
                                val_fraction=args.val_fraction, test_fraction=args.test_fraction, seed=args.seed,
                                conditioning=TrackConditioning(smooth=args.smooth))
-        print(json.dumps(summary, indent=2))
-        print("\n".join(format_quality(summary["quality"], f"\nEgo-track quality per source (--smooth {args.smooth})")))
-        for warning in summary["warnings"]:
-            print(f"warning: {warning}", file=sys.stderr)
-        return 0
+        return _print_conversion(summary, args.smooth)
     if args.data_verb == "export-123d":
         from redlight.data.synthetic.export_123d import export_world
         from redlight.data.synthetic.world import WorldConfig

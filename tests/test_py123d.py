@@ -273,3 +273,17 @@ def test_camera_vla_trains_and_evaluates_on_converted_logs(exported, tmp_path):
     with pytest.raises(ConfigError, match="redlight.py123d"):
         load_scenarios(out, "test", 1)
     json.dumps(res)  # the metrics serialise
+
+
+def test_the_verbs_export_and_convert(tmp_path, capsys):
+    from redlight.commands import run_project_verb
+
+    assert run_project_verb(["data", "export-123d", "--out", str(tmp_path / "src"), "--sequences", "3",
+                             "--image-size", "32", "64"]) == 0
+    assert run_project_verb(["data", "convert-123d", "--src", str(tmp_path / "src"), "--out", str(tmp_path / "out"),
+                             "--image-size", "32", "64", "--frame-stride", "20"]) == 0
+    summary = json.loads(capsys.readouterr().out.split("\nEgo-track quality")[0].split("wrote 3 logs")[-1]
+                         .split("\n", 1)[1])
+    assert summary["converted"] == 3 and sum(summary["frames"].values()) == len(SplitData(tmp_path / "out", "train")) \
+        + len(SplitData(tmp_path / "out", "val")) + len(SplitData(tmp_path / "out", "test"))
+    assert SplitData(tmp_path / "out", "val").sample(0)["images"].shape == (5, 3, 32, 64)
