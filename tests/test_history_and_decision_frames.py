@@ -193,3 +193,19 @@ def test_zero_counts_turn_the_decision_frames_off():
     for index in range(10):
         samples, _ = make_samples_with_visibility(0, index, world, counterfactual=True)
         assert not any(s["decision_frame"] for s in samples)
+
+
+def test_the_in_train_diagnostic_gives_training_sequences_the_same_decision_frames():
+    from dataclasses import replace
+
+    world = replace(WORLD, render_images=False, decision_frames=replace(WORLD.decision_frames, in_train=True))
+    plain = replace(WORLD, render_images=False)
+    added = 0
+    for index in range(30):
+        train = make_samples_with_visibility(0, index, world, counterfactual=False)[0]
+        evaluation = make_samples_with_visibility(0, index, plain, counterfactual=True)[0]
+        assert [s["sample_id"] for s in train] == [s["sample_id"] for s in evaluation]  # val/test's frames, no images
+        assert [s["sample_id"] for s in make_samples_with_visibility(0, index, plain, counterfactual=False)[0]] == [
+            s["sample_id"] for s in train if not s["decision_frame"]]
+        added += sum(bool(s["decision_frame"]) for s in train)
+    assert added > 5

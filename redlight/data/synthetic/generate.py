@@ -62,7 +62,8 @@ def make_samples_with_visibility(seed: int, index: int, config: WorldConfig,
     seq = simulate_sequence(seed, index, config)
     sequence_id = f"{seed}-{index:06d}"
     frames = cut_frames(seq, np.random.default_rng([seed, index, 1]), f"synth-{sequence_id}", config)
-    if counterfactual:  # val/test: the decision frames (their own noise stream, so the others keep their bytes)
+    if counterfactual or config.decision_frames.in_train:  # val/test (and the diagnostic's train): the decision
+        # frames, from their own noise stream, so the others keep their bytes
         frames += decision_frames(seq, np.random.default_rng([seed, index, 3]), f"synth-{sequence_id}", config,
                                   taken={t0 for t0, _ in frames})
     poses = {}

@@ -63,11 +63,15 @@ class DecisionFrameConfig:
         red_decision: frames in ``rule/decision/red_overshoot``'s slice (and ``probe/decision/*``).
         green_launch: frames in ``rule/decision/green_false_stop``'s slice.
         red_wait: frames in ``rule/red_wait_creep``'s slice.
+        in_train: a diagnostic: give training sequences the same extra frames (it oversamples decision points,
+            which is what BR's weights do by another route, so it would confound the 2x2: off in every shipped
+            config; the oracle study of ``docs/results.md`` turns it on).
     """
 
     red_decision: int = 12
     green_launch: int = 2
     red_wait: int = 1
+    in_train: bool = False
 
 
 
