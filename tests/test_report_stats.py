@@ -134,6 +134,9 @@ def test_the_report_opens_with_paired_verdicts_names_missing_runs_and_draws_the_
                    [], seed, 0.05, base)
     _, _, text = build_report(tmp_path)
     assert text.index("## Verdicts") < text.index("### TL / non-TL ADE")  # verdicts before the tables
+    # ... and the two figures before any table: the paired differences, then the floor and the ceiling.
+    assert text.index("## Verdicts") < text.index("(paired.png)") < text.index("(bounds.png)") < text.index(
+        "| comparison |")
     assert "| full - baseline | -0.020, -0.020, -0.020 | -0.020 [-0.020, -0.020] | 3/3 | better |" in text
     assert "| aux - baseline | +0.010, +0.010 | +0.010 [+0.010, +0.010] | 0/2 | 2 seeds: no verdict |" in text
     assert "aux has no seed 2 (run baseline-seed2 has no partner)" in text

@@ -26,7 +26,7 @@ from redlight.metrics.functional.displacement import BUCKETS
 from redlight.report import figures
 from redlight.report.closed_loop import closed_loop_section
 from redlight.report.explain import explanations
-from redlight.report.paired import paired_section
+from redlight.report.paired import PAIRED_FIGURE, paired_section
 from redlight.report.tables import (
     AUX_ROWS,
     DISPLACEMENT_ROWS,
@@ -181,9 +181,11 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
            f"{r.train_fraction:g} | {r.w_max:g} |" for r in runs]
     md.append("")
     if done:
-        # Verdicts and the bounds first: what the sweep found, then the tables it was read from.
-        md += paired_section(done, out)
-        md += _bounds(done, out)
+        # What the sweep found first: the paired verdicts' figure and the bounds figure, then the verdict
+        # tables, then the tables they were read from.
+        verdicts, bounds = paired_section(done, out), _bounds(done, out)
+        at = verdicts.index(PAIRED_FIGURE) + 2 if PAIRED_FIGURE in verdicts else len(verdicts)
+        md += verdicts[:at] + bounds + verdicts[at:]
         disp_rows = [(f"{label} ADE@3s (m)", f"{s}/ade@3s") for label, s in DISPLACEMENT_ROWS]
         disp_rows += [(f"{label} FDE@3s (m)", f"{s}/fde@3s") for label, s in DISPLACEMENT_ROWS]
         md.append(comparison_table("TL / non-TL ADE and FDE @3s", table, PREFIX, disp_rows, refs))

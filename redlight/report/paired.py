@@ -102,6 +102,7 @@ def paired_section(runs, out: Path, cfg: StatsConfig = StatsConfig()) -> list[st
                   f"{', '.join(lacking)}; their pairs are left out.")
     if missing_lines or lacking:
         md.append("")
+    head, md = md, []
     panels = []
     for label, key in PAIRED_KEYS:
         rows, panel, power = [], [], None
@@ -125,10 +126,13 @@ def paired_section(runs, out: Path, cfg: StatsConfig = StatsConfig()) -> list[st
         if power:
             md += [power, ""]
         panels.append((label, panel))
-    if panels:
+    if panels:  # the figure first, then the tables it was drawn from
         figures.paired_figure(panels, out / "paired.png")
-        md += ["![paired differences](paired.png)", ""]
-    return md
+        head += [PAIRED_FIGURE, ""]
+    return head + md
+
+
+PAIRED_FIGURE = "![paired differences](paired.png)"
 
 
 def _all(group: dict, flag: str) -> bool:
