@@ -41,6 +41,8 @@ def _data_parser(sub) -> None:
                                              "with their front camera into the on-disk format")
     c123.add_argument("--src", required=True, help="a 123D data root (logs/ and maps/) or any folder of 123D logs")
     c123.add_argument("--out", required=True, help="dataset directory to write")
+    c123.add_argument("--maps", default=None, help="the 123D maps folder (default: SRC/maps when SRC is a data root; "
+                                                   "per-log maps are found in their log folders)")
     c123.add_argument("--camera", default="pcam_f0", help="the camera, as py123d names it (pcam_f0: the front one)")
     c123.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=[64, 128],
                       help="frames are resized to this (bilinear; untouched at their native size); the paper's is "
@@ -109,7 +111,7 @@ def _run_data(args) -> int:
         summary = convert_123d(args.src, args.out, camera=None if args.no_images else args.camera,
                                image_size=tuple(args.image_size), frame_stride=args.frame_stride,
                                val_fraction=args.val_fraction, test_fraction=args.test_fraction, seed=args.seed,
-                               conditioning=TrackConditioning(smooth=args.smooth))
+                               conditioning=TrackConditioning(smooth=args.smooth), maps=args.maps)
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "export-123d":
         from redlight.data.synthetic.export_123d import export_world

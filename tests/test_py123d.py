@@ -19,7 +19,7 @@ from redlight.data.py123d_logs import (
     Log123dError,
     convert_directory,
     convert_log,
-    front_edge,
+    entry_edge,
     nearest_frames,
     read_log,
 )
@@ -195,11 +195,11 @@ def test_a_log_without_a_map_converts_with_its_rules_unknown(tmp_path):
     seq = simulate_sequence(0, 1, NOISE_FREE)
     export_sequence(seq, tmp_path / "src", "nomap", SPLIT, NOISE_FREE, images=False, with_map=False)
     summary = convert_directory(tmp_path / "src", tmp_path / "out", camera=None, frame_stride=10)
-    assert summary["logs_without_map"] == ["nomap"]
+    assert summary["logs_without_map"] == ["nomap"] and summary["logs_with_rules_unknown"] == {"no map": ["nomap"]}
     samples = [SplitData(tmp_path / "out", s).sample(i) for s in read_manifest(tmp_path / "out")["splits"]
                for i in range(len(SplitData(tmp_path / "out", s)))]
     assert summary["frames_rules_unknown"] == len(samples) > 0
-    assert all(not s["rules_known"] and not s["stop_line_present"] for s in samples)
+    assert all(not s["rules_known"] for s in samples)
     from redlight.data.stats import dataset_statistics
 
     assert dataset_statistics(tmp_path / "out")["all"]["frames_rules_unknown"] == len(samples)
@@ -243,12 +243,60 @@ def test_bad_input_is_named(exported, tmp_path):
         convert_directory(root / "src", tmp_path / "x", image_size=(0, 128))
 
 
-def test_front_edge_of_a_skewed_zone():
+def test_the_stop_line_is_where_the_lane_enters_its_zone():
     skew = np.radians(40.0)
     along = np.array([np.sin(skew), np.cos(skew)])
     p0, p1 = -3.0 * along + [20.0, 0.0], 3.0 * along + [20.0, 0.0]
-    ring = np.stack([p0, p1, p1 - [0.5, 0.0], p0 - [0.5, 0.0], p0])
-    np.testing.assert_allclose(front_edge(ring, 0.0), np.stack([p0, p1]))
+    ring = np.stack([p0, p1, p1 + [0.5, 0.0], p0 + [0.5, 0.0], p0])  # a skewed strip 0.5 m into the lane
+    np.testing.assert_allclose(entry_edge(ring, 0.0), np.stack([p0, p1]))
+    np.testing.assert_allclose(entry_edge(ring[:-1], 0.0), np.stack([p0, p1]))  # an open ring too
+    # driven the other way, the lane enters at the far edge
+    np.testing.assert_allclose(entry_edge(ring[::-1], np.pi), np.stack([p0 + [0.5, 0.0], p1 + [0.5, 0.0]]))
+    with pytest.raises(ValueError, match="degenerate"):
+        entry_edge(np.zeros((3, 2)), 0.0)
+
+
+def test_arc_position_known_answers():
+    from redlight.data.lane_graph import arc_position
+
+    path = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    assert arc_position(path, np.array([4.0, 1.0])) == pytest.approx((4.0, 1.0))
+    assert arc_position(path, np.array([-3.0, 0.0])) == pytest.approx((-3.0, 0.0))  # behind the start: negative
+    assert arc_position(path, np.array([11.0, 13.0])) == pytest.approx((23.0, 1.0))  # past the end: extended
+    assert arc_position(np.zeros((4, 2)), np.array([3.0, 4.0])) == pytest.approx((0.0, 5.0))  # a parked ego
+
+
+def test_rules_are_unknown_without_light_detections_and_a_missing_map_is_named(exported, tmp_path):
+    root, _, _ = exported
+    ts, xy, yaw, speed, accel = straight_then(False)
+    log = write_log(tmp_path / "src", "nolights", SPLIT, ts, xy, yaw, speed, accel, None, fork_map(), None, None)
+    content = read_log(log, None, camera=None)
+    assert content.unknown_rules == "no light detections"
+    summary = convert_directory(tmp_path / "src", tmp_path / "out", camera=None)
+    assert summary["logs_with_rules_unknown"] == {"no light detections": ["nolights"]}
+    assert summary["frames_rules_unknown"] == sum(summary["frames"].values()) > 0
+    broken = tmp_path / "mapless"
+    shutil.copytree(root / "src" / "logs" / SPLIT / log_name(0, 0), broken)
+    (broken / "map.arrow").unlink()
+    with pytest.raises(Log123dError, match=r"mapless: the log names a map .* --maps"):
+        read_log(broken, None, camera=None)
+
+
+def test_a_20_hz_ego_track_off_the_grid_converts(tmp_path):
+    """nuPlan's ego states come at 20 Hz; the grid is 0.1 s from the first stamp, the camera at 10 Hz on it."""
+    steps = 200
+    ts = 7_000 + np.arange(steps) * 50_000
+    s = 5.0 * (ts - ts[0]) / 1e6
+    xy, yaw = np.stack([s, np.zeros(steps)], axis=1), np.zeros(steps)
+    frames = [(int(t), np.full((8, 16, 3), k % 251, np.uint8)) for k, t in enumerate(ts[::2])]
+    log = write_log(tmp_path, "hz20", SPLIT, ts, xy, yaw, np.full(steps, 5.0), np.zeros(steps),
+                    [[] for _ in ts], None, frames, (10.0, 10.0, 8.0, 4.0))
+    result = convert_log(read_log(log, None), frame_stride=10, image_size=(8, 16))
+    assert result.track.resampled and len(result.samples) == len(range(16, 99, 10))
+    first = result.samples[0]  # t0 = 16: 1.6 s after the first stamp
+    np.testing.assert_allclose(first["ego_history"][:, 0], 5.0, atol=1e-6)
+    np.testing.assert_allclose(first["future_delta"][first["future_mask"]], [[0.5, 0.0]] * 50, atol=1e-6)
+    assert [int(img[0, 0, 0]) for img in first["images"]] == [0, 4, 8, 12, 16]  # the 10 Hz frames on the grid
 
 
 @pytest.mark.slow
@@ -287,3 +335,19 @@ def test_the_verbs_export_and_convert(tmp_path, capsys):
     assert summary["converted"] == 3 and sum(summary["frames"].values()) == len(SplitData(tmp_path / "out", "train")) \
         + len(SplitData(tmp_path / "out", "val")) + len(SplitData(tmp_path / "out", "test"))
     assert SplitData(tmp_path / "out", "val").sample(0)["images"].shape == (5, 3, 32, 64)
+
+
+def test_a_camera_out_of_phase_with_the_ego_moves_the_grid(tmp_path):
+    """A 10 Hz camera 45 ms after each ego stamp (±8 ms jitter): on the ego's own grid a wanted time sits 37-53
+    ms from its frame, past the 50 ms tolerance now and then; the grid moves into the camera's phase instead."""
+    ts, xy, yaw, speed, accel = straight_then(False, seconds=8.0)
+    jitter = np.where(np.arange(len(ts)) % 2 == 0, 8_000, -8_000)
+    frames = [(int(t), np.full((8, 16, 3), k % 251, np.uint8)) for k, t in enumerate(ts + 45_000 + jitter)]
+    log = write_log(tmp_path, "phase", SPLIT, ts, xy, yaw, speed, accel, [[] for _ in ts], None, frames,
+                    (10.0, 10.0, 8.0, 4.0))
+    result = convert_log(read_log(log, None), frame_stride=1, image_size=(8, 16))
+    assert result.missing_camera == 0 and result.track.resampled
+    assert len(result.samples) == len(ts) - 1 - 16 - 1  # the moved grid ends one step earlier
+    sample = result.samples[0]
+    assert [int(img[0, 0, 0]) for img in sample["images"]] == [0, 4, 8, 12, 16]
+    np.testing.assert_allclose(sample["ego_history"][:, 0], 5.0, atol=1e-6)

@@ -69,8 +69,9 @@ class Lanes:
                     exits[str(fid)] = [str(e) for e in feat.get("exit_lanes", [])]
         return cls(polylines, exits)
 
-    def locate(self, xy: np.ndarray, heading: float) -> tuple[str, int] | None:
-        """(lane id, point index) of the nearest lane point within LANE_MATCH_M whose direction matches."""
+    def locate(self, xy: np.ndarray, heading: float, any_heading: bool = False) -> tuple[str, int] | None:
+        """(lane id, point index) of the nearest lane point within LANE_MATCH_M whose direction matches
+        ``heading`` (rad) within LANE_MATCH_DEG (``any_heading``: in any direction)."""
         best, best_d = None, LANE_MATCH_M
         for fid, poly in self.polylines.items():
             d = np.linalg.norm(poly - xy, axis=1)
@@ -82,7 +83,7 @@ class Lanes:
             direction = poly[j] - poly[k]
             lane_heading = math.atan2(direction[1], direction[0])
             diff = abs(math.degrees(math.atan2(math.sin(lane_heading - heading), math.cos(lane_heading - heading))))
-            if diff <= LANE_MATCH_DEG:
+            if any_heading or diff <= LANE_MATCH_DEG:
                 best, best_d = (fid, i), d[i]
         return best
 
@@ -153,6 +154,8 @@ def arc_position(path: np.ndarray, point: np.ndarray) -> tuple[float, float]:
     seg = np.diff(path, axis=0)
     length = np.linalg.norm(seg, axis=1)
     keep = length > 1e-9
+    if not keep.any():  # a path of one point (a parked ego's driven path): no direction to measure along
+        return 0.0, float(np.linalg.norm(np.asarray(point, dtype=np.float64) - path[0]))
     starts, seg, length = path[:-1][keep], seg[keep], length[keep]
     cum = np.concatenate([[0.0], np.cumsum(length)])
     t = np.einsum("ij,ij->i", np.asarray(point, dtype=np.float64) - starts, seg) / length**2

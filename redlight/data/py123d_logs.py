@@ -61,8 +61,11 @@ LIGHT_LATERAL_M = 40.0
 """A light on another lane counts as seen only if its stop point lies within this of the route (m)."""
 LINE_BEHIND_M, LINE_RANGE_M = 10.0, 60.0
 """Stop lines are perceived from this far behind to this far ahead (ego-frame x of their centre, m)."""
+LINE_ZONE_TYPES = ("TRAFFIC_LIGHT", "STOP_SIGN", "YIELD_SIGN", "UNKNOWN")
+"""Stop-zone types whose line is a stop line (py123d's ``StopZoneType``); a pedestrian crossing's or a turn
+stop's zone is neither a stop line nor a light's stop point."""
 TRANSVERSE_DEG = 30.0
-"""A stop zone's front edge runs at least this far off its lane's direction (deg): a line skewed up to 60 deg
+"""A stop zone's stop line runs at least this far off its lane's direction (deg): a line skewed up to 60 deg
 from perpendicular still counts (the world skews up to 50), a strip's sides along the lane do not."""
 STATUS_TABLE: dict[str, int] = {"GREEN": TL_GREEN, "YELLOW": TL_RED, "RED": TL_RED, "OFF": TL_NONE,
                                 "UNKNOWN": TL_NONE}
@@ -110,20 +113,28 @@ class StopLine:
     lane_ids: list[str]
 
 
-def front_edge(ring: np.ndarray, heading: float | None) -> np.ndarray:
-    """The stop line of a stop-zone outline ``ring`` (N, 2): of the edges running at least ``TRANSVERSE_DEG``
-    off the controlled lane's ``heading`` (rad), the one whose midpoint lies furthest along it. Without a
-    lane heading: the longest edge. Returns (2, 2)."""
+def entry_edge(ring: np.ndarray, heading: float | None) -> np.ndarray:
+    """The stop line of a stop-zone outline ``ring`` (N, 2; closed or not): py123d's zones (and nuPlan's stop
+    polygons) cover the start of the lane they control, so the line is where that lane enters the zone: of the
+    edges running at least ``TRANSVERSE_DEG`` off the lane's ``heading`` (rad), the one whose midpoint lies
+    least far along it. Without a lane heading: the longest edge. Returns (2, 2).
+
+    Raises:
+        ValueError: an outline without two distinct points (the caller names the zone).
+    """
+    ring = np.asarray(ring, dtype=np.float64)
+    if len(ring) and np.linalg.norm(ring[0] - ring[-1]) > 1e-9:
+        ring = np.concatenate([ring, ring[:1]])
     edges = [(ring[i], ring[i + 1]) for i in range(len(ring) - 1) if np.linalg.norm(ring[i + 1] - ring[i]) > 1e-6]
     if not edges:
-        raise Log123dError("stop zone with a degenerate outline")
+        raise ValueError("a stop zone with a degenerate outline")
     if heading is None:
         a, b = max(edges, key=lambda e: float(np.linalg.norm(e[1] - e[0])))
         return np.stack([a, b])
     tangent = np.array([math.cos(heading), math.sin(heading)])
     limit = math.cos(math.radians(TRANSVERSE_DEG))
     across = [e for e in edges if abs(float(np.dot((e[1] - e[0]) / np.linalg.norm(e[1] - e[0]), tangent))) <= limit]
-    a, b = max(across or edges, key=lambda e: float(np.dot((e[0] + e[1]) / 2.0, tangent)))
+    a, b = min(across or edges, key=lambda e: float(np.dot((e[0] + e[1]) / 2.0, tangent)))
     return np.stack([a, b])
 
 
@@ -155,6 +166,19 @@ class LogContent:
     camera: dict = field(default_factory=dict)
     scene: object = None
     camera_id: object = None
+    has_lights: bool = True
+
+    @property
+    def unknown_rules(self) -> str | None:
+        """Why the log's light and stop-line targets are unknown (None: they are known): no map, no light
+        detections (py123d's nuScenes, AV2, PandaSet, KITTI-360 parsers write none) or no stop zones."""
+        if self.lanes is None:
+            return "no map"
+        if not self.has_lights:
+            return "no light detections"
+        if not self.stop_lines:
+            return "no stop zones"
+        return None
 
 
 def _camera_id(scene, name: str, log_dir: Path):
@@ -184,7 +208,7 @@ def camera_record(metadata, name: str, log_dir: Path) -> dict:
             "camera_to_imu": [float(v) for v in np.asarray(pose.array, dtype=np.float64).reshape(-1)]}
 
 
-def _map_content(map_api) -> tuple[Lanes | None, list[StopLine], dict[str, np.ndarray]]:
+def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, list[StopLine], dict[str, np.ndarray]]:
     from py123d.datatypes.map_objects.map_layer_types import MapLayer
 
     if map_api is None:
@@ -194,15 +218,26 @@ def _map_content(map_api) -> tuple[Lanes | None, list[StopLine], dict[str, np.nd
         polylines[str(lane.object_id)] = np.asarray(lane.centerline.array, dtype=np.float64)[:, :2]
         exits[str(lane.object_id)] = [str(s) for s in lane.successor_ids]
     lanes = Lanes(polylines, exits)
-    stop_lines, stop_points = [], {}
+    stop_lines, stop_points, light_points = [], {}, {}
     for zone in map_api.get_all_map_objects_in_layer(MapLayer.STOP_ZONE):
+        kind = zone.stop_zone_type.name
+        if kind not in LINE_ZONE_TYPES:
+            continue
         ring = np.asarray(zone.outline.array, dtype=np.float64)[:, :2]
         controlled = [str(i) for i in zone.lane_ids if str(i) in lanes.polylines]
-        heading = lanes.heading_at(controlled[0], ring.mean(axis=0)) if controlled else None
-        edge = front_edge(ring, heading)
+        if controlled:
+            heading = lanes.heading_at(controlled[0], ring.mean(axis=0))
+        else:  # a zone that names no lane: the heading of the lane nearest it, if one is near
+            near = lanes.locate(ring.mean(axis=0), 0.0, any_heading=True)
+            heading = lanes.heading_at(near[0], ring.mean(axis=0)) if near else None
+        try:
+            edge = entry_edge(ring, heading)
+        except ValueError as err:
+            raise Log123dError(f"{log_dir}: stop zone {zone.object_id}: {err}") from err
         stop_lines.append(StopLine(edge, controlled))
-        for lane_id in controlled:
-            stop_points.setdefault(lane_id, edge.mean(axis=0))
+        for lane_id in controlled:  # a light's stop point: its traffic-light zone first
+            (light_points if kind == "TRAFFIC_LIGHT" else stop_points).setdefault(lane_id, edge.mean(axis=0))
+    stop_points.update(light_points)
     for lane_id, poly in lanes.polylines.items():
         stop_points.setdefault(lane_id, poly[0])
     return lanes, stop_lines, stop_points
@@ -233,15 +268,25 @@ def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | No
                      for e in egos], dtype=np.float64)
     c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
     vel = np.stack([body[:, 0] * c - body[:, 1] * s, body[:, 0] * s + body[:, 1] * c], axis=-1)
-    if not np.isfinite(vel).all():  # a log without dynamics: velocity from the poses
-        vel = np.gradient(pose[:, :2], ts_us / 1e6, axis=0)
-    lanes, stop_lines, stop_points = _map_content(scene.get_map_api())
+    missing = ~np.isfinite(vel).all(axis=1)
+    if missing.any():  # rows without dynamics: velocity from the poses
+        if len(ts_us) < 2 or (np.diff(ts_us) <= 0).any():
+            raise Log123dError(f"{log_dir}: ego states without velocities need 2 or more increasing timestamps")
+        vel[missing] = np.gradient(pose[:, :2], ts_us / 1e6, axis=0)[missing]
+    map_api = scene.get_map_api()
+    if map_api is None and scene.log_metadata.map_metadata is not None:
+        meta = scene.log_metadata.map_metadata
+        raise Log123dError(f"{log_dir}: the log names a map (dataset {meta.dataset!r}, location {meta.location!r}, "
+                           f"per log: {meta.map_is_per_log}) that py123d finds neither in the log folder nor under "
+                           f"the maps root {maps_root}; pass --maps DIR (a 123D maps/ folder)")
+    lanes, stop_lines, stop_points = _map_content(map_api, log_dir)
     detections = list(scene.get_modality_between_timestamps(stamps[0], stamps[-1], "traffic_light_detections",
                                                             inclusive="both"))
     light_ts = np.array([d.timestamp.time_us for d in detections], dtype=np.int64)
     lights = [[(str(d.lane_id), d.status.name) for d in frame] for frame in detections]
     content = LogContent(log_dir.name, str(scene.dataset), ts_us, pose[:, :2], pose[:, 2], vel, lanes, stop_lines,
-                         stop_points, light_ts, lights, scene=scene)
+                         stop_points, light_ts, lights, scene=scene,
+                         has_lights="traffic_light_detections" in scene.get_all_modality_metadatas())
     if camera is not None:
         content.camera_id = _camera_id(scene, camera, log_dir)
         content.camera = camera_record(scene.get_camera_metadatas()[content.camera_id], camera, log_dir)
@@ -282,9 +327,10 @@ class LogResult:
     frames: int = 0
     missing_camera: int = 0
     rules_unknown: int = 0
+    detections_off_map: int = 0
 
 
-def _observations(content: LogContent, frame, time_us: int, unknown: Counter) -> list[LightObservation]:
+def _observations(content: LogContent, frame, time_us: int, result: LogResult) -> list[LightObservation]:
     if content.lanes is None or not len(content.light_ts_us):
         return []
     k = int(np.abs(content.light_ts_us - time_us).argmin())
@@ -295,7 +341,8 @@ def _observations(content: LogContent, frame, time_us: int, unknown: Counter) ->
     out = []
     for lane_id, status in content.lights[k]:
         stop = content.stop_points.get(lane_id)
-        if stop is None:
+        if stop is None:  # a detection on a lane the map lacks (another map version?): counted
+            result.detections_off_map += 1
             continue
         arc, lateral = arc_position(frame.path, stop)
         distance = arc - ego_arc
@@ -303,7 +350,7 @@ def _observations(content: LogContent, frame, time_us: int, unknown: Counter) ->
         if not -LIGHT_BEHIND_M <= distance <= LIGHT_RANGE_M or (not relevant and lateral > LIGHT_LATERAL_M):
             continue
         if status not in KNOWN_STATUSES:
-            unknown[status] += 1
+            result.unknown_statuses[status] += 1
             if not relevant:  # an unresolved light off the route says nothing
                 continue
         out.append(LightObservation(STATUS_TABLE.get(status, TL_NONE), relevant, distance=distance))
@@ -319,21 +366,60 @@ def _lines(content: LogContent, frame) -> list[RoadLine]:
     return lines
 
 
+PHASE_TOLERANCE_S = 0.005
+"""A camera whose frames fall within this of the ego's 0.1 s grid keeps the grid; one further off moves it."""
+
+
+def on_camera_phase(content: LogContent, with_camera: bool):
+    """The ego track to condition, on a 0.1 s grid in phase with the camera: a 10 Hz camera 45 ms off the ego's
+    first stamp would leave every wanted time at the edge of ``CAMERA_TOLERANCE_S``. The camera's phase is the
+    circular mean offset of its frames from the ego's grid. Returns (grid origin µs,
+    timestamps µs, positions, headings, velocities, whether the track was resampled here); the log's own
+    samples unchanged when the camera is in phase, or absent."""
+    ts_us = content.ts_us
+    unchanged = (int(ts_us[0]), ts_us, content.pos, content.heading, content.vel, False)
+    if not with_camera or not len(content.camera_ts_us):
+        return unchanged
+    period = int(round(DT * 1e6))
+    angle = 2.0 * np.pi * ((content.camera_ts_us.astype(np.int64) - int(ts_us[0])) % period) / period
+    # The circular mean: an offset near half a period must not average out across the wrap, and jitter or one
+    # late frame hardly moves it.
+    phase = int(round(math.atan2(float(np.sin(angle).mean()), float(np.cos(angle).mean())) * period / (2 * np.pi)))
+    if abs(phase) <= PHASE_TOLERANCE_S * 1e6:
+        return unchanged
+    phase %= period
+    from redlight.data.ego_track import repair_timestamps, resample
+
+    keep, _ = repair_timestamps(ts_us)
+    ts_us, xy, yaw, vel = ts_us[keep], content.pos[keep], np.unwrap(content.heading[keep]), content.vel[keep]
+    origin = int(ts_us[0]) + phase
+    grid = origin + period * np.arange(int((int(ts_us[-1]) - origin) // period) + 1)
+    if len(grid) < 2:
+        return unchanged
+    valid = np.ones(len(ts_us), dtype=bool)
+    t, g = ts_us.astype(np.float64), grid.astype(np.float64)
+    return (origin, grid, resample(t, xy, valid, g)[0], resample(t, yaw, valid, g)[0],
+            resample(t, vel, valid, g)[0], True)
+
+
 def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[int, int] | None = DEFAULT_IMAGE_SIZE,
                 targets: TargetConfig = TargetConfig(),
                 conditioning: TrackConditioning = TrackConditioning()) -> LogResult:
     """Contract samples of one log, every ``frame_stride`` steps of the 0.1 s grid (``image_size`` None:
     camera-less)."""
-    ts = (content.ts_us - content.ts_us[0]) / 1e6
-    pos, heading, vel, valid, report = condition_track(ts, content.pos, content.heading, content.vel,
-                                                       np.ones(len(ts), dtype=bool), conditioning)
+    with_camera = image_size is not None and content.camera_ts_us is not None
+    origin_us, ts_us, xy, yaw, vel_in, phased = on_camera_phase(content, with_camera)
+    ts = (ts_us - origin_us) / 1e6
+    pos, heading, vel, valid, report = condition_track(ts, xy, yaw, vel_in, np.ones(len(ts), dtype=bool),
+                                                       conditioning)
+    report.resampled = report.resampled or phased
     sequence_id = f"{content.dataset}-{content.name}"
     result = LogResult([], report, Counter())
-    images = image_size is not None and content.camera_ts_us is not None
+    images = with_camera
     cache: dict[int, np.ndarray] = {}
     for t0 in frame_steps(valid, frame_stride):
         result.frames += 1
-        time_us = int(content.ts_us[0]) + int(round(t0 * DT * 1e6))
+        time_us = origin_us + int(round(t0 * DT * 1e6))
         fields = {}
         if images:
             wanted = time_us - np.arange(IMAGE_FRAMES - 1, -1, -1) * int(round(IMAGE_STRIDE_S * 1e6))
@@ -341,18 +427,24 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
             if (picks < 0).any():
                 result.missing_camera += 1
                 continue
+            for old in [k for k in cache if k < int(picks[0])]:  # frames no later t0 needs
+                del cache[old]
             for i in picks:
                 if int(i) not in cache:
                     from py123d.datatypes import Timestamp
 
-                    cam = content.scene.get_camera_at_timestamp(Timestamp.from_us(int(content.camera_ts_us[i])),
-                                                                content.camera_id, criteria="exact")
+                    stamp = int(content.camera_ts_us[i])
+                    cam = content.scene.get_camera_at_timestamp(Timestamp.from_us(stamp), content.camera_id,
+                                                                criteria="exact")
+                    if cam is None or cam.image is None:
+                        raise Log123dError(f"{content.name}: camera {content.camera.get('name')!r} has no image at "
+                                           f"{stamp} us")
                     cache[int(i)] = resize_image(np.asarray(cam.image, dtype=np.uint8), image_size)
             fields["images"] = np.stack([cache[int(i)] for i in picks])
         frame = ego_frame(pos, heading, vel, valid, t0, content.lanes, path_length=LIGHT_RANGE_M + 20.0)
-        observations = _observations(content, frame, time_us, result.unknown_statuses)
+        observations = _observations(content, frame, time_us, result)
         lines = _lines(content, frame)
-        if content.lanes is None:
+        if content.unknown_rules is not None:
             fields["rules_known"] = False
             result.rules_unknown += 1
         result.samples.append(make_sample(
@@ -362,74 +454,114 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
     return result
 
 
-def find_logs(src: Path) -> tuple[list[Path], Path | None]:
-    """The log folders under ``src`` (those holding ``sync.arrow``, sorted) and the maps root py123d would use
-    (``src/maps`` when ``src`` is a 123D data root with ``logs/`` and ``maps/``)."""
+def find_logs(src: Path, maps: Path | None = None) -> tuple[list[Path], Path | None]:
+    """The log folders under ``src`` (those holding ``sync.arrow``, sorted) and the maps root: ``maps``, else
+    ``src/maps`` when ``src`` is a 123D data root with ``logs/`` and ``maps/`` (py123d finds a per-log map in the
+    log folder either way)."""
     if not src.is_dir():
         raise InputNotFoundError(f"--src {src}: no such directory")
+    if maps is not None and not Path(maps).is_dir():
+        raise InputNotFoundError(f"--maps {maps}: no such directory")
     logs = sorted(p.parent for p in src.rglob("sync.arrow"))
     if not logs:
         raise InputNotFoundError(f"--src {src}: no 123D logs (folders with sync.arrow)")
-    maps = src / "maps" if (src / "maps").is_dir() else None
-    return logs, maps
+    return logs, Path(maps) if maps is not None else (src / "maps" if (src / "maps").is_dir() else None)
+
+
+SHARD_BYTES = 256 * 2**20
+"""Raw image bytes a shard holds at most (2,048 frames at 64x128, 37 at the paper's 480x960)."""
+
+
+def shard_size(image_size: tuple[int, int] | None) -> int:
+    """Frames per shard: at most 2,048, and at most ``SHARD_BYTES`` of raw images (5 frames a sample)."""
+    if image_size is None:
+        return 2048
+    return int(min(2048, max(16, SHARD_BYTES // (IMAGE_FRAMES * 3 * image_size[0] * image_size[1]))))
+
+
+SUMMARY_FIELDS = ("future_delta", "future_mask", "v0", "tl_state", "stop_line_present", "stop_line_rho", "route")
+"""What the summary's trigger rates read of each sample (kept after its images are written)."""
 
 
 def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEFAULT_CAMERA,
                       image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, frame_stride: int = 10,
                       val_fraction: float = 0.2, test_fraction: float = 0.2, seed: int = 0,
                       targets: TargetConfig = TargetConfig(),
-                      conditioning: TrackConditioning = TrackConditioning()) -> dict:
+                      conditioning: TrackConditioning = TrackConditioning(), maps: str | Path | None = None) -> dict:
     """Convert every 123D log under ``src`` into a dataset at ``out`` (``camera`` None: camera-less). Logs go to
-    splits by the ScenarioNet adapter's seeded rule. Returns the summary: counts, frames skipped for a missing
-    camera frame, the camera coverage, unknown light statuses by name, logs without a map and their frames,
-    the ego-track quality and the trigger rates."""
+    splits by the ScenarioNet adapter's seeded rule, and each split is written as its logs convert (one log's
+    frames in memory at a time). Returns the summary: counts, frames skipped for a missing camera frame, the
+    camera coverage, unknown light statuses by name, the logs whose rules are unknown (by reason) and their
+    frames, the ego-track quality and the trigger rates.
+
+    Raises:
+        Log123dError: naming the log, for any log that cannot be read or converted.
+    """
     from redlight.data.quality import as_tensors, noisy_trigger_warnings, track_quality, trigger_rates
 
     src, out = Path(src), Path(out)
     if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
         raise ConfigError(f"--image-size {image_size}: expected two positive integers H W")
-    logs, maps_root = find_logs(src)
-    per_log, reports, unknown, cameras = [], [], Counter(), {}
-    counts = Counter()
-    no_map = []
-    for log_dir in logs:
-        content = read_log(log_dir, maps_root, camera)
+    logs, maps_root = find_logs(src, None if maps is None else Path(maps))
+    reports, unknown, cameras, counts, kept = [], Counter(), {}, Counter(), []
+    rules_unknown: dict[str, list[str]] = {}
+
+    def convert(log_dir: Path) -> list[dict]:
+        try:
+            content = read_log(log_dir, maps_root, camera)
+            result = convert_log(content, frame_stride, image_size if camera else None, targets, conditioning)
+        except Log123dError:
+            raise
+        except Exception as err:  # noqa: BLE001 (py123d's own errors on a bad log: name the log)
+            raise Log123dError(f"{log_dir}: {type(err).__name__}: {err}") from err
         if content.camera:
             cameras[content.name] = content.camera
-        if content.lanes is None:
-            no_map.append(content.name)
-        result = convert_log(content, frame_stride, image_size if camera else None, targets, conditioning)
+        if content.unknown_rules is not None:
+            rules_unknown.setdefault(content.unknown_rules, []).append(content.name)
         unknown.update(result.unknown_statuses)
-        counts.update(frames=result.frames, missing_camera=result.missing_camera, rules_unknown=result.rules_unknown)
+        counts.update(frames=result.frames, missing_camera=result.missing_camera, rules_unknown=result.rules_unknown,
+                      detections_off_map=result.detections_off_map)
         reports.append((content.dataset, result.track))
         if result.samples:
-            per_log.append((content.name, result.samples))
+            kept.append(content.name)
         else:
             counts["logs_without_frames"] += 1
-    if not per_log:
-        raise Log123dError(f"{src}: no log gives a frame ({counts['frames']} candidate frames, "
-                           f"{counts['missing_camera']} without all {IMAGE_FRAMES} camera frames)")
+        return result.samples
+
+    light: list[dict] = []
+
+    def frames_of(indices: list[int]):
+        for i in indices:
+            for sample in convert(logs[i]):
+                light.append({k: sample[k] for k in (*SUMMARY_FIELDS, "sequence_id")})
+                yield sample
+
     out.mkdir(parents=True, exist_ok=True)
     clear_incomplete(out)
-    assignment = split_logs(len(per_log), seed, val_fraction, test_fraction)
-    splits, coverage = {}, {}
-    for split, indices in assignment.items():
-        if indices:
-            splits[split] = write_split(out, split, (s for i in indices for s in per_log[i][1]))
-    kept = sum(len(samples) for _, samples in per_log)
-    record = {"camera": camera, "image_size": list(image_size) if camera else None,
-              "tolerance_s": CAMERA_TOLERANCE_S, "frames": counts["frames"], "with_images": kept if camera else 0,
-              "skipped_missing_camera": counts["missing_camera"]}
-    coverage = dict(record)
+    splits = {}
+    for split, indices in split_logs(len(logs), seed, val_fraction, test_fraction).items():
+        if not indices:
+            continue
+        before = len(light)
+        entry = write_split(out, split, frames_of(indices), shard_size=shard_size(image_size if camera else None))
+        if len(light) > before:
+            splits[split] = entry
+    if not light:
+        raise Log123dError(f"{src}: no log gives a frame ({counts['frames']} candidate frames, "
+                           f"{counts['missing_camera']} without all {IMAGE_FRAMES} camera frames)")
+    coverage = {"camera": camera, "image_size": list(image_size) if camera else None,
+                "tolerance_s": CAMERA_TOLERANCE_S, "frames": counts["frames"],
+                "with_images": len(light) if camera else 0, "skipped_missing_camera": counts["missing_camera"]}
     write_manifest(out, splits, {"name": "redlight.py123d", "src": str(src), "frame_stride": frame_stride,
-                                 "logs": [name for name, _ in per_log], "seed": seed, "targets": asdict(targets),
+                                 "logs": kept, "seed": seed, "targets": asdict(targets),
                                  "conditioning": asdict(conditioning), "camera_coverage": coverage,
-                                 "cameras": cameras, "image_size": record["image_size"]})
-    samples = [s for _, log_samples in per_log for s in log_samples]
-    rates = trigger_rates(as_tensors(samples))
+                                 "cameras": cameras, "image_size": coverage["image_size"]})
+    rates = trigger_rates(as_tensors(light))
     quality = track_quality(reports, conditioning)
-    return {"logs": len(logs), "converted": len(per_log), "logs_without_frames": counts["logs_without_frames"],
+    return {"logs": len(logs), "converted": len(kept), "logs_without_frames": counts["logs_without_frames"],
             "frames": {k: v["frames"] for k, v in splits.items()}, "camera_coverage": coverage,
             "unknown_light_statuses": dict(sorted(unknown.items())),
-            "logs_without_map": no_map, "frames_rules_unknown": counts["rules_unknown"], "out": str(out),
+            "detections_on_lanes_not_in_the_map": counts["detections_off_map"],
+            "logs_without_map": rules_unknown.get("no map", []), "logs_with_rules_unknown": rules_unknown,
+            "frames_rules_unknown": counts["rules_unknown"], "out": str(out),
             "quality": quality, "trigger_rates": rates, "warnings": noisy_trigger_warnings(rates)}

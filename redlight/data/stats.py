@@ -85,14 +85,13 @@ def dataset_statistics(root: str | Path, cfg: MetricConfig = MetricConfig()) -> 
         batches.append(batch)
         out[split] = split_statistics(batch, cfg)
         out[split]["swapped_frames"] = data.swapped_frames
+        known = data.columns.get("rules_known")
+        out[split]["frames_rules_unknown"] = 0 if known is None else int((~known.astype(bool)).sum())
         quality = out[split]["quality"] = frame_quality(batch)
         implausible = sum(q["implausible"] * q["frames"] for q in quality.values()) / max(len(data), 1)
         out[split]["warnings"] = noisy_trigger_warnings(trigger_rates(batch), implausible=implausible)
         if split in visibility:
             out[split]["lamp_visibility"] = dict(visibility[split])
-    for split in manifest["splits"]:
-        known = SplitData(root, split).columns.get("rules_known")
-        out[split]["frames_rules_unknown"] = 0 if known is None else int((~known.astype(bool)).sum())
     out["all"] = split_statistics(concat_batches(batches), cfg)
     out["all"]["frames_rules_unknown"] = sum(out[s]["frames_rules_unknown"] for s in manifest["splits"])
     coverage = (manifest.get("generator") or {}).get("camera_coverage")

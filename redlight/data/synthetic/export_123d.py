@@ -7,8 +7,8 @@ How the world maps onto a 123D map (``py123d_logs`` reads it back by the same co
 
 - the road is a chain of ego lanes cut at every stop line (ids ``EGO_LANE_ID + k``): the lane that starts at
   intersection k's stop line is the one its light controls (as nuPlan keys lights by the lane connector);
-- each stop line is a ``StopZone`` controlling that lane: a strip ``STOP_ZONE_DEPTH_M`` deep before the line,
-  whose front edge is the line itself (skewed where the world skews it);
+- each stop line is a ``StopZone`` controlling that lane: a strip ``STOP_ZONE_DEPTH_M`` deep at the lane's
+  start, as py123d's own parsers draw them, whose entry edge is the line itself (skewed where the world skews it);
 - a visible cross-street light is a detection on a cross lane through the intersection (``CROSS_LANE_ID + k``),
   starting ``CROSS_LANE_HALF_M`` to the right of the stop line's centre;
 - an offset decoy line is the stop zone of a side lane beside the road (``SIDE_LANE_ID + k``);
@@ -90,11 +90,12 @@ def _lane(object_id: int, centre: np.ndarray, successors: list[int], predecessor
                 predecessor_ids=predecessors, successor_ids=successors, speed_limit_mps=speed)
 
 
-def _stop_zone(object_id: int, edge: np.ndarray, back: np.ndarray, lane_id: int, kind):
-    """A strip whose front edge is ``edge`` (2, 2) and that reaches ``STOP_ZONE_DEPTH_M`` back along ``back``."""
+def _stop_zone(object_id: int, edge: np.ndarray, into: np.ndarray, lane_id: int, kind):
+    """A strip at the start of the lane it controls, as py123d's parsers draw them: from the stop line ``edge``
+    (2, 2) ``STOP_ZONE_DEPTH_M`` into the lane along ``into`` (a unit vector)."""
     from py123d.datatypes.map_objects.map_objects import StopZone
 
-    ring = np.stack([edge[0], edge[1], edge[1] - back * STOP_ZONE_DEPTH_M, edge[0] - back * STOP_ZONE_DEPTH_M,
+    ring = np.stack([edge[0], edge[1], edge[1] + into * STOP_ZONE_DEPTH_M, edge[0] + into * STOP_ZONE_DEPTH_M,
                      edge[0]])
     return StopZone(object_id=object_id, stop_zone_type=kind, outline=_xyz(ring), lane_ids=[lane_id])
 
@@ -150,7 +151,7 @@ def light_statuses(seq: Sequence, t: int) -> list[tuple[int, str]]:
 
 
 def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
-              speed: np.ndarray, accel: np.ndarray, lights: list[list[tuple[int, str]]], objects: list | None,
+              speed: np.ndarray, accel: np.ndarray, lights: list[list[tuple[int, str]]] | None, objects: list | None,
               frames: list[tuple[int, np.ndarray]] | None, intrinsics: tuple[float, float, float, float] | None,
               camera_name: str = "PCAM_F0") -> Path:
     """Write one 123D log ``root/logs/<split>/<name>`` with py123d's writers, and its per-log map.
@@ -158,10 +159,12 @@ def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarr
     Args:
         ts_us: (T,) ego timestamps (µs, increasing); xy (T, 2) m and yaw (T,) rad: rear-axle poses; speed and
             accel (T,): body-frame longitudinal m/s and m/s².
-        lights: per ego step, (lane id, ``TrafficLightStatus`` name) detections.
+        lights: per ego step, (lane id, ``TrafficLightStatus`` name) detections; None: a log without the light
+            modality (as py123d's nuScenes logs).
         objects: py123d map objects (``map_objects``), or None for a log without a map.
-        frames: (timestamp µs, (H, W, 3) uint8 image) camera frames in time order, each written with the ego
-            step nearest it (its own timestamp kept); None: no camera.
+        frames: (timestamp µs, (H, W, 3) uint8 image) camera frames in time order, each written with the last
+            ego step at or before it that no earlier frame took (a sync row holds one frame of a camera; each
+            keeps its own timestamp); None: no camera.
         intrinsics: (fx, fy, cx, cy) px of the camera (None: written without, for the bad-input test).
     """
     from py123d.api.map.arrow.arrow_map_writer import ArrowMapWriter
@@ -212,8 +215,12 @@ def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarr
             distortion=PinholeDistortion(k1=0.0, k2=0.0, p1=0.0, p2=0.0, k3=0.0), width=width, height=height,
             camera_to_imu_se3=PoseSE3.from_R_t(CAMERA_TO_VEHICLE, np.array([0.0, 0.0, CAMERA_HEIGHT_M])),
             is_undistorted=True)
-        for stamp, image in frames:
-            step = int(np.abs(ts_us - stamp).argmin())
+        last = -1
+        for stamp, image in frames:  # one frame a sync row: the last step at or before it, if no frame took it
+            step = max(int(np.searchsorted(ts_us, stamp, side="right")) - 1, last + 1, 0)
+            if step >= len(ts_us):
+                raise ValueError(f"{name}: more camera frames than ego steps to write them with")
+            last = step
             by_step.setdefault(step, []).append(Camera(metadata=cam_meta, image=np.ascontiguousarray(image),
                                                        camera_to_global_se3=None, timestamp=Timestamp.from_us(stamp)))
     for t in range(len(ts_us)):
@@ -226,10 +233,12 @@ def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarr
             dynamic_state_se3=DynamicStateSE3(velocity=Vector3D(float(speed[t]), 0.0, 0.0),
                                               acceleration=Vector3D(float(accel[t]), 0.0, 0.0),
                                               angular_velocity=Vector3D(0.0, 0.0, 0.0)))
-        detections = [TrafficLightDetection(lane_id=int(lane), status=TrafficLightStatus[status])
-                      for lane, status in lights[t]]
-        modalities = [ego, TrafficLightDetections(detections=detections, timestamp=stamp,
-                                                  metadata=TrafficLightDetectionsMetadata())]
+        modalities = [ego]
+        if lights is not None:
+            detections = [TrafficLightDetection(lane_id=int(lane), status=TrafficLightStatus[status])
+                          for lane, status in lights[t]]
+            modalities.append(TrafficLightDetections(detections=detections, timestamp=stamp,
+                                                     metadata=TrafficLightDetectionsMetadata()))
         writer.write_sync(ModalitiesSync(timestamp=stamp, modalities=modalities + by_step.get(t, [])))
     writer.close()
     return logs / split / name
