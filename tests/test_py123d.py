@@ -223,6 +223,20 @@ def test_aux_losses_skip_frames_whose_rules_are_unknown():
         assert both[name].item() != pytest.approx(second[name].item()), name
 
 
+def test_aux_agreement_skips_frames_whose_rules_are_unknown():
+    from redlight.metrics.functional.aux import aux_agreement
+
+    batch = {"tl_state": torch.tensor([2, 2]), "stop_line_present": torch.tensor([True, True]),
+             "stop_line_rho": torch.tensor([10.0, 10.0]), "stop_line_sincos": torch.tensor([[0.0, 1.0]] * 2)}
+    out = {"tl_presence_logit": torch.tensor([-3.0, 5.0]), "tl_color_logit": torch.tensor([-3.0, 5.0]),
+           "sl_presence_logit": torch.tensor([-3.0, 5.0]), "sl_rho_hat": torch.tensor([0.0, 0.25]),
+           "sl_orient_hat": torch.tensor([[1.0, 0.0], [0.0, 1.0]])}
+    both = aux_agreement(out, batch)
+    masked = aux_agreement(out, {**batch, "rules_known": torch.tensor([False, True])})
+    assert float(both["aux/tl_presence_acc"]) == 0.5 and float(masked["aux/tl_presence_acc"]) == 1.0
+    assert float(masked["aux/tl_presence_acc/n"]) == 1 and float(masked["aux/sl_rho_mae"]) == 0.0
+
+
 def test_bad_input_is_named(exported, tmp_path):
     root, _, _ = exported
     log = root / "src" / "logs" / SPLIT / log_name(0, 0)

@@ -36,8 +36,11 @@ def aux_columns(outputs: dict[str, Tensor], batch: dict, cfg: MetricConfig = Met
     cols = {"tl_present": present, "sl_capped": capped, SAMPLED: sampled_frames(batch, present)}
     has_tl = "tl_presence_logit" in outputs
     has_sl = "sl_presence_logit" in outputs
-    cols["has_tl_head"] = torch.full((b,), has_tl, dtype=torch.bool, device=device)
-    cols["has_sl_head"] = torch.full((b,), has_sl, dtype=torch.bool, device=device)
+    # A frame whose targets are unknown (a real log converted without a map, ``rules_known``) scores no head.
+    known = batch.get("rules_known")
+    known = torch.ones(b, dtype=torch.bool, device=device) if known is None else known.to(device).bool()
+    cols["has_tl_head"] = torch.full((b,), has_tl, dtype=torch.bool, device=device) & known
+    cols["has_sl_head"] = torch.full((b,), has_sl, dtype=torch.bool, device=device) & known
     if has_tl:
         cols["tl_presence_correct"] = ((outputs["tl_presence_logit"] > 0) == present).float()
         cols["tl_color_correct"] = ((outputs["tl_color_logit"] > 0) == (batch["tl_state"] == TL_RED)).float()
