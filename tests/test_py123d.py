@@ -205,15 +205,21 @@ def test_a_log_without_a_map_converts_with_its_rules_unknown(tmp_path):
     assert dataset_statistics(tmp_path / "out")["all"]["frames_rules_unknown"] == len(samples)
 
 
-def test_aux_losses_skip_frames_whose_rules_are_unknown():
-    from redlight.data.targets import TargetConfig
-    from redlight.losses import AuxLossConfig, aux_losses
-
+def two_red_frames():
+    """A batch of two red frames with a line 10 m ahead, and head outputs wrong on the first, right on the second."""
     batch = {"tl_state": torch.tensor([2, 2]), "stop_line_present": torch.tensor([True, True]),
              "stop_line_rho": torch.tensor([10.0, 10.0]), "stop_line_sincos": torch.tensor([[0.0, 1.0]] * 2)}
     out = {"tl_presence_logit": torch.tensor([-3.0, 5.0]), "tl_color_logit": torch.tensor([-3.0, 5.0]),
            "sl_presence_logit": torch.tensor([-3.0, 5.0]), "sl_rho_hat": torch.tensor([0.0, 0.25]),
            "sl_orient_hat": torch.tensor([[1.0, 0.0], [0.0, 1.0]])}
+    return batch, out
+
+
+def test_aux_losses_skip_frames_whose_rules_are_unknown():
+    from redlight.data.targets import TargetConfig
+    from redlight.losses import AuxLossConfig, aux_losses
+
+    batch, out = two_red_frames()
     both = aux_losses(out, batch, AuxLossConfig(), TargetConfig())
     second = aux_losses({k: v[1:] for k, v in out.items()}, {k: v[1:] for k, v in batch.items()}, AuxLossConfig(),
                         TargetConfig())
@@ -226,11 +232,7 @@ def test_aux_losses_skip_frames_whose_rules_are_unknown():
 def test_aux_agreement_skips_frames_whose_rules_are_unknown():
     from redlight.metrics.functional.aux import aux_agreement
 
-    batch = {"tl_state": torch.tensor([2, 2]), "stop_line_present": torch.tensor([True, True]),
-             "stop_line_rho": torch.tensor([10.0, 10.0]), "stop_line_sincos": torch.tensor([[0.0, 1.0]] * 2)}
-    out = {"tl_presence_logit": torch.tensor([-3.0, 5.0]), "tl_color_logit": torch.tensor([-3.0, 5.0]),
-           "sl_presence_logit": torch.tensor([-3.0, 5.0]), "sl_rho_hat": torch.tensor([0.0, 0.25]),
-           "sl_orient_hat": torch.tensor([[1.0, 0.0], [0.0, 1.0]])}
+    batch, out = two_red_frames()
     both = aux_agreement(out, batch)
     masked = aux_agreement(out, {**batch, "rules_known": torch.tensor([False, True])})
     assert float(both["aux/tl_presence_acc"]) == 0.5 and float(masked["aux/tl_presence_acc"]) == 1.0

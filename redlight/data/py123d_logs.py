@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track
+from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track, repair_timestamps, resample
 from redlight.data.lane_graph import Lanes, arc_position, to_ego_frame
 from redlight.data.log_frames import ego_frame, frame_steps, split_logs
 from redlight.data.schema import IMAGE_FRAMES, TL_GREEN, TL_NONE, TL_RED, make_sample
@@ -105,14 +105,6 @@ def check_arrow_files(log_dir: Path) -> None:
             raise Log123dError(f"{path}: not a readable Arrow IPC file ({err})") from err
 
 
-@dataclass
-class StopLine:
-    """A stop zone's front edge: (2, 2) world points, and the lanes its zone controls."""
-
-    edge: np.ndarray
-    lane_ids: list[str]
-
-
 def entry_edge(ring: np.ndarray, heading: float | None) -> np.ndarray:
     """The stop line of a stop-zone outline ``ring`` (N, 2; closed or not): py123d's zones (and nuPlan's stop
     polygons) cover the start of the lane they control, so the line is where that lane enters the zone: of the
@@ -145,7 +137,8 @@ class LogContent:
     Attributes:
         name: the log's name; dataset: py123d's dataset name.
         ts_us: (T,) ego timestamps (µs); pos (T, 2) m, heading (T,) rad, vel (T, 2) m/s (world frame).
-        lanes: the map's lanes (None without a map); stop_lines: the map's stop-zone front edges.
+        lanes: the map's lanes (None without a map); stop_lines: (L, 2, 2) world points, the map's stop lines
+            (each stop zone's entry edge).
         stop_points: lane id -> its stop point (2,) world m (its zone's front-edge midpoint, else its entry).
         light_ts_us: (K,) detection timestamps; lights: per timestamp, (lane id, status name) pairs.
         camera_ts_us: (N,) the camera's frame timestamps (µs), or None for a camera-less conversion.
@@ -158,7 +151,7 @@ class LogContent:
     heading: np.ndarray
     vel: np.ndarray
     lanes: Lanes | None
-    stop_lines: list[StopLine]
+    stop_lines: np.ndarray
     stop_points: dict[str, np.ndarray]
     light_ts_us: np.ndarray
     lights: list[list[tuple[str, str]]]
@@ -176,7 +169,7 @@ class LogContent:
             return "no map"
         if not self.has_lights:
             return "no light detections"
-        if not self.stop_lines:
+        if not len(self.stop_lines):
             return "no stop zones"
         return None
 
@@ -208,11 +201,11 @@ def camera_record(metadata, name: str, log_dir: Path) -> dict:
             "camera_to_imu": [float(v) for v in np.asarray(pose.array, dtype=np.float64).reshape(-1)]}
 
 
-def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, list[StopLine], dict[str, np.ndarray]]:
+def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, np.ndarray, dict[str, np.ndarray]]:
     from py123d.datatypes.map_objects.map_layer_types import MapLayer
 
     if map_api is None:
-        return None, [], {}
+        return None, np.zeros((0, 2, 2)), {}
     polylines, exits = {}, {}
     for lane in map_api.get_all_map_objects_in_layer(MapLayer.LANE):
         polylines[str(lane.object_id)] = np.asarray(lane.centerline.array, dtype=np.float64)[:, :2]
@@ -234,13 +227,13 @@ def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, list[StopLine], 
             edge = entry_edge(ring, heading)
         except ValueError as err:
             raise Log123dError(f"{log_dir}: stop zone {zone.object_id}: {err}") from err
-        stop_lines.append(StopLine(edge, controlled))
+        stop_lines.append(edge)
         for lane_id in controlled:  # a light's stop point: its traffic-light zone first
             (light_points if kind == "TRAFFIC_LIGHT" else stop_points).setdefault(lane_id, edge.mean(axis=0))
     stop_points.update(light_points)
     for lane_id, poly in lanes.polylines.items():
         stop_points.setdefault(lane_id, poly[0])
-    return lanes, stop_lines, stop_points
+    return lanes, np.asarray(stop_lines, dtype=np.float64).reshape(-1, 2, 2), stop_points
 
 
 def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | None = DEFAULT_CAMERA) -> LogContent:
@@ -358,12 +351,11 @@ def _observations(content: LogContent, frame, time_us: int, result: LogResult) -
 
 
 def _lines(content: LogContent, frame) -> list[RoadLine]:
-    lines = []
-    for line in content.stop_lines:
-        edge = to_ego_frame(line.edge, frame.origin, frame.heading)
-        if -LINE_BEHIND_M <= float(edge[:, 0].mean()) <= LINE_RANGE_M:
-            lines.append(RoadLine(edge, "solid"))
-    return lines
+    """The stop lines perceived at the frame: centres from ``LINE_BEHIND_M`` behind to ``LINE_RANGE_M`` ahead (all
+    of a city map's lines at once, in the ego frame)."""
+    edges = to_ego_frame(content.stop_lines, frame.origin, frame.heading)  # (L, 2, 2)
+    ahead = edges[:, :, 0].mean(axis=1)
+    return [RoadLine(e, "solid") for e in edges[(ahead >= -LINE_BEHIND_M) & (ahead <= LINE_RANGE_M)]]
 
 
 PHASE_TOLERANCE_S = 0.005
@@ -388,8 +380,6 @@ def on_camera_phase(content: LogContent, with_camera: bool):
     if abs(phase) <= PHASE_TOLERANCE_S * 1e6:
         return unchanged
     phase %= period
-    from redlight.data.ego_track import repair_timestamps, resample
-
     keep, _ = repair_timestamps(ts_us)
     ts_us, xy, yaw, vel = ts_us[keep], content.pos[keep], np.unwrap(content.heading[keep]), content.vel[keep]
     origin = int(ts_us[0]) + phase

@@ -138,12 +138,13 @@ def map_objects(seq: Sequence, config: WorldConfig) -> list:
     return objects
 
 
-def light_statuses(seq: Sequence, t: int) -> list[tuple[int, str]]:
-    """(lane id, py123d ``TrafficLightStatus`` name) at step t: each intersection's light on the lane it
-    controls (OFF when dark, YELLOW at amber) and each visible cross-street light on its cross lane."""
+def light_statuses(inters: list, t: int) -> list[tuple[int, str]]:
+    """(lane id, py123d ``TrafficLightStatus`` name) at step t of the ``exported_intersections``: each one's
+    light on the lane it controls (OFF when dark, YELLOW at amber) and each visible cross-street light on its
+    cross lane."""
     status = {PHASE_GREEN: "GREEN", PHASE_AMBER: "YELLOW", PHASE_RED: "RED", None: "OFF"}
     out = []
-    for k, inter in enumerate(exported_intersections(seq)):
+    for k, inter in enumerate(inters):
         out.append((EGO_LANE_ID + k + 1, status[inter.phase(t * DT)]))
         if inter.cross_light:
             out.append((CROSS_LANE_ID + k, "GREEN" if inter.cross_state(t * DT) == 1 else "RED"))
@@ -252,11 +253,12 @@ def export_sequence(seq: Sequence, root: Path, name: str, split: str, config: Wo
     steps = len(seq.ego_s)
     ts_us = np.round(np.arange(steps) * DT * 1e6).astype(np.int64)
     xy, yaw, _ = seq.road.at(seq.ego_s)
+    inters = exported_intersections(seq)
     frames = None
     if images:
         frames = [(int(ts_us[t]), render_frame(seq, t, config).transpose(1, 2, 0)) for t in range(steps)]
     return write_log(root, name, split, ts_us, xy, yaw, seq.ego_v, seq.ego_a,
-                     [light_statuses(seq, t) for t in range(steps)], map_objects(seq, config) if with_map else None,
+                     [light_statuses(inters, t) for t in range(steps)], map_objects(seq, config) if with_map else None,
                      frames, camera_intrinsics(config.image_height, config.image_width))
 
 
