@@ -7,7 +7,14 @@ import pytest
 import torch
 
 from redlight.kinematics import DT, step_speeds
-from redlight.model.action_decoder import ActionDecoder, DecoderConfig, integrate_kinematic
+from redlight.model.action_decoder import (
+    ACCEL_TARGET_SCALE,
+    CURVATURE_TARGET_SCALE,
+    ActionDecoder,
+    DecoderConfig,
+    chunk_ends,
+    integrate_kinematic,
+)
 
 MODES = ("teacher_forcing", "noisy_teacher", "rollout", "context_only")
 
@@ -97,8 +104,9 @@ def test_kinematic_integration_known_answers():
     assert math.isclose(float(delta[0, :, 1].sum()), float(torch.sin(psi).sum()), rel_tol=1e-5)
 
 
-def test_kinematic_output_is_jerk_bounded_whatever_the_network_says():
-    dec = decoder(training="teacher_forcing", output="kinematic", jerk_max=4.0)
+@pytest.mark.parametrize("targets", ["residual", "absolute"])
+def test_kinematic_output_is_jerk_bounded_whatever_the_network_says(targets):
+    dec = decoder(training="teacher_forcing", output="kinematic", jerk_max=4.0, kinematic_targets=targets)
     with torch.no_grad():
         dec.out.bias.normal_(0, 50.0)  # saturate the tanh with wild outputs
         dec.out.weight.normal_(0, 50.0)
@@ -127,3 +135,48 @@ def test_rest_hold_turns_a_slow_roll_from_rest_into_a_hold_and_nothing_else():
     assert torch.equal(held[1], roll[1]) and torch.equal(held[2], roll[2])  # moving, or launching: unchanged
     with pytest.raises(ConfigError, match="rest_hold_m"):
         DecoderConfig(rest_hold_m=-1.0)
+
+
+def test_residual_targets_continue_the_start_state_and_absolute_targets_only_start_from_it():
+    """The same network outputs from two start states 0.01 1/m and 1 m/s² apart: residual chunk ends keep the
+    whole difference for the 5 s (the plan continues whatever the vehicle does), absolute ones approach the
+    same targets and forget it. Known answers for the absolute limiter: from 0 towards 2 m/s² with a 2 m/s²
+    step per chunk (4 m/s³ x 0.5 s), the first end is 2 tanh(1)."""
+    motion = torch.zeros(2, 10, 2)
+    motion[..., 0] = 2.0 / ACCEL_TARGET_SCALE
+    motion[..., 1] = 0.004 / CURVATURE_TARGET_SCALE
+    a0, k0 = torch.tensor([0.0, 1.0]), torch.tensor([0.0, 0.01])
+    # Residual outputs of zero keep each start state for the whole 5 s.
+    res_a, res_k = chunk_ends(DecoderConfig(kinematic_targets="residual"), torch.zeros(2, 10, 2), a0, k0)
+    assert torch.equal(res_a, a0[:, None].expand(2, 10)) and torch.equal(res_k, k0[:, None].expand(2, 10))
+    assert DecoderConfig().kinematic_targets == "absolute"
+    abs_a, abs_k = chunk_ends(DecoderConfig(), motion, a0, k0)
+    assert math.isclose(float(abs_a[0, 0]), 2.0 * math.tanh(1.0), rel_tol=1e-6)
+    step = 4.0 * 0.5
+    a, expected = 0.0, []
+    for _ in range(10):
+        a = a + step * math.tanh((2.0 - a) / step)
+        expected.append(a)
+    assert torch.allclose(abs_a[0], torch.tensor(expected), atol=1e-6)
+    assert float((abs_a[1] - abs_a[0]).abs()[-1]) < 1e-3 and float((abs_k[1] - abs_k[0]).abs()[-1]) < 1e-4
+    assert torch.allclose(abs_k[:, -1], torch.full((2,), 0.004), atol=1e-4)
+    # Each chunk moves at most one limiter step from the previous end (the start state for chunk 0).
+    for ends, start, limit in ((abs_a, a0, step), (abs_k, k0, 0.2 * 0.5)):
+        moves = torch.diff(torch.cat([start[:, None], ends], 1), dim=1).abs()
+        assert moves.max() <= limit + 1e-6
+
+
+def test_absolute_targets_keep_a_gradient_when_the_limiter_saturates():
+    # Targets of 3 m/s² and 0.1 1/m, 1.5 and 1 limiter steps beyond chunk 0's reach from rest.
+    motion = torch.tensor([[[3.0 / ACCEL_TARGET_SCALE, 0.1 / CURVATURE_TARGET_SCALE]]]).repeat(1, 10, 1)
+    motion.requires_grad_(True)
+    accel, kappa = chunk_ends(DecoderConfig(kinematic_targets="absolute"), motion, torch.zeros(1), torch.zeros(1))
+    (accel.sum() + kappa.sum()).backward()
+    assert (motion.grad[0, :, 0] > 0).all() and (motion.grad[0, :, 1] > 0).all()
+
+
+def test_an_unknown_kinematic_target_names_the_key():
+    from redlight.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="model.vla.decoder.kinematic_targets"):
+        DecoderConfig(kinematic_targets="delta")

@@ -29,6 +29,20 @@ How a token's output becomes motion (``DecoderConfig.output``):
   chunk and integrated: v_t = max(v_{t-1} + a_t·DT, 0), ψ_t = ψ_{t-1} + κ_t·v_t·DT,
   Δ_t = v_t·DT·(cos ψ_t, sin ψ_t). Acceleration is continuous and jerk bounded by construction, so a
   controller can follow the plan.
+
+What a kinematic token's two outputs mean (``DecoderConfig.kinematic_targets``):
+
+- ``residual``: bounded *changes* of acceleration and curvature, summed from the measured start state. An
+  output of zero continues the ego's current acceleration and curvature, so continuing them is the
+  decoder's default answer. Expert data rewards that default almost everywhere, and in closed loop it
+  closes a loop: whatever curvature or acceleration the vehicle is driving with comes back as the next
+  plan's start state and is continued. Measured on the seed-0 2x2 at 600 steps (docs/decoder.md): a
+  history curvature change of 0.005 1/m moved the 3 s plan by 94% of a pure continuation, while a 1 m
+  shift of the route moved it by 0.003-0.05 m; 75-92% of the full closed loop's drives left the road.
+- ``absolute``: the *targets* of each chunk's end acceleration and curvature
+  (``ACCEL_TARGET_SCALE`` and ``CURVATURE_TARGET_SCALE`` per unit of output), approached from the previous
+  chunk's end under the same jerk and curvature-rate limits (a smooth limiter, step·tanh(gap/step), so a
+  target beyond one chunk's reach still gets a gradient, as a clamp's would not). The measured state is where the plan starts, not what it continues.
 """
 
 from __future__ import annotations
@@ -46,8 +60,13 @@ from redlight.model.encoders import SPEED_SCALE
 
 REST_SPEED = 1.0
 """m/s: below it the ego is at rest (the metrics' ``stop_speed``), where ``rest_hold_m`` applies."""
+ACCEL_TARGET_SCALE = 4.0
+"""m/s²: ``kinematic_targets="absolute"``: a network output of 1 asks for this acceleration."""
+CURVATURE_TARGET_SCALE = 0.05
+"""1/m: ``kinematic_targets="absolute"``: a network output of 1 asks for this curvature (a 20 m radius)."""
 DecoderTraining = Literal["teacher_forcing", "noisy_teacher", "rollout", "context_only"]
 DecoderOutput = Literal["delta", "kinematic"]
+KinematicTargets = Literal["residual", "absolute"]
 
 
 @dataclass
@@ -77,6 +96,11 @@ class DecoderConfig:
             wait the policy cannot time), the regression plans their mean, a slow roll (measured: median
             0.69 m in 5 s at red waits the expert holds), which the closed loop follows over the line; this
             chooses the hold mode instead. 0 (the default) keeps every plan as regressed.
+        kinematic_targets: ``kinematic``: ``absolute`` (the default: each chunk's outputs are the targets its
+            end approaches under the limits) or ``residual`` (they are changes from the previous chunk's end,
+            starting from the measured state, so an output of zero continues it; the default until the
+            closed-loop measurement in docs/decoder.md). See the module docstring for why it decides the
+            closed loop.
     """
 
     chunk_len: int = 5
@@ -95,6 +119,7 @@ class DecoderConfig:
     curvature_rate_max: float = 0.2
     curvature_range: tuple[float, float] = (-0.2, 0.2)
     rest_hold_m: float = 0.0
+    kinematic_targets: KinematicTargets = "absolute"
 
     def __post_init__(self):
         if self.training not in ("teacher_forcing", "noisy_teacher", "rollout", "context_only"):
@@ -102,6 +127,9 @@ class DecoderConfig:
                              "noisy_teacher, rollout or context_only")
         if self.output not in ("delta", "kinematic"):
             raise ConfigError(f"model.vla.decoder.output={self.output!r}: expected delta or kinematic")
+        if self.kinematic_targets not in ("residual", "absolute"):
+            raise ConfigError(f"model.vla.decoder.kinematic_targets={self.kinematic_targets!r}: expected residual "
+                             "or absolute")
         if self.rest_hold_m < 0:
             raise ConfigError(f"model.vla.decoder.rest_hold_m={self.rest_hold_m}: must be >= 0")
 
@@ -154,6 +182,30 @@ def integrate_kinematic(accel_end: Tensor, kappa_end: Tensor, v0: Tensor, a0: Te
     return torch.stack([speed * DT * torch.cos(psi), speed * DT * torch.sin(psi)], dim=-1)
 
 
+def chunk_ends(cfg: DecoderConfig, motion: Tensor, a0: Tensor, kappa0: Tensor) -> tuple[Tensor, Tensor]:
+    """Each chunk's end acceleration (B, K) m/s² and curvature (B, K) 1/m from the tokens' two kinematic
+    outputs ``motion`` (B, K, 2) and the measured start state ``a0``, ``kappa0`` (B,), per
+    ``cfg.kinematic_targets``. Either way a chunk's end moves from the previous one's by at most
+    ``jerk_max`` and ``curvature_rate_max`` times the chunk's duration, and stays within the ranges."""
+    chunk_s = cfg.chunk_len * DT
+    a_step, k_step = cfg.jerk_max * chunk_s, cfg.curvature_rate_max * chunk_s
+    if cfg.kinematic_targets == "residual":
+        accel = a0[:, None] + torch.cumsum(torch.tanh(motion[..., 0]) * a_step, dim=1)
+        kappa = kappa0[:, None] + torch.cumsum(torch.tanh(motion[..., 1]) * k_step, dim=1)
+        return accel.clamp(*cfg.accel_range), kappa.clamp(*cfg.curvature_range)
+    a_target, k_target = motion[..., 0] * ACCEL_TARGET_SCALE, motion[..., 1] * CURVATURE_TARGET_SCALE
+    a, k = a0.to(motion.dtype), kappa0.to(motion.dtype)
+    accel, kappa = [], []
+    for j in range(motion.shape[1]):
+        # step·tanh(gap/step): about the gap when it is small, at most one step; unlike a clamp it passes a
+        # gradient to a target beyond the step.
+        a = (a + a_step * torch.tanh((a_target[:, j] - a) / a_step)).clamp(*cfg.accel_range)
+        k = (k + k_step * torch.tanh((k_target[:, j] - k) / k_step)).clamp(*cfg.curvature_range)
+        accel.append(a)
+        kappa.append(k)
+    return torch.stack(accel, dim=1), torch.stack(kappa, dim=1)
+
+
 class ActionDecoder(nn.Module):
     """Motion-token decoder. ``forward`` is the training pass (inputs per ``cfg.training``); ``rollout`` is the
     inference pass (autoregressive, or one parallel pass for ``context_only``)."""
@@ -196,12 +248,8 @@ class ActionDecoder(nn.Module):
         if cfg.output == "delta":
             delta = motion.reshape(b, k * cfg.chunk_len, 2)
         else:
-            chunk_s = cfg.chunk_len * DT
             a0, kappa0 = start
-            accel_end = (a0[:, None] + torch.cumsum(torch.tanh(motion[..., 0]) * cfg.jerk_max * chunk_s, dim=1)
-                         ).clamp(*cfg.accel_range)
-            kappa_end = (kappa0[:, None] + torch.cumsum(torch.tanh(motion[..., 1]) * cfg.curvature_rate_max
-                                                        * chunk_s, dim=1)).clamp(*cfg.curvature_range)
+            accel_end, kappa_end = chunk_ends(cfg, motion, a0, kappa0)
             delta = integrate_kinematic(accel_end.float(), kappa_end.float(), v0.float(), a0, kappa0, cfg.chunk_len)
         return {"accel_logits": logits[..., : cfg.accel_bins], "heading_logits": logits[..., cfg.accel_bins :],
                 "delta": delta}
