@@ -42,7 +42,8 @@ What a kinematic token's two outputs mean (``DecoderConfig.kinematic_targets``):
 - ``absolute``: the *targets* of each chunk's end acceleration and curvature
   (``ACCEL_TARGET_SCALE`` and ``CURVATURE_TARGET_SCALE`` per unit of output), approached from the previous
   chunk's end under the same jerk and curvature-rate limits (a smooth limiter, step·tanh(gap/step), so a
-  target beyond one chunk's reach still gets a gradient, as a clamp's would not). The measured state is where the plan starts, not what it continues.
+  target beyond one chunk's reach still gets a gradient, as a clamp's would not). The measured state is
+  where the plan starts, not what it continues.
 """
 
 from __future__ import annotations
