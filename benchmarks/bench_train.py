@@ -3,7 +3,9 @@
 - Full vs Baseline step time (target <= 1.05x);
 - a Lightning step vs a plain torch loop on the same model and batches (target <= 1.10x);
 - loader rate vs training consumption (target >= 5x);
-- peak RSS of a tiny ``redlight fit`` run (reported).
+- peak RSS of a tiny ``redlight fit`` run (reported);
+- an evaluation rollout of 256 frames in one batch vs in 8 batches of 32 (``eval_batch_size``), and whether
+  the plans are bit-identical.
 """
 
 from __future__ import annotations
@@ -101,8 +103,26 @@ def _peak_rss_of_fit() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
 
 
+def _eval_batch_ratio(batches, rounds: int = 5) -> tuple[float, bool]:
+    """Seconds of one 256-frame rollout over eight 32-frame rollouts of the same frames, and whether the plans
+    are bit-identical."""
+    from redlight.model.vla import VLA
+
+    torch.manual_seed(0)
+    model = VLA(tiny_config(True)).eval()
+    big = {k: (torch.cat([b[k] for b in batches]) if isinstance(batches[0][k], torch.Tensor)
+               else sum((list(b[k]) for b in batches), [])) for k in batches[0]}
+    with torch.inference_mode():
+        small_plans = torch.cat([model.rollout(b)["future_delta"] for b in batches])
+        same = torch.equal(small_plans, model.rollout(big)["future_delta"])
+        t_small, t_big = alternating_medians(lambda: [model.rollout(b) for b in batches], lambda: model.rollout(big),
+                                             rounds, warmup=1)
+    return t_big / t_small, same
+
+
 def main(steps: int = 40, rounds: int = 5) -> dict:
     batches = _batches(8)
+    eval_ratio, eval_identical = _eval_batch_ratio(batches)
     full, base = _step_fn(True, batches), _step_fn(False, batches)
     # Interleave the two, several rounds, and keep each one's best median: machine noise (about 10% here)
     # hits both alike and drops out of the ratio.
@@ -130,6 +150,7 @@ def main(steps: int = 40, rounds: int = 5) -> dict:
         "loader_samples_per_s": round(loader_rate, 1), "train_samples_per_s": round(train_rate, 1),
         "loader_over_training": round(loader_rate / train_rate, 2),
         "peak_rss_mib_tiny_fit": round(_peak_rss_of_fit(), 1),
+        "eval_rollout_batch256_over_8x32": round(eval_ratio, 3), "eval_rollout_batches_bit_identical": eval_identical,
     })
 
 

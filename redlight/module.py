@@ -24,6 +24,7 @@ from redlight.losses import LossConfig, total_loss
 from redlight.metrics.bootstrap import BootstrapConfig
 from redlight.metrics.collection import stage_collections
 from redlight.metrics.functional.config import MetricConfig
+from redlight.metrics.functional.sensitivity import perturbed_inputs, sensitivity_rows
 from redlight.metrics.results import (
     SEQUENCE_SUMS_FILE,
     collection_columns,
@@ -38,13 +39,18 @@ from redlight.reweighting import weighted_masked_mean
 
 def as_config(cls, value):
     """``value`` as dataclass ``cls``: instances pass through, dicts (as stored in a checkpoint's hparams) are
-    rebuilt recursively, so ``RedLightModule.load_from_checkpoint`` works."""
+    rebuilt recursively, so ``RedLightModule.load_from_checkpoint`` works. A field the dict lacks takes the
+    class's ``STORED_DEFAULTS`` entry if it has one (what a config stored before the field existed meant), else
+    its default."""
     if not isinstance(value, dict) or not dataclasses.is_dataclass(cls):
         return value
     hints = typing.get_type_hints(cls)
+    stored_defaults = getattr(cls, "STORED_DEFAULTS", {})
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name not in value:
+            if f.name in stored_defaults:
+                kwargs[f.name] = stored_defaults[f.name]
             continue
         item, hint = value[f.name], hints[f.name]
         if dataclasses.is_dataclass(hint):
@@ -101,7 +107,8 @@ class RedLightModule(L.LightningModule):
         metrics_path: where ``test`` writes its metrics JSON (values, n, CIs); None =
             ``<trainer.default_root_dir>/metrics.json``.
         probe_at_validation: run the counterfactual probe (a second rollout on the light-swapped frames, about
-            a fifth of the frames) at every validation too; false = at test and predict only. The checkpoint is
+            a fifth of the frames) and the plan-sensitivity probe (two on a sample of the moving frames) at
+            every validation too; false = at test and predict only. The checkpoint is
             chosen on ``val/tl/ade@3s``, which the probe does not touch, so switching it off changes no test
             number; the sweeps' CPU settings do (``experiments/sweep_cpu.yaml``).
     """
@@ -225,6 +232,8 @@ class RedLightModule(L.LightningModule):
         bound reads it as an input, and its perception would see the swapped light.
         """
         out = {k: v.float() for k, v in self.vla.rollout(batch).items()}
+        if probe:
+            out.update(self._sensitivity_rollouts(batch, out["future_delta"]))
         has = batch.get("has_swapped")
         if not probe or "images_swapped" not in batch or has is None or not bool(has.any()):
             return out
@@ -239,6 +248,29 @@ class RedLightModule(L.LightningModule):
                 full = out[key].clone()
                 full[rows] = swapped[key].float()
                 out[f"swapped_{key}"] = full
+        return out
+
+    def _sensitivity_rollouts(self, batch: dict, plan: Tensor) -> dict[str, Tensor]:
+        """The plan-sensitivity probe's two perturbed rollouts (``metrics/functional/sensitivity.py``) on its
+        sampled moving frames, in one call: ``route_shifted_future_delta`` and ``history_bent_future_delta``
+        (rows not probed repeat ``plan``) and ``sensitivity_rows``. Empty when the batch has no sample ids."""
+        if "sample_id" not in batch or "v0" not in batch:
+            return {}
+        rows_mask = sensitivity_rows(batch)
+        out = {"sensitivity_rows": rows_mask, "route_shifted_future_delta": plan, "history_bent_future_delta": plan}
+        rows = rows_mask.nonzero().flatten()
+        if len(rows) == 0:
+            return out
+        sub = {k: v[rows] for k, v in batch.items() if isinstance(v, Tensor) and k != "images_swapped"
+               and v.shape[:1] == rows_mask.shape}
+        shifted, bent = perturbed_inputs(sub)
+        both = {k: torch.cat([shifted[k], bent[k]]) for k in sub}
+        predicted = self.vla.rollout(both)["future_delta"].float()
+        for key, part in (("route_shifted_future_delta", predicted[: len(rows)]),
+                          ("history_bent_future_delta", predicted[len(rows):])):
+            full = plan.clone()
+            full[rows] = part
+            out[key] = full
         return out
 
     def _eval_step(self, batch: dict, metrics, probe: bool = True) -> None:

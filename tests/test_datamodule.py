@@ -72,3 +72,38 @@ def test_a_process_that_was_never_seeded_still_loads_batches(tiny_dataset):
     torch.manual_seed(7)
     seeded = DrivingDataModule(str(tiny_dataset), batch_size=4)
     assert seeded.order_seed() == 7  # a seed_everything seed is used as it is
+
+
+def test_eval_batch_size_batches_evaluation_only_and_changes_no_metric(tiny_dataset):
+    """Validation in batches of 48 instead of the training batch of 8 gives the same metrics (each is a per-frame
+    column and a row does not depend on its neighbours; the CPU's batched kernels may round a row differently,
+    at float32's last digit, which the jerk's third difference amplifies to 1e-7 relative), and training
+    batches keep 8."""
+    import torch
+
+    from redlight.errors import ConfigError
+    from redlight.metrics.collection import stage_collections
+    from redlight.module import RedLightModule
+
+    torch.manual_seed(0)
+    module = RedLightModule().eval()
+    results = []
+    for eval_batch in (None, 48):
+        dm = DrivingDataModule(str(tiny_dataset), batch_size=8, eval_batch_size=eval_batch)
+        loader = dm.val_dataloader()
+        sizes = [len(b["sample_id"]) for b in loader]
+        assert max(sizes) == (eval_batch or 8)
+        assert len(next(iter(dm.train_dataloader()))["sample_id"]) == 8
+        metrics = stage_collections(stages=("val",))["val"]
+        with torch.no_grad():
+            for batch in loader:
+                module._eval_step(batch, metrics)
+        results.append({k: float(v) for k, v in metrics.compute().items()})
+    import math
+
+    assert results[0].keys() == results[1].keys()
+    for key, value in results[0].items():
+        other = results[1][key]
+        assert math.isclose(value, other, rel_tol=1e-5, abs_tol=1e-6) or (math.isnan(value) and math.isnan(other)), key
+    with pytest.raises(ConfigError, match="eval_batch_size"):
+        DrivingDataModule(str(tiny_dataset), eval_batch_size=0)

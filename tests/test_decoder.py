@@ -180,3 +180,19 @@ def test_an_unknown_kinematic_target_names_the_key():
 
     with pytest.raises(ConfigError, match="model.vla.decoder.kinematic_targets"):
         DecoderConfig(kinematic_targets="delta")
+
+
+def test_a_checkpoint_stored_before_kinematic_targets_existed_loads_residual():
+    """A stored decoder config without the field was trained residual (the only behaviour then); one with it
+    keeps what it says; a fresh config takes the new default."""
+    from dataclasses import asdict
+
+    from redlight.model.vla import VLAConfig
+    from redlight.module import as_config
+
+    stored = asdict(VLAConfig())
+    del stored["decoder"]["kinematic_targets"]
+    assert as_config(VLAConfig, stored).decoder.kinematic_targets == "residual"
+    stored["decoder"]["kinematic_targets"] = "absolute"
+    assert as_config(VLAConfig, stored).decoder.kinematic_targets == "absolute"
+    assert VLAConfig().decoder.kinematic_targets == "absolute"

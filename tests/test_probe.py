@@ -84,9 +84,11 @@ def test_the_module_reruns_only_counterfactual_rows_and_swaps_perception_for_the
     module.vla.rollout = lambda b: calls.append(b) or original(b)
     out = module.rollout_with_probe(batch)
     rows = batch["has_swapped"]
-    assert len(calls) == 2 and calls[1]["images"].shape[0] == int(rows.sum())
-    assert torch.equal(calls[1]["images"], batch["images_swapped"][rows])
-    swapped_tl = calls[1]["tl_state"]
+    # The original pass, the plan-sensitivity pass where it has rows (test_plan_sensitivity.py), the swapped one.
+    assert len(calls) == 2 + int(bool(out["sensitivity_rows"].any()))
+    assert calls[-1]["images"].shape[0] == int(rows.sum())
+    assert torch.equal(calls[-1]["images"], batch["images_swapped"][rows])
+    swapped_tl = calls[-1]["tl_state"]
     assert torch.equal(swapped_tl, torch.where(batch["tl_state"][rows] == TL_RED, TL_GREEN, TL_RED))
     assert torch.equal(out["swapped_future_delta"][~rows], out["future_delta"][~rows])
     # The oracle reads perception, so it responds to the counterfactual; its rows differ.

@@ -143,6 +143,9 @@ class DrivingDataModule(L.LightningDataModule):
             apply to them.
         image_size: the camera frames' [H, W] this config expects (None: whatever the dataset holds). A dataset
             whose frames have another size is refused, naming both (``convert-123d --image-size`` sets it).
+        eval_batch_size: samples per batch and per device for ``validate``, ``test`` and ``predict`` (None: the
+            training ``batch_size``). Every metric is a per-frame column, so it changes no number; on the
+            CPU a larger one amortises the rollout's per-call cost (docs/benchmarks.md; the sweeps use 256).
     """
 
     def __init__(
@@ -160,8 +163,12 @@ class DrivingDataModule(L.LightningDataModule):
         val_max_frames: int | None = None,
         extra_train: list[str] | None = None,
         image_size: list[int] | None = None,
+        eval_batch_size: int | None = None,
     ):
         super().__init__()
+        if eval_batch_size is not None and eval_batch_size < 1:
+            raise ConfigError(f"data.init_args.eval_batch_size={eval_batch_size}: expected a positive integer")
+        self.eval_batch_size = eval_batch_size
         if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
             raise ConfigError(f"data.init_args.image_size={image_size}: expected [H, W], two positive integers")
         self.image_size = None if image_size is None else [int(v) for v in image_size]
@@ -207,8 +214,9 @@ class DrivingDataModule(L.LightningDataModule):
         return trainer.global_rank, trainer.world_size
 
     def _loader(self, dataset: Dataset, sampler: Sampler | None = None, batch_sampler: Sampler | None = None):
+        eval_batch = self.eval_batch_size or self.batch_size
         batching = {"batch_sampler": batch_sampler} if batch_sampler is not None else {
-            "batch_size": self.batch_size, "sampler": sampler}
+            "batch_size": eval_batch, "sampler": sampler}
         # An own generator: creating an iterator must not draw from the global RNG that dropout uses, or a
         # resumed run (which creates iterators at other points) would draw different dropout masks.
         return DataLoader(dataset, num_workers=self.num_workers, collate_fn=collate,
@@ -307,11 +315,12 @@ class SyntheticDataModule(DrivingDataModule):
         camera_less: bool = False,
         val_max_frames: int | None = None,
         extra_train: list[str] | None = None,
+        eval_batch_size: int | None = None,
     ):
         super().__init__(
             path=cache_dir, batch_size=batch_size, num_workers=num_workers, train_fraction=train_fraction,
             fraction_seed=fraction_seed, shuffle_seed=shuffle_seed, camera_less=camera_less,
-            val_max_frames=val_max_frames, extra_train=extra_train,
+            val_max_frames=val_max_frames, extra_train=extra_train, eval_batch_size=eval_batch_size,
         )
         self.cache_dir, self.sequences, self.seed, self.world = cache_dir, sequences, seed, copy.deepcopy(world)
         self.val_fraction, self.test_fraction = val_fraction, test_fraction

@@ -11,6 +11,7 @@ from redlight.metrics.displacement import DisplacementMetrics
 from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.probe import CounterfactualProbe
 from redlight.metrics.rules import RuleComplianceMetrics
+from redlight.metrics.sensitivity import PlanSensitivity
 
 
 def metric_template(cfg: MetricConfig | None = None, coverage: bool = True) -> MetricCollection:
@@ -22,6 +23,7 @@ def metric_template(cfg: MetricConfig | None = None, coverage: bool = True) -> M
         "aux": AuxAgreementMetrics(cfg),
         "comfort": ComfortMetrics(cfg),
         "probe": CounterfactualProbe(cfg),
+        "sensitivity": PlanSensitivity(cfg),
     }
     if coverage:
         metrics["coverage"] = CoverageMetrics(cfg)

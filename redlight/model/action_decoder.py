@@ -49,7 +49,7 @@ What a kinematic token's two outputs mean (``DecoderConfig.kinematic_targets``):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import torch
 from torch import Tensor, nn
@@ -121,6 +121,10 @@ class DecoderConfig:
     curvature_range: tuple[float, float] = (-0.2, 0.2)
     rest_hold_m: float = 0.0
     kinematic_targets: KinematicTargets = "absolute"
+
+    STORED_DEFAULTS: ClassVar[dict[str, str]] = {"kinematic_targets": "residual"}
+    """What a stored config (a checkpoint's hparams) that lacks a field meant: checkpoints made before
+    ``kinematic_targets`` existed were trained residual, and must not load as absolute."""
 
     def __post_init__(self):
         if self.training not in ("teacher_forcing", "noisy_teacher", "rollout", "context_only"):

@@ -196,6 +196,10 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
             md.append(comparison_table("Counterfactual probe (the light's colour swapped in the pixels, all else "
                                        "identical; a policy blind to the light scores 0)", table, PREFIX,
                                        PROBE_ROWS, refs))
+        if any(PREFIX + SENSITIVITY_ROWS[0][1] in r.metrics for r in done):
+            md.append(comparison_table("Plan sensitivity (moving frames: the plan's lateral move at 3 s when the "
+                                       "route shifts 1 m left, over 1 m; and when the history's curvature grows "
+                                       "by 0.005 1/m, over continuing it)", table, PREFIX, SENSITIVITY_ROWS, refs))
         for sl, label in (("tl", "TL"), ("nontl", "non-TL")):
             rows = [(b, f"bucket/{sl}/{b}/ade@5s") for b in (*BUCKETS, "overall")]
             md.append(comparison_table(f"Scenario-bucketed ADE@5s (m), {label} slice, Δ vs Baseline", table,
@@ -239,6 +243,9 @@ PROBE_ROWS = [("travel green - red @5s (m)", "probe/travel_delta@5s"),
               ("aux P(red), red frames shown green", "probe/aux_p_red/red_swapped"),
               ("aux P(red), green frames", "probe/aux_p_red/green"),
               ("aux P(red), green frames shown red", "probe/aux_p_red/green_swapped")]
+SENSITIVITY_ROWS = [("route following @3s (1: follows the road)", "probe/route_follow@3s"),
+                    ("history continuation @3s (1: continues its own curvature)", "probe/history_continuation@3s")]
+"""The plan-sensitivity probe (``metrics/functional/sensitivity.py``): what a lateral plan depends on."""
 SEED_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),
              ("TL future-decel ADE@5s (m)", "bucket/tl/future_decel/ade@5s"),
              ("TL future-accel ADE@5s (m)", "bucket/tl/future_accel/ade@5s"),
@@ -246,7 +253,8 @@ SEED_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s
              ("probe: travel green - red @5s (m)", "probe/travel_delta@5s"),
              ("probe: stop/go decision flips", "probe/decision_flip"),
              ("probe: aux P(red), red frames", "probe/aux_p_red/red"),
-             ("probe: aux P(red), red frames shown green", "probe/aux_p_red/red_swapped")]
+             ("probe: aux P(red), red frames shown green", "probe/aux_p_red/red_swapped"),
+             *SENSITIVITY_ROWS]
 
 
 def _across_seeds(runs: list[RunRecord]) -> list[str]:

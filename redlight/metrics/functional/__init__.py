@@ -18,10 +18,12 @@ from redlight.metrics.functional.displacement import (
 )
 from redlight.metrics.functional.probe import PROBE_SPECS, counterfactual_probe, probe_columns
 from redlight.metrics.functional.rules import RULE_SPECS, rule_columns, rule_compliance
+from redlight.metrics.functional.sensitivity import SENSITIVITY_SPECS, plan_sensitivity, sensitivity_columns
 from redlight.metrics.functional.summary import Spec, summarize
 
 __all__ = [
     "AUX_SPECS", "COMFORT_SPECS", "COVERAGE_SPECS", "DISPLACEMENT_SPECS", "PROBE_SPECS", "RULE_SPECS",
+    "SENSITIVITY_SPECS", "plan_sensitivity", "sensitivity_columns",
     "MetricConfig", "Spec", "aux_agreement", "aux_columns", "comfort", "comfort_columns", "counterfactual_probe",
     "coverage", "coverage_columns", "probe_columns",
     "displacement", "displacement_columns", "displacement_specs", "rule_columns", "rule_compliance", "summarize",
