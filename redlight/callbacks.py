@@ -13,9 +13,11 @@ from lightning.pytorch.callbacks import BasePredictionWriter, ModelCheckpoint
 from redlight.atomic import atomic_path
 
 PREDICTION_KEYS = ("future_delta", "tl_presence_logit", "tl_color_logit", "sl_presence_logit", "sl_rho_hat",
-                   "sl_orient_hat", "swapped_future_delta", "swapped_tl_color_logit")
+                   "sl_orient_hat", "swapped_future_delta", "swapped_tl_color_logit", "sensitivity_rows",
+                   "route_shifted_future_delta", "history_bent_future_delta")
 """What ``redlight predict`` writes; ``swapped_*`` are the counterfactual probe's rollouts (when the data has
-light-swapped frames)."""
+light-swapped frames), ``sensitivity_rows`` and the two ``*_future_delta`` after it the plan-sensitivity
+probe's (``metrics/functional/sensitivity.py``)."""
 
 
 def save_predictions(path: str | Path, sample_ids: list[str], arrays: dict[str, np.ndarray]) -> None:

@@ -24,8 +24,11 @@ from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.results import collection_results
 
 AUX_KEYS = {"tl_presence_logit": (), "tl_color_logit": (), "sl_presence_logit": (), "sl_rho_hat": (),
-            "sl_orient_hat": (2,), "swapped_future_delta": (FUTURE_STEPS, 2), "swapped_tl_color_logit": ()}
-"""Optional prediction arrays and their per-sample shapes (``swapped_*``: the counterfactual probe's)."""
+            "sl_orient_hat": (2,), "swapped_future_delta": (FUTURE_STEPS, 2), "swapped_tl_color_logit": (),
+            "sensitivity_rows": (), "route_shifted_future_delta": (FUTURE_STEPS, 2),
+            "history_bent_future_delta": (FUTURE_STEPS, 2)}
+"""Optional prediction arrays and their per-sample shapes (``swapped_*``: the counterfactual probe's;
+``sensitivity_rows`` and the two after it: the plan-sensitivity probe's)."""
 
 
 class PredictionsError(RedlightError, ValueError):
