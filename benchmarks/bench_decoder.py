@@ -1,6 +1,7 @@
 """Cost of the decoder training modes and the kinematic output against plain teacher forcing with the
 free-delta output (main's decoder): Baseline training step on the tiny config, batch 32. Single steps of
-each variant alternate with the reference, so the machine's drift cancels in the ratios."""
+each variant alternate with the reference, so the machine's drift cancels in the ratios. Also the default
+kinematic targets (absolute) against residual ones, teacher forcing + kinematic."""
 
 from __future__ import annotations
 
@@ -18,6 +19,10 @@ def main(pairs: int = 12) -> dict:
     for training, output in VARIANTS:
         t_ref, t_var = alternating_medians(reference, _step_fn(False, batches, (training, output)), pairs)
         result[f"{training}+{output}_over_teacher_forcing+delta"] = round(t_var / t_ref, 3)
+    residual = _step_fn(False, batches, ("teacher_forcing", "kinematic"), "residual")
+    t_res, t_abs = alternating_medians(residual, _step_fn(False, batches, ("teacher_forcing", "kinematic"), "absolute"),
+                                       pairs)
+    result["absolute_over_residual_targets"] = round(t_abs / t_res, 3)
     return write_result("decoder", result)
 
 

@@ -32,9 +32,9 @@ def _batches(n: int, batch_size: int = 32):
     return out
 
 
-def _step_fn(full: bool, batches, decoder: tuple[str, str] | None = None):
+def _step_fn(full: bool, batches, decoder: tuple[str, str] | None = None, targets: str | None = None):
     """One training step (forward, backward, clip, AdamW) of the tiny Full or Baseline model, cycling through
-    ``batches``; ``decoder`` overrides (training mode, output)."""
+    ``batches``; ``decoder`` overrides (training mode, output), ``targets`` the kinematic targets."""
     from redlight.losses import LossConfig, total_loss
     from redlight.model.vla import VLA
     from redlight.reweighting import ReweightingConfig
@@ -43,6 +43,8 @@ def _step_fn(full: bool, batches, decoder: tuple[str, str] | None = None):
     cfg = tiny_config(full)
     if decoder is not None:
         cfg.decoder.training, cfg.decoder.output = decoder
+    if targets is not None:
+        cfg.decoder.kinematic_targets = targets
     model = VLA(cfg)
     cfg = LossConfig(reweighting=ReweightingConfig(weighters=["dccl", "accl"] if full else []))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)

@@ -40,9 +40,10 @@ MIN_SPEED = 5.0
 """m/s: frames slower than this are not probed (κ·d²/2 is too small to measure)."""
 HORIZON_S = 3.0
 """s: both ratios read the plan's lateral position at this time."""
-EVERY = 4
-"""One frame in this many (by a hash of its sample id) is probed: two extra rollouts on every moving frame
-would double the test stage's cost."""
+EVERY = 16
+"""One frame in this many (by a hash of its sample id) is probed: at 4 the two extra rollouts cost a third of
+the test stage's rollouts (measured: 1.35 against 1.02 s per 256 frames), at 16 about a twelfth; about 350 of
+the 11,424 test frames of the default world, enough for a mean of a smooth response."""
 
 SENSITIVITY_SPECS = [
     Spec("probe/route_follow@3s", "route_follow", ("sensitivity_valid",), higher_is_better=True),
