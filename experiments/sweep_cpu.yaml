@@ -4,8 +4,8 @@
 # Batches load in the training process (num_workers 0): on 2 cores a loader worker competes with torch's two
 # threads, and a fit of 120 steps took 46.3 s with one worker against 35.4 s without, to the same weights bit
 # for bit (the batches are a function of the step, not of the loader's processes; docs/benchmarks.md).
-# Validation and test run in batches of 256: the same numbers (each metric is a per-frame column), with the
-# rollout's per-call cost spread over 8x the frames (docs/benchmarks.md).
+# Validation and test run in batches of 256: the same numbers up to float rounding (each metric is a per-frame
+# column), 0-10% faster per rollout than 32 here (docs/benchmarks.md).
 trainer:
   max_steps: 600
   val_check_interval: 200

@@ -61,6 +61,18 @@ def as_config(cls, value):
     return cls(**kwargs)
 
 
+def _row_subset(batch: dict, rows: Tensor) -> dict[str, Tensor]:
+    """The batch's tensors at ``rows`` (the probes' second passes), without the counterfactual images."""
+    return {k: v[rows] for k, v in batch.items() if isinstance(v, Tensor) and k != "images_swapped"}
+
+
+def _with_rows(full: Tensor, rows: Tensor, values: Tensor) -> Tensor:
+    """A copy of ``full`` whose ``rows`` hold ``values`` (the other rows repeat their own prediction)."""
+    out = full.clone()
+    out[rows] = values
+    return out
+
+
 QUALITATIVE_FRAMES = 6
 """TL frames kept per evaluation epoch for the BEV overlays (W&B images, the report)."""
 
@@ -238,16 +250,14 @@ class RedLightModule(L.LightningModule):
         if not probe or "images_swapped" not in batch or has is None or not bool(has.any()):
             return out
         rows = has.nonzero().flatten()
-        sub = {k: v[rows] for k, v in batch.items() if isinstance(v, Tensor) and k != "images_swapped"}
+        sub = _row_subset(batch, rows)
         sub["images"] = batch["images_swapped"][rows]
         tl = sub["tl_state"]
         sub["tl_state"] = torch.where(tl == TL_RED, TL_GREEN, torch.where(tl == TL_GREEN, TL_RED, tl))
         swapped = self.vla.rollout(sub)
         for key in ("future_delta", "tl_color_logit"):
             if key in out:
-                full = out[key].clone()
-                full[rows] = swapped[key].float()
-                out[f"swapped_{key}"] = full
+                out[f"swapped_{key}"] = _with_rows(out[key], rows, swapped[key].float())
         return out
 
     def _sensitivity_rollouts(self, batch: dict, plan: Tensor) -> dict[str, Tensor]:
@@ -261,16 +271,11 @@ class RedLightModule(L.LightningModule):
         rows = rows_mask.nonzero().flatten()
         if len(rows) == 0:
             return out
-        sub = {k: v[rows] for k, v in batch.items() if isinstance(v, Tensor) and k != "images_swapped"
-               and v.shape[:1] == rows_mask.shape}
-        shifted, bent = perturbed_inputs(sub)
-        both = {k: torch.cat([shifted[k], bent[k]]) for k in sub}
+        shifted, bent = perturbed_inputs(_row_subset(batch, rows))
+        both = {k: torch.cat([shifted[k], bent[k]]) for k in shifted}
         predicted = self.vla.rollout(both)["future_delta"].float()
-        for key, part in (("route_shifted_future_delta", predicted[: len(rows)]),
-                          ("history_bent_future_delta", predicted[len(rows):])):
-            full = plan.clone()
-            full[rows] = part
-            out[key] = full
+        out["route_shifted_future_delta"] = _with_rows(plan, rows, predicted[: len(rows)])
+        out["history_bent_future_delta"] = _with_rows(plan, rows, predicted[len(rows):])
         return out
 
     def _eval_step(self, batch: dict, metrics, probe: bool = True) -> None:

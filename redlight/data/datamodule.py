@@ -144,8 +144,9 @@ class DrivingDataModule(L.LightningDataModule):
         image_size: the camera frames' [H, W] this config expects (None: whatever the dataset holds). A dataset
             whose frames have another size is refused, naming both (``convert-123d --image-size`` sets it).
         eval_batch_size: samples per batch and per device for ``validate``, ``test`` and ``predict`` (None: the
-            training ``batch_size``). Every metric is a per-frame column, so it changes no number; on the
-            CPU a larger one amortises the rollout's per-call cost (docs/benchmarks.md; the sweeps use 256).
+            training ``batch_size``). Every metric is a per-frame column, so it changes numbers only by the
+            float rounding of batched kernels (measured: within 1e-7 relative); on the tiny CPU model 256
+            instead of 32 saves 0-10% of a rollout (docs/benchmarks.md; the sweeps use 256).
     """
 
     def __init__(

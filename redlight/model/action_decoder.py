@@ -38,7 +38,7 @@ What a kinematic token's two outputs mean (``DecoderConfig.kinematic_targets``):
   closes a loop: whatever curvature or acceleration the vehicle is driving with comes back as the next
   plan's start state and is continued. Measured on the seed-0 2x2 at 600 steps (docs/decoder.md): a
   history curvature change of 0.005 1/m moved the 3 s plan by 94% of a pure continuation, while a 1 m
-  shift of the route moved it by 0.003-0.05 m; 75-92% of the full closed loop's drives left the road.
+  shift of the route moved it by 0.003-0.05 m; 56-100% of the full closed loop's drives left the road.
 - ``absolute``: the *targets* of each chunk's end acceleration and curvature
   (``ACCEL_TARGET_SCALE`` and ``CURVATURE_TARGET_SCALE`` per unit of output), approached from the previous
   chunk's end under the same jerk and curvature-rate limits (a smooth limiter, step·tanh(gap/step), so a
