@@ -14,12 +14,15 @@ from redlight.model.action_decoder import (
     DecoderConfig,
     chunk_ends,
     integrate_kinematic,
+    start_state,
 )
 
 MODES = ("teacher_forcing", "noisy_teacher", "rollout", "context_only")
 
 
 def decoder(**kw):
+    # The rollout's mechanics are tested on the regression's plans; the rest-mode choice has tests of its own.
+    kw.setdefault("rest_mode", "regressed")
     torch.manual_seed(0)
     return ActionDecoder(DecoderConfig(**kw), memory_dim=16).eval()
 
@@ -137,6 +140,53 @@ def test_rest_hold_turns_a_slow_roll_from_rest_into_a_hold_and_nothing_else():
         DecoderConfig(rest_hold_m=-1.0)
 
 
+def test_launch_probability_counts_the_bins_of_moving_off():
+    dec = ActionDecoder(DecoderConfig(), memory_dim=8)  # 24 bins over [-8, 4): lower edges -8, -7.5, ..., 3.5
+    rest_bin, first_moving_bin = 16, 17  # [0, 0.5) holds a logged vehicle at rest; [0.5, 1) is moving off
+    logits = torch.full((3, 5, 24), -1e4)
+    logits[0, :, rest_bin] = 0.0
+    logits[1, :, first_moving_bin] = 0.0
+    logits[2] = 0.0  # uniform: 7 of the 24 bins have a lower edge of at least 0.5 m/s²
+    assert torch.allclose(dec.launch_probability(logits), torch.tensor([0.0, 1.0, 7 / 24]))
+    half = torch.full((1, 4, 24), -1e4)
+    half[0, :2, first_moving_bin] = 0.0
+    half[0, 2:, rest_bin] = 0.0
+    assert torch.allclose(dec.launch_probability(half), torch.tensor([0.5]))  # the mean over the steps
+
+
+def test_most_probable_rest_mode_holds_unless_the_head_expects_moving_off():
+    from redlight.errors import ConfigError
+
+    plan = torch.zeros(4, 50, 2)
+    plan[:, :, 0] = 0.05  # 0.5 m/s: 2.5 m in 5 s
+    v0 = torch.tensor([0.0, 0.0, 5.0, 0.5])  # at rest, at rest, moving, at rest
+    logits = torch.full((4, 5, 24), -1e4)
+    logits[:, :, 16] = 0.0  # the head expects a hold ...
+    logits[1, -1, 18] = 1.0  # ... except at frame 1's last step: P(moving off by then) = e / (1 + e) = 0.73
+    logits[3, :-1, 18] = 5.0  # frame 3 moves off in the chunk's early steps only: its end decides (a hold)
+    regressed = ActionDecoder(DecoderConfig(rest_mode="regressed"), memory_dim=8)
+    assert torch.equal(regressed.at_rest(plan, v0, logits), plan)  # keeps every plan
+    chosen = ActionDecoder(DecoderConfig(), memory_dim=8).at_rest(plan, v0, logits)  # the default
+    assert torch.equal(chosen[0], torch.zeros(50, 2)) and torch.equal(chosen[3], torch.zeros(50, 2))  # holds
+    assert torch.equal(chosen[1], plan[1])  # moving off is the likelier mode: the regressed launch
+    assert torch.equal(chosen[2], plan[2])  # not at rest: unchanged whatever the head says
+    with pytest.raises(ConfigError, match="model.vla.decoder.rest_mode"):
+        DecoderConfig(rest_mode="argmax")
+
+
+@pytest.mark.parametrize("training", MODES)
+def test_rollout_reads_the_first_chunks_logits_that_every_pass_gives(training, monkeypatch):
+    dec = decoder(training=training, rest_mode="most_probable")
+    memory, v0, history = inputs()[:3]
+    seen = []
+    original = ActionDecoder.at_rest
+    monkeypatch.setattr(ActionDecoder, "at_rest", lambda self, d, v, logits: seen.append(logits) or original(self, d, v, logits))
+    plan = dec.rollout(memory, v0, history)
+    full = dec._decode(dec._embed(torch.cat([torch.zeros(3, 1, 5, 2), plan.reshape(3, 10, 5, 2)[:, :-1]], 1), v0),
+                       dec.memory_proj(memory), v0, start_state(history))["accel_logits"][:, :5]
+    assert torch.allclose(seen[0], full, atol=1e-5)  # chunk 0's logits do not depend on later chunks
+
+
 def test_residual_targets_continue_the_start_state_and_absolute_targets_only_start_from_it():
     """The same network outputs from two start states 0.01 1/m and 1 m/s² apart: residual chunk ends keep the
     whole difference for the 5 s (the plan continues whatever the vehicle does), absolute ones approach the
@@ -182,7 +232,7 @@ def test_an_unknown_kinematic_target_names_the_key():
         DecoderConfig(kinematic_targets="delta")
 
 
-def test_a_checkpoint_stored_before_kinematic_targets_existed_loads_residual():
+def test_a_checkpoint_stored_before_kinematic_targets_or_rest_mode_existed_loads_as_it_was_trained():
     """A stored decoder config without the field was trained residual (the only behaviour then); one with it
     keeps what it says; a fresh config takes the new default."""
     from dataclasses import asdict
@@ -196,3 +246,8 @@ def test_a_checkpoint_stored_before_kinematic_targets_existed_loads_residual():
     stored["decoder"]["kinematic_targets"] = "absolute"
     assert as_config(VLAConfig, stored).decoder.kinematic_targets == "absolute"
     assert VLAConfig().decoder.kinematic_targets == "absolute"
+    del stored["decoder"]["rest_mode"]  # stored before rest_mode: its plans from rest were the regression's
+    assert as_config(VLAConfig, stored).decoder.rest_mode == "regressed"
+    stored["decoder"]["rest_mode"] = "most_probable"
+    assert as_config(VLAConfig, stored).decoder.rest_mode == "most_probable"
+    assert VLAConfig().decoder.rest_mode == "most_probable"

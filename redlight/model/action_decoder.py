@@ -65,6 +65,10 @@ ACCEL_TARGET_SCALE = 4.0
 """m/s²: ``kinematic_targets="absolute"``: a network output of 1 asks for this acceleration."""
 CURVATURE_TARGET_SCALE = 0.05
 """1/m: ``kinematic_targets="absolute"``: a network output of 1 asks for this curvature (a 20 m radius)."""
+LAUNCH_ACCEL = 0.5
+"""m/s²: ``rest_mode="most_probable"``: a step whose acceleration is at least this is a step of moving off.
+It is the upper edge of the default bins' rest bin [0, 0.5): a logged vehicle at rest has exactly 0."""
+RestMode = Literal["regressed", "most_probable"]
 DecoderTraining = Literal["teacher_forcing", "noisy_teacher", "rollout", "context_only"]
 DecoderOutput = Literal["delta", "kinematic"]
 KinematicTargets = Literal["residual", "absolute"]
@@ -97,6 +101,16 @@ class DecoderConfig:
             wait the policy cannot time), the regression plans their mean, a slow roll (measured: median
             0.69 m in 5 s at red waits the expert holds), which the closed loop follows over the line; this
             chooses the hold mode instead. 0 (the default) keeps every plan as regressed.
+        rest_mode: inference only: what a plan from rest (v0 below 1 m/s) is. ``regressed``: the regression's
+            plan. ``most_probable`` (the default): the decoder's acceleration head chooses the mode of the first
+            chunk (the part the closed loop executes before it replans): the plan is a hold (no motion) unless
+            the head gives the chunk's last step an acceleration of at least ``LAUNCH_ACCEL`` with probability
+            at least one half; then it is the regressed plan. The last step, because a launch is jerk-limited:
+            the logged drivers' first steps of moving off fall in the rest bin (median accelerations 0, 0, 0.6,
+            1.2, 1.5 m/s² over a launch's first five steps), so only the chunk's end says whether it has begun.
+            Where the inputs leave "hold" and "launch soon" apart, the regression's mean is a slow roll that
+            crosses a line on red or stalls after green (docs/decoder.md); the head, trained on the same
+            frames as a classifier, keeps the two apart. Applied after ``rest_hold_m``.
         kinematic_targets: ``kinematic``: ``absolute`` (the default: each chunk's outputs are the targets its
             end approaches under the limits) or ``residual`` (they are changes from the previous chunk's end,
             starting from the measured state, so an output of zero continues it; the default until the
@@ -120,11 +134,13 @@ class DecoderConfig:
     curvature_rate_max: float = 0.2
     curvature_range: tuple[float, float] = (-0.2, 0.2)
     rest_hold_m: float = 0.0
+    rest_mode: RestMode = "most_probable"
     kinematic_targets: KinematicTargets = "absolute"
 
-    STORED_DEFAULTS: ClassVar[dict[str, str]] = {"kinematic_targets": "residual"}
+    STORED_DEFAULTS: ClassVar[dict[str, str]] = {"kinematic_targets": "residual", "rest_mode": "regressed"}
     """What a stored config (a checkpoint's hparams) that lacks a field meant: checkpoints made before
-    ``kinematic_targets`` existed were trained residual, and must not load as absolute."""
+    ``kinematic_targets`` existed were trained residual, and must not load as absolute; those made before
+    ``rest_mode`` existed planned from rest as regressed, and keep their measured numbers."""
 
     def __post_init__(self):
         if self.training not in ("teacher_forcing", "noisy_teacher", "rollout", "context_only"):
@@ -135,6 +151,8 @@ class DecoderConfig:
         if self.kinematic_targets not in ("residual", "absolute"):
             raise ConfigError(f"model.vla.decoder.kinematic_targets={self.kinematic_targets!r}: expected residual "
                              "or absolute")
+        if self.rest_mode not in ("regressed", "most_probable"):
+            raise ConfigError(f"model.vla.decoder.rest_mode={self.rest_mode!r}: expected regressed or most_probable")
         if self.rest_hold_m < 0:
             raise ConfigError(f"model.vla.decoder.rest_hold_m={self.rest_hold_m}: must be >= 0")
 
@@ -297,12 +315,35 @@ class ActionDecoder(nn.Module):
         chunk = self.cfg.chunk_len
         if self.cfg.training == "context_only":
             zeros = torch.zeros(b, self.n_chunks, chunk, 2, device=memory.device, dtype=mem.dtype)
-            return self.hold_at_rest(self._decode(self._embed(zeros, v0), mem, v0, start)["delta"].float(), v0)
+            out = self._decode(self._embed(zeros, v0), mem, v0, start)
+            return self.at_rest(out["delta"].float(), v0, out["accel_logits"][:, :chunk])
         chunks = torch.zeros(b, 1, chunk, 2, device=memory.device, dtype=mem.dtype)
+        first_logits = None
         for _ in range(self.n_chunks):
-            step = self._decode(self._embed(chunks, v0), mem, v0, start)["delta"][:, -chunk:]
+            out = self._decode(self._embed(chunks, v0), mem, v0, start)
+            if first_logits is None:  # the causal mask keeps chunk 0's logits the same in later passes
+                first_logits = out["accel_logits"][:, :chunk]
+            step = out["delta"][:, -chunk:]
             chunks = torch.cat([chunks, step.reshape(b, 1, chunk, 2).to(chunks.dtype)], dim=1)
-        return self.hold_at_rest(chunks[:, 1:].reshape(b, FUTURE_STEPS, 2).float(), v0)
+        return self.at_rest(chunks[:, 1:].reshape(b, FUTURE_STEPS, 2).float(), v0, first_logits)
+
+    def at_rest(self, delta: Tensor, v0: Tensor, first_accel_logits: Tensor) -> Tensor:
+        """Plans (B, 50, 2) m from rest per ``rest_hold_m`` then ``rest_mode``; ``first_accel_logits``
+        (B, chunk_len, accel_bins) are the acceleration head's logits for the first chunk."""
+        delta = self.hold_at_rest(delta, v0)
+        if self.cfg.rest_mode == "regressed":
+            return delta
+        launch = self.launch_probability(first_accel_logits[:, -1:])
+        hold = (v0.to(delta.device) < REST_SPEED) & (launch < 0.5)
+        return torch.where(hold[:, None, None], torch.zeros_like(delta), delta)
+
+    def launch_probability(self, accel_logits: Tensor) -> Tensor:
+        """The acceleration head's mean probability, over the given steps, of an acceleration of at least
+        ``LAUNCH_ACCEL``: (B, T, accel_bins) logits -> (B,). A bin counts when its lower edge reaches it."""
+        low, high = self.cfg.accel_range
+        lower_edges = low + (high - low) * torch.arange(self.cfg.accel_bins, device=accel_logits.device) / self.cfg.accel_bins
+        moving = lower_edges >= LAUNCH_ACCEL - 1e-9
+        return (accel_logits.float().softmax(-1) * moving).sum(-1).mean(-1)
 
     def hold_at_rest(self, delta: Tensor, v0: Tensor) -> Tensor:
         """``rest_hold_m``: plans (B, 50, 2) m from rest (v0 (B,) below 1 m/s) that travel less than it become
