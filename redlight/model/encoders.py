@@ -43,6 +43,13 @@ class VisionConfig:
         pool: ``avg`` averages the patches of each token region; ``max`` keeps each feature's largest value
             over the region, so a feature that fires on one patch (a 2x2 px lamp) is not diluted by the rest
             (``model/tiny.yaml`` uses max at patch 8: README, "Seeing the lamp").
+        reuse_frames: at inference (no gradient), each distinct camera frame of a batch goes through the
+            tower once and its tokens are shared by every sample whose history holds it. A sequence's frames
+            recur across its samples (the 5-frame histories of nearby t0 overlap; 35% of the synthetic test
+            split's frames are repeats), so evaluation does that much less tower work. Frames are matched by
+            their bytes, so only identical frames share; the tokens are the same up to the float rounding of
+            a smaller batch. Training always runs every frame (its batches rarely repeat one, and its
+            numbers stay bit for bit).
     """
 
     enabled: bool = True
@@ -54,6 +61,7 @@ class VisionConfig:
     )
     pool_grid: tuple[int, int] = (2, 4)
     pool: Literal["avg", "max"] = "avg"
+    reuse_frames: bool = True
 
     def __post_init__(self):
         if self.pool not in _POOLS:
@@ -79,20 +87,46 @@ class VisionEncoder(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         b, f, c, h, w = images.shape
-        pixels = images.reshape(b * f, c, h, w).float() / 127.5 - 1.0
+        frames = images.reshape(b * f, c, h, w)
+        if self.cfg.reuse_frames and not torch.is_grad_enabled():
+            first, inverse = distinct_frames(frames)
+            tokens = self.frame_tokens(frames[first])[inverse] if len(first) < len(frames) else self.frame_tokens(frames)
+        else:
+            tokens = self.frame_tokens(frames)
+        return (tokens.reshape(b, f, -1, self.proj.out_features) + self.frame_embedding).reshape(b, -1, self.proj.out_features)
+
+    def frame_tokens(self, frames: Tensor) -> Tensor:
+        """(N, 3, H, W) uint8 frames -> (N, rows * cols, d_model) tokens, each frame on its own."""
+        n, c, h, w = frames.shape
+        pixels = frames.float() / 127.5 - 1.0
         pixels = pixels.to(next(self.tower.parameters()).dtype)
         hidden = self.tower(pixel_values=pixels, interpolate_pos_encoding=True).last_hidden_state
         gh, gw = h // self.patch_size, w // self.patch_size
         if hidden.shape[1] == gh * gw + 1:  # towers with a CLS token
             hidden = hidden[:, 1:]
         if hidden.shape[1] == gh * gw:
-            grid = hidden.transpose(1, 2).reshape(b * f, -1, gh, gw)
+            grid = hidden.transpose(1, 2).reshape(n, -1, gh, gw)
             pooled = _POOLS[self.cfg.pool][0](grid, self.cfg.pool_grid).flatten(2).transpose(1, 2)
         else:  # unknown layout: pool the sequence
             pooled = _POOLS[self.cfg.pool][1](hidden.transpose(1, 2), self.cfg.tokens_per_frame)
             pooled = pooled.transpose(1, 2)
-        tokens = self.proj(pooled.float()).reshape(b, f, -1, self.proj.out_features) + self.frame_embedding
-        return tokens.reshape(b, -1, self.proj.out_features)
+        return self.proj(pooled.float())
+
+
+def distinct_frames(frames: Tensor) -> tuple[Tensor, Tensor]:
+    """For (N, ...) frames: ``first`` (U,) the index of each distinct frame's first occurrence, in order, and
+    ``inverse`` (N,) the position in ``first`` of each frame's copy, so ``frames[first][inverse]`` equals
+    ``frames``. Frames are compared by their bytes (a dict of them), so distinct frames never merge."""
+    data = frames.detach().reshape(len(frames), -1).cpu().numpy()
+    position: dict[bytes, int] = {}
+    first, inverse = [], []
+    for i, row in enumerate(data):
+        j = position.setdefault(row.tobytes(), len(first))
+        if j == len(first):
+            first.append(i)
+        inverse.append(j)
+    device = frames.device
+    return torch.tensor(first, dtype=torch.long, device=device), torch.tensor(inverse, dtype=torch.long, device=device)
 
 
 class ChunkTokens(nn.Module):
