@@ -44,12 +44,13 @@ class VisionConfig:
             over the region, so a feature that fires on one patch (a 2x2 px lamp) is not diluted by the rest
             (``model/tiny.yaml`` uses max at patch 8: README, "Seeing the lamp").
         reuse_frames: at inference (no gradient), each distinct camera frame of a batch goes through the
-            tower once and its tokens are shared by every sample whose history holds it. A sequence's frames
-            recur across its samples (the 5-frame histories of nearby t0 overlap; 35% of the synthetic test
-            split's frames are repeats), so evaluation does that much less tower work. Frames are matched by
-            their bytes, so only identical frames share; the tokens are the same up to the float rounding of
-            a smaller batch. Training always runs every frame (its batches rarely repeat one, and its
-            numbers stay bit for bit).
+            tower once and its tokens are shared by every sample whose history holds it. Frames repeat: where
+            nothing in view changes (an empty straight road, an ego at rest) a history's frames are the same
+            picture, and nearby samples' histories overlap. Measured on the synthetic test split: 35% of the
+            frames repeat one already seen (two thirds of them within one sample's history); the test stage
+            took 50.8 s instead of 65.0 s with every metric identical. Frames are matched by their bytes, so
+            only identical frames share; in general the tokens are the same up to the float rounding of a
+            smaller batch. Training always runs every frame (bit for bit as without it).
     """
 
     enabled: bool = True
