@@ -5,7 +5,9 @@
 - loader rate vs training consumption (target >= 5x);
 - peak RSS of a tiny ``redlight fit`` run (reported);
 - an evaluation rollout of 256 frames in one batch vs in 8 batches of 32 (``eval_batch_size``), and whether
-  the plans are bit-identical.
+  the plans are bit-identical;
+- the same 256-frame rollout with each distinct camera frame through the tower once vs every frame
+  (``model.vla.vision.reuse_frames``), the share of repeated frames, and the plans' largest difference.
 """
 
 from __future__ import annotations
@@ -122,9 +124,35 @@ def _eval_batch_ratio(batches, rounds: int = 5) -> tuple[float, bool]:
     return t_big / t_small, same
 
 
+def _frame_reuse_ratio(batches, rounds: int = 5) -> tuple[float, float, float]:
+    """Seconds of a 256-frame rollout with ``reuse_frames`` over one without, the share of the batch's camera
+    frames that repeat one in it, and the largest difference between the two rollouts' plans (m). The batch is
+    256 shuffled training frames of the benchmark dataset, so it holds fewer repeats than a test split read in
+    order (35% there)."""
+    from redlight.model.encoders import distinct_frames
+    from redlight.model.vla import VLA
+
+    big = {k: (torch.cat([b[k] for b in batches]) if isinstance(batches[0][k], torch.Tensor)
+               else sum((list(b[k]) for b in batches), [])) for k in batches[0]}
+    models = {}
+    for reuse in (True, False):
+        torch.manual_seed(0)
+        config = tiny_config(True)
+        config.vision.reuse_frames = reuse
+        models[reuse] = VLA(config).eval()
+    frames = big["images"].reshape(-1, *big["images"].shape[2:])
+    repeated = 1.0 - len(distinct_frames(frames)[0]) / len(frames)
+    with torch.inference_mode():
+        gap = (models[True].rollout(big)["future_delta"] - models[False].rollout(big)["future_delta"]).abs().max()
+        t_reuse, t_every = alternating_medians(lambda: models[True].rollout(big), lambda: models[False].rollout(big),
+                                               rounds, warmup=1)
+    return t_reuse / t_every, repeated, float(gap)
+
+
 def main(steps: int = 40, rounds: int = 5) -> dict:
     batches = _batches(8)
     eval_ratio, eval_identical = _eval_batch_ratio(batches)
+    reuse_ratio, repeated_share, reuse_gap = _frame_reuse_ratio(batches)
     full, base = _step_fn(True, batches), _step_fn(False, batches)
     # Interleave the two, several rounds, and keep each one's best median: machine noise (about 10% here)
     # hits both alike and drops out of the ratio.
@@ -153,6 +181,8 @@ def main(steps: int = 40, rounds: int = 5) -> dict:
         "loader_over_training": round(loader_rate / train_rate, 2),
         "peak_rss_mib_tiny_fit": round(_peak_rss_of_fit(), 1),
         "eval_rollout_batch256_over_8x32": round(eval_ratio, 3), "eval_rollout_batches_bit_identical": eval_identical,
+        "eval_rollout_reuse_frames_over_every_frame": round(reuse_ratio, 3),
+        "bench_batch_repeated_frame_share": round(repeated_share, 3), "eval_reuse_frames_max_plan_gap_m": reuse_gap,
     })
 
 

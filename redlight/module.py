@@ -32,6 +32,7 @@ from redlight.metrics.results import (
     collection_sequence_sums,
     json_safe,
 )
+from redlight.model.action_decoder import DecoderConfig
 from redlight.model.vla import VLA, VLAConfig
 from redlight.optim import OptimConfig, build_optimizer
 from redlight.reweighting import weighted_masked_mean
@@ -373,6 +374,7 @@ class RedLightModule(L.LightningModule):
             checkpoint["redlight_rng"]["cuda"] = torch.cuda.get_rng_state_all()
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self._apply_stored_decoder_defaults(checkpoint)
         rng = checkpoint.get("redlight_rng")
         if not rng:
             return
@@ -383,6 +385,19 @@ class RedLightModule(L.LightningModule):
         random.setstate((p["version"], tuple(int(x) for x in p["state"].tolist()), p["gauss"]))
         if "cuda" in rng and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(rng["cuda"])
+
+    def _apply_stored_decoder_defaults(self, checkpoint: dict) -> None:
+        """A checkpoint whose stored decoder config lacks a field of ``DecoderConfig.STORED_DEFAULTS`` was made
+        before it existed and meant that value. ``load_from_checkpoint`` rebuilds its config through
+        ``as_config``, but LightningCLI's ``--ckpt_path`` merges the stored hparams over the parsed config, where
+        the parser's default fills the gap; both read the field at run time, so it is set here for either."""
+        stored = (checkpoint.get("hyper_parameters") or {}).get("vla", {})
+        stored = stored.get("decoder") if isinstance(stored, dict) else None
+        if not isinstance(stored, dict):
+            return
+        for name, value in DecoderConfig.STORED_DEFAULTS.items():
+            if name not in stored:
+                setattr(self.vla.decoder.cfg, name, value)
 
     # ----- optimisation -------------------------------------------------------------------------------------
     def configure_optimizers(self):

@@ -167,7 +167,10 @@ def test_most_probable_rest_mode_holds_unless_the_head_expects_moving_off():
     regressed = ActionDecoder(DecoderConfig(rest_mode="regressed"), memory_dim=8)
     assert torch.equal(regressed.at_rest(plan, v0, logits), plan)  # keeps every plan
     chosen = ActionDecoder(DecoderConfig(), memory_dim=8).at_rest(plan, v0, logits)  # the default
-    assert torch.equal(chosen[0], torch.zeros(50, 2)) and torch.equal(chosen[3], torch.zeros(50, 2))  # holds
+    assert torch.equal(chosen[0], torch.zeros(50, 2))  # a hold from a standstill: no motion
+    # From 0.5 m/s the hold is a stop at 2 m/s²: 0.3, 0.1 and then 0 m/s, so 0.03 + 0.01 m along x.
+    assert torch.allclose(chosen[3, :3, 0], torch.tensor([0.03, 0.01, 0.0])) and chosen[3, 3:].abs().max() == 0
+    assert chosen[3, :, 1].abs().max() == 0
     assert torch.equal(chosen[1], plan[1])  # moving off is the likelier mode: the regressed launch
     assert torch.equal(chosen[2], plan[2])  # not at rest: unchanged whatever the head says
     with pytest.raises(ConfigError, match="model.vla.decoder.rest_mode"):
@@ -230,6 +233,35 @@ def test_an_unknown_kinematic_target_names_the_key():
 
     with pytest.raises(ConfigError, match="model.vla.decoder.kinematic_targets"):
         DecoderConfig(kinematic_targets="delta")
+
+
+def test_the_rollout_training_mode_feeds_the_regressions_plans_not_the_choices_at_rest():
+    dec = decoder(training="rollout", rest_mode="most_probable").train()
+    memory, v0, history, expert = inputs()
+    own, _ = dec.regressed_rollout(memory, v0, history)
+    assert torch.equal(dec.training_inputs(memory, expert, v0, history), own)
+    with torch.no_grad():
+        chosen = dec.rollout(memory, v0, history)
+    assert torch.equal(chosen[:2], own[:2])  # moving: no choice to make
+
+
+def test_a_checkpoint_loaded_through_the_cli_path_gets_the_stored_defaults():
+    """LightningCLI's --ckpt_path merges the stored hparams over the parsed config, so a field the checkpoint
+    lacks keeps the parser's default; ``on_load_checkpoint`` sets what the checkpoint meant."""
+    from dataclasses import asdict
+
+    from redlight.model.encoders import VisionConfig
+    from redlight.model.vla import VLAConfig
+    from redlight.module import RedLightModule
+
+    module = RedLightModule(vla=VLAConfig(vision=VisionConfig(enabled=False)))
+    assert module.vla.decoder.cfg.rest_mode == "most_probable"
+    stored = {"vla": asdict(module.vla_config)}
+    module.on_load_checkpoint({"hyper_parameters": stored})  # a checkpoint of today: nothing changes
+    assert (module.vla.decoder.cfg.rest_mode, module.vla.decoder.cfg.kinematic_targets) == ("most_probable", "absolute")
+    del stored["vla"]["decoder"]["rest_mode"], stored["vla"]["decoder"]["kinematic_targets"]
+    module.on_load_checkpoint({"hyper_parameters": stored})
+    assert (module.vla.decoder.cfg.rest_mode, module.vla.decoder.cfg.kinematic_targets) == ("regressed", "residual")
 
 
 def test_a_checkpoint_stored_before_kinematic_targets_or_rest_mode_existed_loads_as_it_was_trained():

@@ -69,6 +69,9 @@ LAUNCH_ACCEL = 0.5
 """m/s²: ``rest_mode="most_probable"``: a step whose acceleration is at least this is a step of moving off.
 It is the upper edge of the default bins' rest bin [0, 0.5): a logged vehicle at rest has exactly 0."""
 RestMode = Literal["regressed", "most_probable"]
+HOLD_DECEL = 2.0
+"""m/s²: ``rest_mode="most_probable"``: a hold from a speed below ``REST_SPEED`` is a stop at this constant
+deceleration along the heading (at most 0.25 m, in at most 0.5 s); from a standstill it is no motion."""
 DecoderTraining = Literal["teacher_forcing", "noisy_teacher", "rollout", "context_only"]
 DecoderOutput = Literal["delta", "kinematic"]
 KinematicTargets = Literal["residual", "absolute"]
@@ -103,7 +106,8 @@ class DecoderConfig:
             chooses the hold mode instead. 0 (the default) keeps every plan as regressed.
         rest_mode: inference only: what a plan from rest (v0 below 1 m/s) is. ``regressed``: the regression's
             plan. ``most_probable`` (the default): the decoder's acceleration head chooses the mode of the first
-            chunk (the part the closed loop executes before it replans): the plan is a hold (no motion) unless
+            chunk (the part the closed loop executes before it replans): the plan is a hold (a stop at
+            ``HOLD_DECEL``; no motion from a standstill) unless
             the head gives the chunk's last step an acceleration of at least ``LAUNCH_ACCEL`` with probability
             at least one half; then it is the regressed plan. The last step, because a launch is jerk-limited:
             the logged drivers' first steps of moving off fall in the rest bin (median accelerations 0, 0, 0.6,
@@ -229,6 +233,14 @@ def chunk_ends(cfg: DecoderConfig, motion: Tensor, a0: Tensor, kappa0: Tensor) -
     return torch.stack(accel, dim=1), torch.stack(kappa, dim=1)
 
 
+def stop_plan(v0: Tensor, steps: int) -> Tensor:
+    """A stop from ``v0`` (B,) m/s at ``HOLD_DECEL`` along the t0 heading: (B, steps, 2) m displacements, v_t =
+    max(v0 - HOLD_DECEL·t·DT, 0) as in the kinematic integration; all zeros from a standstill."""
+    t = torch.arange(1, steps + 1, device=v0.device, dtype=v0.dtype)
+    speed = (v0[:, None] - HOLD_DECEL * DT * t).clamp_min(0.0)
+    return torch.stack([speed * DT, torch.zeros_like(speed)], dim=-1)
+
+
 class ActionDecoder(nn.Module):
     """Motion-token decoder. ``forward`` is the training pass (inputs per ``cfg.training``); ``rollout`` is the
     inference pass (autoregressive, or one parallel pass for ``context_only``)."""
@@ -288,8 +300,8 @@ class ActionDecoder(nn.Module):
             direction = future_delta / torch.linalg.vector_norm(future_delta, dim=-1, keepdim=True).clamp_min(1e-6)
             return future_delta + direction * (speed_noise * DT)[..., None]
         if mode == "rollout":
-            with torch.no_grad():
-                return self.rollout(memory, v0, ego_history).to(future_delta.dtype)
+            with torch.no_grad():  # the regression's own plans: the choices at rest are inference only
+                return self.regressed_rollout(memory, v0, ego_history)[0].to(future_delta.dtype)
         return torch.zeros_like(future_delta)
 
     def forward(self, memory: Tensor, future_delta: Tensor, v0: Tensor, ego_history: Tensor) -> dict[str, Tensor]:
@@ -308,7 +320,14 @@ class ActionDecoder(nn.Module):
     @torch.no_grad()
     def rollout(self, memory: Tensor, v0: Tensor, ego_history: Tensor) -> Tensor:
         """Inference: each chunk's input is the previous chunk's predicted displacements (``context_only``:
-        none, in one pass). Returns (B, 50, 2) m."""
+        none, in one pass), then plans from rest per ``rest_hold_m`` and ``rest_mode``. Returns (B, 50, 2) m."""
+        delta, first_logits = self.regressed_rollout(memory, v0, ego_history)
+        return self.at_rest(delta, v0, first_logits)
+
+    @torch.no_grad()
+    def regressed_rollout(self, memory: Tensor, v0: Tensor, ego_history: Tensor) -> tuple[Tensor, Tensor]:
+        """The regression's plans (B, 50, 2) m and the acceleration head's logits for the first chunk
+        (B, chunk_len, accel_bins), before any choice at rest."""
         b = memory.shape[0]
         mem = self.memory_proj(memory)
         start = start_state(ego_history)
@@ -316,7 +335,7 @@ class ActionDecoder(nn.Module):
         if self.cfg.training == "context_only":
             zeros = torch.zeros(b, self.n_chunks, chunk, 2, device=memory.device, dtype=mem.dtype)
             out = self._decode(self._embed(zeros, v0), mem, v0, start)
-            return self.at_rest(out["delta"].float(), v0, out["accel_logits"][:, :chunk])
+            return out["delta"].float(), out["accel_logits"][:, :chunk]
         chunks = torch.zeros(b, 1, chunk, 2, device=memory.device, dtype=mem.dtype)
         first_logits = None
         for _ in range(self.n_chunks):
@@ -325,7 +344,7 @@ class ActionDecoder(nn.Module):
                 first_logits = out["accel_logits"][:, :chunk]
             step = out["delta"][:, -chunk:]
             chunks = torch.cat([chunks, step.reshape(b, 1, chunk, 2).to(chunks.dtype)], dim=1)
-        return self.at_rest(chunks[:, 1:].reshape(b, FUTURE_STEPS, 2).float(), v0, first_logits)
+        return chunks[:, 1:].reshape(b, FUTURE_STEPS, 2).float(), first_logits
 
     def at_rest(self, delta: Tensor, v0: Tensor, first_accel_logits: Tensor) -> Tensor:
         """Plans (B, 50, 2) m from rest per ``rest_hold_m`` then ``rest_mode``; ``first_accel_logits``
@@ -333,9 +352,10 @@ class ActionDecoder(nn.Module):
         delta = self.hold_at_rest(delta, v0)
         if self.cfg.rest_mode == "regressed":
             return delta
+        v0 = v0.to(device=delta.device, dtype=delta.dtype)
         launch = self.launch_probability(first_accel_logits[:, -1:])
-        hold = (v0.to(delta.device) < REST_SPEED) & (launch < 0.5)
-        return torch.where(hold[:, None, None], torch.zeros_like(delta), delta)
+        hold = (v0 < REST_SPEED) & (launch < 0.5)
+        return torch.where(hold[:, None, None], stop_plan(v0, delta.shape[1]), delta)
 
     def launch_probability(self, accel_logits: Tensor) -> Tensor:
         """The acceleration head's mean probability, over the given steps, of an acceleration of at least

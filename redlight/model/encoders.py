@@ -50,7 +50,8 @@ class VisionConfig:
             frames repeat one already seen (two thirds of them within one sample's history); the test stage
             took 50.8 s instead of 65.0 s with every metric identical. Frames are matched by their bytes, so
             only identical frames share; in general the tokens are the same up to the float rounding of a
-            smaller batch. Training always runs every frame (bit for bit as without it).
+            smaller batch. Training always runs every frame (bit for bit as without it), and so does a model
+            on a GPU (comparing frames there would copy them back to the host; not measured).
     """
 
     enabled: bool = True
@@ -89,7 +90,8 @@ class VisionEncoder(nn.Module):
     def forward(self, images: Tensor) -> Tensor:
         b, f, c, h, w = images.shape
         frames = images.reshape(b * f, c, h, w)
-        if self.cfg.reuse_frames and not torch.is_grad_enabled():
+        # On the CPU only: elsewhere the frames would have to come back to the host to be compared (not measured).
+        if self.cfg.reuse_frames and not torch.is_grad_enabled() and images.device.type == "cpu":
             first, inverse = distinct_frames(frames)
             tokens = self.frame_tokens(frames[first])[inverse] if len(first) < len(frames) else self.frame_tokens(frames)
         else:
