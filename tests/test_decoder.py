@@ -183,7 +183,11 @@ def test_rollout_reads_the_first_chunks_logits_that_every_pass_gives(training, m
     memory, v0, history = inputs()[:3]
     seen = []
     original = ActionDecoder.at_rest
-    monkeypatch.setattr(ActionDecoder, "at_rest", lambda self, d, v, logits: seen.append(logits) or original(self, d, v, logits))
+    def recording(self, delta, v0, logits):
+        seen.append(logits)
+        return original(self, delta, v0, logits)
+
+    monkeypatch.setattr(ActionDecoder, "at_rest", recording)
     plan = dec.rollout(memory, v0, history)
     full = dec._decode(dec._embed(torch.cat([torch.zeros(3, 1, 5, 2), plan.reshape(3, 10, 5, 2)[:, :-1]], 1), v0),
                        dec.memory_proj(memory), v0, start_state(history))["accel_logits"][:, :5]

@@ -361,7 +361,8 @@ class ActionDecoder(nn.Module):
         """The acceleration head's mean probability, over the given steps, of an acceleration of at least
         ``LAUNCH_ACCEL``: (B, T, accel_bins) logits -> (B,). A bin counts when its lower edge reaches it."""
         low, high = self.cfg.accel_range
-        lower_edges = low + (high - low) * torch.arange(self.cfg.accel_bins, device=accel_logits.device) / self.cfg.accel_bins
+        bins = torch.arange(self.cfg.accel_bins, device=accel_logits.device)
+        lower_edges = low + (high - low) * bins / self.cfg.accel_bins
         moving = lower_edges >= LAUNCH_ACCEL - 1e-9
         return (accel_logits.float().softmax(-1) * moving).sum(-1).mean(-1)
 

@@ -93,10 +93,12 @@ class VisionEncoder(nn.Module):
         # On the CPU only: elsewhere the frames would have to come back to the host to be compared (not measured).
         if self.cfg.reuse_frames and not torch.is_grad_enabled() and images.device.type == "cpu":
             first, inverse = distinct_frames(frames)
-            tokens = self.frame_tokens(frames[first])[inverse] if len(first) < len(frames) else self.frame_tokens(frames)
+            repeats = len(first) < len(frames)
+            tokens = self.frame_tokens(frames[first])[inverse] if repeats else self.frame_tokens(frames)
         else:
             tokens = self.frame_tokens(frames)
-        return (tokens.reshape(b, f, -1, self.proj.out_features) + self.frame_embedding).reshape(b, -1, self.proj.out_features)
+        d = self.proj.out_features
+        return (tokens.reshape(b, f, -1, d) + self.frame_embedding).reshape(b, -1, d)
 
     def frame_tokens(self, frames: Tensor) -> Tensor:
         """(N, 3, H, W) uint8 frames -> (N, rows * cols, d_model) tokens, each frame on its own."""
