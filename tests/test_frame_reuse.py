@@ -24,6 +24,14 @@ def _encoder(reuse: bool) -> VisionEncoder:
     return VisionEncoder(cfg, d_model=32).eval()
 
 
+def _tower_batch_sizes(encoder: VisionEncoder) -> list[int]:
+    """The number of frames of each tower call from now on."""
+    seen: list[int] = []
+    encoder.tower.register_forward_hook(lambda module, args, kwargs, out: seen.append(kwargs["pixel_values"].shape[0]),
+                                        with_kwargs=True)
+    return seen
+
+
 def _histories_that_share_frames() -> torch.Tensor:
     """Two samples of one sequence 0.4 s apart: the second's history is the first's shifted by one frame."""
     gen = torch.Generator().manual_seed(3)
@@ -34,9 +42,7 @@ def _histories_that_share_frames() -> torch.Tensor:
 def test_inference_runs_each_distinct_frame_once_and_gives_the_same_tokens():
     images = _histories_that_share_frames()
     reusing, plain = _encoder(True), _encoder(False)
-    seen = []
-    reusing.tower.register_forward_hook(lambda module, args, kwargs, out: seen.append(kwargs["pixel_values"].shape[0]),
-                                        with_kwargs=True)
+    seen = _tower_batch_sizes(reusing)
     with torch.no_grad():
         shared, every = reusing(images), plain(images)
     assert seen == [6]  # not 10
@@ -51,9 +57,7 @@ def test_inference_runs_each_distinct_frame_once_and_gives_the_same_tokens():
 def test_training_runs_every_frame_bit_for_bit():
     images = _histories_that_share_frames()
     reusing, plain = _encoder(True), _encoder(False)
-    seen = []
-    reusing.tower.register_forward_hook(lambda module, args, kwargs, out: seen.append(kwargs["pixel_values"].shape[0]),
-                                        with_kwargs=True)
+    seen = _tower_batch_sizes(reusing)
     tokens = reusing(images)
     assert seen == [10]
     assert torch.equal(tokens, plain(images))
