@@ -359,11 +359,10 @@ class ActionDecoder(nn.Module):
 
     def launch_probability(self, accel_logits: Tensor) -> Tensor:
         """The acceleration head's mean probability, over the given steps, of an acceleration of at least
-        ``LAUNCH_ACCEL``: (B, T, accel_bins) logits -> (B,). A bin counts when its lower edge reaches it."""
-        low, high = self.cfg.accel_range
-        bins = torch.arange(self.cfg.accel_bins, device=accel_logits.device)
-        lower_edges = low + (high - low) * bins / self.cfg.accel_bins
-        moving = lower_edges >= LAUNCH_ACCEL - 1e-9
+        ``LAUNCH_ACCEL``: (B, T, accel_bins) logits -> (B,). The bins counted are the one an acceleration target
+        of ``LAUNCH_ACCEL`` falls in (binned as ``motion_targets`` bins them) and those above it."""
+        launch_bin = _bin(torch.tensor(LAUNCH_ACCEL), *self.cfg.accel_range, self.cfg.accel_bins)
+        moving = torch.arange(self.cfg.accel_bins, device=accel_logits.device) >= launch_bin.to(accel_logits.device)
         return (accel_logits.float().softmax(-1) * moving).sum(-1).mean(-1)
 
     def hold_at_rest(self, delta: Tensor, v0: Tensor) -> Tensor:
