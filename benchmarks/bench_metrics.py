@@ -57,6 +57,27 @@ def _decision_slice_cost(batches) -> dict:
             "decision_slices_over_without": round(with_s / without_s, 3)}
 
 
+def _curve_cost(batches) -> dict:
+    """Displacement metrics over the batches with and without the curve-following keys, update + compute."""
+    from redlight.metrics.displacement import DisplacementMetrics
+    from redlight.metrics.functional.config import MetricConfig
+
+    def run(cfg) -> float:
+        metric = DisplacementMetrics(cfg)
+        t = time.perf_counter()
+        for pred, batch in batches:
+            metric.update(pred, batch)
+        metric.compute()
+        return time.perf_counter() - t
+
+    run(MetricConfig())  # warm-up
+    with_s = min(run(MetricConfig()) for _ in range(3))
+    without_s = min(run(MetricConfig(curve_horizons_s=())) for _ in range(3))
+    return {"displacement_with_curve_keys_seconds": round(with_s, 3),
+            "displacement_without_seconds": round(without_s, 3),
+            "curve_keys_over_without": round(with_s / without_s, 3)}
+
+
 def main(samples: int = 100_000) -> dict:
     from redlight.data.datamodule import DrivingDataModule
     from redlight.metrics.bootstrap import BootstrapConfig
@@ -65,7 +86,7 @@ def main(samples: int = 100_000) -> dict:
     from redlight.model.vla import VLA
 
     batches = _synthetic_batches(samples)
-    slices = _decision_slice_cost(batches)
+    slices = {**_decision_slice_cost(batches), **_curve_cost(batches)}
     collection = metric_template().clone(prefix="test/")
     t = time.perf_counter()
     for pred, batch in batches:

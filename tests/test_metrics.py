@@ -67,6 +67,45 @@ def test_ade_fde_known_answer_and_padding():
     assert res["bucket/nontl/stationary/ade@5s/n"].item() == 0
 
 
+def _sideways(f, lateral_per_step):
+    """Frame ``f`` with a constant lateral displacement per step (m) added to its expert future."""
+    f["future_delta"][:, 1] = lateral_per_step * f["future_mask"].float()
+    return f
+
+
+def test_curve_gain_and_lateral_error_are_ratios_of_sums_over_curve_frames():
+    # Expert lateral at 3 s (30 steps): 0.1 x 30 = 3.0 m left, 0.05 x 30 = 1.5 m right, 0.01 x 30 = 0.3 m
+    # (below the 0.5 m curve threshold: not a curve frame).
+    batch = batch_of([_sideways(frame([10.0] * 50, sid="a"), 0.1), _sideways(frame([10.0] * 50, sid="b"), -0.05),
+                      _sideways(frame([10.0] * 50, sid="c"), 0.01)])
+    pred = torch.stack([deltas([10.0] * 50)] * 3)
+    pred[0, :, 1] = 0.05   # 1.5 m left: half the curve
+    pred[1, :, 1] = -0.05  # 1.5 m right: all of it
+    pred[2, :, 1] = 0.5    # far off, but not a curve frame
+    res = displacement(pred, batch)
+    assert res["path/curve_gain@3s/n"].item() == 2
+    # Σ signed lateral / Σ |expert lateral| = (1.5 + 1.5) / (3.0 + 1.5); a mean of ratios would be 0.75.
+    assert res["path/curve_gain@3s"].item() == pytest.approx(3.0 / 4.5, abs=1e-5)
+    assert res["path/curve_lateral_error@3s"].item() == pytest.approx(1.5 / 4.5, abs=1e-5)
+    # A plan that turns the wrong way scores a negative gain.
+    assert displacement(-pred, batch)["path/curve_gain@3s"].item() == pytest.approx(-3.0 / 4.5, abs=1e-5)
+
+
+def test_ratio_specs_bootstrap_numerator_and_denominator_together():
+    from redlight.metrics.bootstrap import sequence_sums
+    from redlight.metrics.functional.summary import Spec, summarize
+
+    columns = {"v": torch.tensor([1.0, 2.0, 3.0]), "w": torch.tensor([2.0, 2.0, 4.0]),
+               "m": torch.tensor([True, True, False]), "groups": torch.tensor([0, 1, 1])}
+    spec = Spec("ratio", "v", ("m",), weight="w", population="all")
+    out = summarize(columns, [spec])
+    assert out["ratio"].item() == pytest.approx(3.0 / 4.0) and out["ratio/n"].item() == 2
+    sums = sequence_sums(columns, [spec])
+    assert sums["sums"][:, 0].tolist() == [1.0, 2.0] and sums["counts"][:, 0].tolist() == [2.0, 2.0]
+    low, high = bootstrap_intervals(columns, [spec], BootstrapConfig(resamples=200))["ratio"]
+    assert 0.5 - 1e-9 <= low <= 0.75 <= high <= 1.0 + 1e-9  # each resample is a ratio of the two sequences'
+
+
 def test_red_overshoot_known_answers():
     stop_at_15 = [10.0] * 10 + [5.0] * 10 + [0.0] * 30  # never reaches the line at 20 m
     frames = [

@@ -34,7 +34,8 @@ class ColumnMetric(Metric):
         super().__init__(**kwargs)
         self.cfg = cfg or MetricConfig()
         self.spec_list: list[Spec] = self.specs(self.cfg)
-        names = sorted({s.value for s in self.spec_list} | {m for s in self.spec_list for m in s.mask_columns})
+        names = sorted({s.value for s in self.spec_list} | {m for s in self.spec_list for m in s.mask_columns}
+                       | {s.weight for s in self.spec_list if s.weight is not None})
         self.column_states = {name: f"col_{i}" for i, name in enumerate(names)}
         for state in self.column_states.values():
             self.add_state(state, default=[], dist_reduce_fx="cat")

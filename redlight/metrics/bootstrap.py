@@ -2,7 +2,8 @@
 
 Frames of one sequence are correlated, so the resampling unit is the sequence: each resample draws G
 sequences with replacement out of the G present, and every masked mean is recomputed as
-Σ_g count_g · S_g / Σ_g count_g · C_g, with S_g and C_g the per-sequence sums of value·mask and mask. All
+Σ_g count_g · S_g / Σ_g count_g · C_g, with S_g and C_g the per-sequence sums of value·mask and mask (or
+of weight·mask for a ratio, ``Spec.weight``). All
 specs share the same resamples (one (R, G) count matrix, one matmul), which also makes paired differences
 between two models scored on the same frames exact.
 """
@@ -15,7 +16,7 @@ import torch
 from torch import Tensor
 
 from redlight.errors import ConfigError
-from redlight.metrics.functional.summary import Spec, spec_mask
+from redlight.metrics.functional.summary import Spec, spec_denominator, spec_mask
 
 
 @dataclass(frozen=True)
@@ -35,16 +36,17 @@ def _group_sums(columns: dict[str, Tensor], specs: list[Spec], inverse: Tensor, 
     sums = torch.zeros(n_groups, len(specs), dtype=torch.float64)
     counts = torch.zeros(n_groups, len(specs), dtype=torch.float64)
     for k, spec in enumerate(specs):
-        mask = spec_mask(columns, spec).double()
-        value = torch.nan_to_num(columns[spec.value].double()) * mask
+        mask = spec_mask(columns, spec)
+        value = torch.nan_to_num(columns[spec.value].double()) * mask.double()
         sums[:, k].index_add_(0, inverse, value)
-        counts[:, k].index_add_(0, inverse, mask)
+        counts[:, k].index_add_(0, inverse, spec_denominator(columns, spec, mask))
     return sums, counts
 
 
 def sequence_sums(columns: dict[str, Tensor], specs: list[Spec]) -> dict[str, Tensor]:
     """Per-sequence sums of every spec: ``groups`` (G,) int64 sequence ids in ascending order, ``sums`` and
-    ``counts`` (G, M) float64 (Σ value·mask and Σ mask over each sequence's frames, M = len(specs)). Every
+    ``counts`` (G, M) float64 (Σ value·mask and Σ mask, or Σ weight·mask for a ratio spec, over each
+    sequence's frames, M = len(specs)). Every
     masked mean, its bootstrap and any comparison across runs scored on the same sequences follow from these
     (``report/stats.py`` pairs runs and seeds on them)."""
     groups = columns["groups"].cpu()

@@ -5,7 +5,8 @@ from redlight.metrics.functional.displacement import displacement_columns, displ
 
 
 class DisplacementMetrics(ColumnMetric):
-    """Keys ``tl/ade@3s``, ``nontl/fde@3s``, ``bucket/tl/future_decel/ade@5s`` ... (each with ``/n``).
+    """Keys ``tl/ade@3s``, ``nontl/fde@3s``, ``bucket/tl/future_decel/ade@5s``, ``path/curve_gain@3s`` ... (each
+    with ``/n``).
 
     ``update(preds, batch)`` reads ``preds['future_delta']`` (B, 50, 2) metres.
     """

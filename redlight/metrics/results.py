@@ -28,7 +28,8 @@ def collection_columns(collection: MetricCollection) -> tuple[dict[str, Tensor],
         columns["groups"] = gathered.pop("groups")
         columns.update({f"{name}:{k}": v for k, v in gathered.items()})
         specs += [Spec(s.key, f"{name}:{s.value}", tuple(f"{name}:{m}" for m in s.mask_columns), s.higher_is_better,
-                       population="all")  # the population column is already among the rewritten masks
+                       population="all",  # the population column is already among the rewritten masks
+                       weight=None if s.weight is None else f"{name}:{s.weight}")
                   for s in metric.spec_list]
     return columns, specs
 

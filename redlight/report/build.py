@@ -189,6 +189,11 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
         disp_rows = [(f"{label} ADE@3s (m)", f"{s}/ade@3s") for label, s in DISPLACEMENT_ROWS]
         disp_rows += [(f"{label} FDE@3s (m)", f"{s}/fde@3s") for label, s in DISPLACEMENT_ROWS]
         md.append(comparison_table("TL / non-TL ADE and FDE @3s", table, PREFIX, disp_rows, refs))
+        if any(PREFIX + CURVE_ROWS[0][1] in r.metrics for r in done):
+            md.append(comparison_table("Curve following (frames whose expert moves at least 0.5 m sideways by the "
+                                       "horizon: the plan's lateral position over the expert's; below 1 it "
+                                       "under-steers, what compounds in closed loop)", table, PREFIX, CURVE_ROWS,
+                                       refs))
         md.append(comparison_table("Rule compliance (TL slice; lower is better)", table, PREFIX, RULE_ROWS,
                                    refs))
         md.append(comparison_table("Aux agreement", table, PREFIX, AUX_ROWS, refs))
@@ -246,7 +251,11 @@ PROBE_ROWS = [("travel green - red @5s (m)", "probe/travel_delta@5s"),
 SENSITIVITY_ROWS = [("route following @3s (1: follows the road)", "probe/route_follow@3s"),
                     ("history continuation @3s (1: continues its own curvature)", "probe/history_continuation@3s")]
 """The plan-sensitivity probe (``metrics/functional/sensitivity.py``): what a lateral plan depends on."""
+CURVE_ROWS = [*((f"curve gain @{h}s (1: turns as far as the road)", f"path/curve_gain@{h}s") for h in (1, 2, 3)),
+              ("curve lateral error @2s (over the expert's lateral)", "path/curve_lateral_error@2s")]
+"""Curve following (``metrics/functional/displacement.py``): how much of a curve the plan turns."""
 SEED_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),
+             ("curve gain @2s", "path/curve_gain@2s"),
              ("TL future-decel ADE@5s (m)", "bucket/tl/future_decel/ade@5s"),
              ("TL future-accel ADE@5s (m)", "bucket/tl/future_accel/ade@5s"),
              *RULE_ROWS, ("TL colour acc", "aux/tl_color_acc"),

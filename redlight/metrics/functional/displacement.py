@@ -1,4 +1,14 @@
-"""ADE/FDE on the TL and non-TL slices, and scenario-bucketed ADE."""
+"""ADE/FDE on the TL and non-TL slices, scenario-bucketed ADE, and how much of a curve the plan turns.
+
+``path/curve_gain@Hs``: on frames whose expert future moves at least ``MetricConfig.curve_min_lateral_m``
+sideways by H seconds (ego frame: the road curves), Σ (the plan's lateral position at H, signed towards the
+expert's side) / Σ |the expert's lateral position at H|. 1: the plan turns as far as the road; below 1 it
+under-steers, above 1 it over-steers (its direction flag orients under-steer, the failure measured). ADE
+hides the direction of an error; the gain keeps it, because an under-steering plan is what compounds in
+closed loop (measured on the 2x2: the conditions with the lower gain leave the road more, docs/results.md).
+``path/curve_lateral_error@Hs`` on the same frames: Σ |plan's lateral - expert's lateral| at H /
+Σ |expert's lateral| (lower is better).
+"""
 
 from __future__ import annotations
 
@@ -22,6 +32,11 @@ def displacement_specs(cfg: MetricConfig) -> list[Spec]:
         for sl in SLICES:
             specs.append(Spec(f"{sl}/ade@{h}s", f"ade@{h}s", (f"valid@{h}s", sl)))
             specs.append(Spec(f"{sl}/fde@{h}s", f"fde@{h}s", (f"valid@{h}s", sl)))
+    for h in cfg.curve_horizons_s:
+        specs.append(Spec(f"path/curve_gain@{h}s", f"curve_turn@{h}s", (f"curve@{h}s",), higher_is_better=True,
+                          weight=f"curve_expert@{h}s"))
+        specs.append(Spec(f"path/curve_lateral_error@{h}s", f"curve_error@{h}s", (f"curve@{h}s",),
+                          weight=f"curve_expert@{h}s"))
     h = cfg.bucket_horizon_s
     for sl in SLICES:
         for bucket in (*BUCKETS, "overall"):
@@ -70,6 +85,14 @@ def displacement_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = Me
         cols[f"ade@{h}s"] = err[:, :steps].mean(dim=1)
         cols[f"fde@{h}s"] = err[:, steps - 1]
         cols[f"valid@{h}s"] = horizon_valid(batch["future_mask"].bool(), h)
+    for h in cfg.curve_horizons_s:
+        step = int(round(h / DT)) - 1
+        expert_lateral, plan_lateral = gt[:, step, 1], pred[:, step, 1]
+        cols[f"curve@{h}s"] = (horizon_valid(batch["future_mask"].bool(), h)
+                               & (expert_lateral.abs() >= cfg.curve_min_lateral_m))
+        cols[f"curve_turn@{h}s"] = plan_lateral * torch.sign(expert_lateral)
+        cols[f"curve_expert@{h}s"] = expert_lateral.abs()
+        cols[f"curve_error@{h}s"] = (plan_lateral - expert_lateral).abs()
     tl = tl_slice(batch, cfg.targets)
     cols["tl"], cols["nontl"] = tl, ~tl
     for name, member in scenario_buckets(batch, cfg).items():

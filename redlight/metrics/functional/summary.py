@@ -19,6 +19,10 @@ val/test (``decision_frame``). Every columns function provides it (``sampled_fra
 class Spec:
     """A reported number: mean of column ``value`` over the frames where every mask column is True.
 
+    With ``weight`` (a column name) it is the ratio estimator Σ value / Σ weight over those frames instead
+    (``n`` stays their count): the sequence bootstrap then resamples numerator and denominator together,
+    as it does for a mean (whose weight is 1 per frame).
+
     ``population`` "sampled" (the default) also requires ``SAMPLED``: the overall metrics keep the evenly
     spread frames as their population. "all" counts the decision frames too (the decision slices, which
     those frames exist for). ``higher_is_better`` orients paired comparisons.
@@ -29,6 +33,7 @@ class Spec:
     masks: tuple[str, ...]
     higher_is_better: bool = False
     population: str = "sampled"
+    weight: str | None = None
 
     def __post_init__(self):
         if self.population not in ("sampled", "all"):
@@ -55,15 +60,26 @@ def spec_mask(columns: dict[str, Tensor], spec: Spec) -> Tensor:
     return mask
 
 
+def spec_denominator(columns: dict[str, Tensor], spec: Spec, mask: Tensor) -> Tensor:
+    """(B,) float64: each frame's share of the spec's denominator, the mask (a mean) or weight x mask."""
+    if spec.weight is None:
+        return mask.double()
+    weight = torch.nan_to_num(columns[spec.weight].double())
+    return torch.where(mask, weight, torch.zeros_like(weight))
+
+
 def summarize(columns: dict[str, Tensor], specs: list[Spec]) -> dict[str, Tensor]:
-    """``{key: mean, key + '/n': count}`` for each spec; a key with no eligible frame is NaN with n = 0."""
+    """``{key: mean (or ratio), key + '/n': count}`` for each spec; a key with no eligible frame (or a zero
+    denominator) is NaN."""
     out: dict[str, Tensor] = {}
     for spec in specs:
         mask = spec_mask(columns, spec)
         n = mask.sum()
         values = columns[spec.value].double()
         total = torch.where(mask, values, torch.zeros_like(values)).sum()
-        out[spec.key] = torch.where(n > 0, total / n.clamp_min(1), torch.full_like(total, float("nan"))).float()
+        den = spec_denominator(columns, spec, mask).sum()
+        nan = torch.full_like(total, float("nan"))
+        out[spec.key] = torch.where(den > 0, total / den.clamp_min(1e-300), nan).float()
         out[f"{spec.key}/n"] = n.long()
     return out
 
