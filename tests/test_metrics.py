@@ -91,6 +91,25 @@ def test_curve_gain_and_lateral_error_are_ratios_of_sums_over_curve_frames():
     assert displacement(-pred, batch)["path/curve_gain@3s"].item() == pytest.approx(-3.0 / 4.5, abs=1e-5)
 
 
+def test_a_ratio_key_keeps_its_weights_through_the_collection_and_the_sequence_sums():
+    from torchmetrics import MetricCollection
+
+    from redlight.metrics.results import collection_results, collection_sequence_sums
+
+    batch = batch_of([_sideways(frame([10.0] * 50, sid="a"), 0.1), _sideways(frame([10.0] * 50, sid="b"), -0.05)])
+    pred = torch.stack([deltas([10.0] * 50)] * 2)
+    pred[0, :, 1], pred[1, :, 1] = 0.05, -0.05
+    collection = MetricCollection({"displacement": DisplacementMetrics()}, prefix="test/")
+    collection.update({"future_delta": pred}, batch)
+    result = collection_results(collection)["test/path/curve_gain@3s"]
+    assert result["value"] == pytest.approx(3.0 / 4.5, abs=1e-5) and result["n"] == 2
+    sums = collection_sequence_sums(collection)
+    j = sums["keys"].index("test/path/curve_gain@3s")
+    # One sequence per frame: numerators 1.5 and 1.5, denominators |expert lateral| 3.0 and 1.5 (not 1 and 1).
+    assert sorted(sums["sums"][:, j].round(5).tolist()) == [1.5, 1.5]
+    assert sorted(sums["counts"][:, j].round(5).tolist()) == [1.5, 3.0]
+
+
 def test_ratio_specs_bootstrap_numerator_and_denominator_together():
     from redlight.metrics.bootstrap import sequence_sums
     from redlight.metrics.functional.summary import Spec, summarize
@@ -103,7 +122,8 @@ def test_ratio_specs_bootstrap_numerator_and_denominator_together():
     sums = sequence_sums(columns, [spec])
     assert sums["sums"][:, 0].tolist() == [1.0, 2.0] and sums["counts"][:, 0].tolist() == [2.0, 2.0]
     low, high = bootstrap_intervals(columns, [spec], BootstrapConfig(resamples=200))["ratio"]
-    assert 0.5 - 1e-9 <= low <= 0.75 <= high <= 1.0 + 1e-9  # each resample is a ratio of the two sequences'
+    # Every resample is a ratio of the two sequences' sums: 1/2 (sequence 0 only), 3/4 or 2/2 (sequence 1 only).
+    assert 0.5 - 1e-9 <= low <= 0.75 <= high <= 1.0 + 1e-9
 
 
 def test_red_overshoot_known_answers():
@@ -219,6 +239,7 @@ def _brute_force(preds: torch.Tensor, batch: dict) -> dict[str, float]:
     """TL ADE@3s and the red-overshoot rate from the README's definitions, frame by frame in plain Python (no
     redlight metric code): an independent reference for the torchmetrics classes."""
     ade, overshoot = [], []
+    curve_turn = curve_expert = curve_n = 0.0  # path/curve_gain@2s: lateral (y) positions at step 20
     for i in range(len(batch["sample_id"])):
         gt, pr = batch["future_delta"][i].double(), preds[i].double()
         mask, rho = batch["future_mask"][i], float(batch["stop_line_rho"][i])
@@ -231,6 +252,11 @@ def _brute_force(preds: torch.Tensor, batch: dict) -> dict[str, float]:
             gx, gy, px, py = gx + float(gt[t, 0]), gy + float(gt[t, 1]), px + float(pr[t, 0]), py + float(pr[t, 1])
             if t < 30:
                 errors.append(math.hypot(px - gx, py - gy))
+            sampled = "decision_frame" not in batch or not bool(batch["decision_frame"][i])
+            if t == 19 and bool(mask[:20].all()) and abs(gy) >= 0.5 and sampled:
+                curve_turn += py * math.copysign(1.0, gy)
+                curve_expert += abs(gy)
+                curve_n += 1
             gt_cross |= (gx - rho) * cos + gy * sin > 0
             pr_cross |= (px - rho) * cos + py * sin > 0
         if tl and bool(mask[:30].all()):
@@ -238,7 +264,8 @@ def _brute_force(preds: torch.Tensor, batch: dict) -> dict[str, float]:
         if int(batch["tl_state"][i]) == 2 and capped and rho > 0 and bool(mask.all()) and not gt_cross:
             overshoot.append(float(pr_cross))
     return {"tl/ade@3s": sum(ade) / len(ade), "rule/red_overshoot": sum(overshoot) / len(overshoot),
-            "n_ade": len(ade), "n_overshoot": len(overshoot)}
+            "n_ade": len(ade), "n_overshoot": len(overshoot),
+            "path/curve_gain@2s": curve_turn / curve_expert if curve_expert else math.nan, "n_curve": curve_n}
 
 
 def test_classes_accumulated_batch_by_batch_match_a_frame_by_frame_reference(tiny_dataset):
@@ -258,6 +285,8 @@ def test_classes_accumulated_batch_by_batch_match_a_frame_by_frame_reference(tin
         assert d["tl/ade@3s"].item() == pytest.approx(reference["tl/ade@3s"], rel=1e-5)
         assert r["rule/red_overshoot/n"].item() == reference["n_overshoot"] > 0
         assert r["rule/red_overshoot"].item() == pytest.approx(reference["rule/red_overshoot"], abs=1e-6)
+        assert d["path/curve_gain@2s/n"].item() == reference["n_curve"] > 0
+        assert d["path/curve_gain@2s"].item() == pytest.approx(reference["path/curve_gain@2s"], rel=1e-5)
     assert_same(displacement_metric.compute(), displacement(torch.cat([p["future_delta"] for p in preds]), whole))
 
 

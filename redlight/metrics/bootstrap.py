@@ -2,8 +2,8 @@
 
 Frames of one sequence are correlated, so the resampling unit is the sequence: each resample draws G
 sequences with replacement out of the G present, and every masked mean is recomputed as
-Σ_g count_g · S_g / Σ_g count_g · C_g, with S_g and C_g the per-sequence sums of value·mask and mask (or
-of weight·mask for a ratio, ``Spec.weight``). All
+Σ_g count_g · S_g / Σ_g count_g · C_g, with S_g and C_g the per-sequence sums of value·mask and of mask
+(of weight·mask for a ratio, ``Spec.weight``). All
 specs share the same resamples (one (R, G) count matrix, one matmul), which also makes paired differences
 between two models scored on the same frames exact.
 """
@@ -45,8 +45,8 @@ def _group_sums(columns: dict[str, Tensor], specs: list[Spec], inverse: Tensor, 
 
 def sequence_sums(columns: dict[str, Tensor], specs: list[Spec]) -> dict[str, Tensor]:
     """Per-sequence sums of every spec: ``groups`` (G,) int64 sequence ids in ascending order, ``sums`` and
-    ``counts`` (G, M) float64 (Σ value·mask and Σ mask, or Σ weight·mask for a ratio spec, over each
-    sequence's frames, M = len(specs)). Every
+    ``counts`` (G, M) float64 over each sequence's frames (Σ value·mask, and Σ mask or for a ratio spec
+    Σ weight·mask; M = len(specs)). Every
     masked mean, its bootstrap and any comparison across runs scored on the same sequences follow from these
     (``report/stats.py`` pairs runs and seeds on them)."""
     groups = columns["groups"].cpu()

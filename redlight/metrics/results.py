@@ -15,7 +15,8 @@ from redlight.metrics.functional.summary import Spec
 
 SEQUENCE_SUMS_FILE = "metrics_sequences.npz"
 """Written beside ``metrics.json`` by ``test``: the per-sequence sums and counts of every test metric
-(``collection_sequence_sums``), which ``report/stats.py`` pairs across conditions and seeds."""
+(``collection_sequence_sums``; the counts are each key's denominator, a sum of weights for a ratio spec),
+which ``report/stats.py`` pairs across conditions and seeds."""
 
 
 def collection_columns(collection: MetricCollection) -> tuple[dict[str, Tensor], list[Spec]]:

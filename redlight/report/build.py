@@ -21,6 +21,7 @@ import yaml
 
 from redlight.atomic import atomic_write_bytes
 from redlight.errors import InputNotFoundError
+from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.coverage import FRACTIONS, GROUPS
 from redlight.metrics.functional.displacement import BUCKETS
 from redlight.report import figures
@@ -190,10 +191,10 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
         disp_rows += [(f"{label} FDE@3s (m)", f"{s}/fde@3s") for label, s in DISPLACEMENT_ROWS]
         md.append(comparison_table("TL / non-TL ADE and FDE @3s", table, PREFIX, disp_rows, refs))
         if any(PREFIX + CURVE_ROWS[0][1] in r.metrics for r in done):
-            md.append(comparison_table("Curve following (frames whose expert moves at least 0.5 m sideways by the "
-                                       "horizon: the plan's lateral position over the expert's; below 1 it "
-                                       "under-steers, what compounds in closed loop)", table, PREFIX, CURVE_ROWS,
-                                       refs))
+            md.append(comparison_table(f"Curve following (frames whose expert moves at least "
+                                       f"{MetricConfig().curve_min_lateral_m:g} m sideways by the horizon: the "
+                                       "plan's lateral position over the expert's; below 1 it under-steers, what "
+                                       "compounds in closed loop)", table, PREFIX, CURVE_ROWS, refs))
         md.append(comparison_table("Rule compliance (TL slice; lower is better)", table, PREFIX, RULE_ROWS,
                                    refs))
         md.append(comparison_table("Aux agreement", table, PREFIX, AUX_ROWS, refs))
@@ -251,7 +252,8 @@ PROBE_ROWS = [("travel green - red @5s (m)", "probe/travel_delta@5s"),
 SENSITIVITY_ROWS = [("route following @3s (1: follows the road)", "probe/route_follow@3s"),
                     ("history continuation @3s (1: continues its own curvature)", "probe/history_continuation@3s")]
 """The plan-sensitivity probe (``metrics/functional/sensitivity.py``): what a lateral plan depends on."""
-CURVE_ROWS = [*((f"curve gain @{h}s (1: turns as far as the road)", f"path/curve_gain@{h}s") for h in (1, 2, 3)),
+CURVE_ROWS = [*((f"curve gain @{h}s (1: turns as far as the road)", f"path/curve_gain@{h}s")
+                for h in MetricConfig().curve_horizons_s),
               ("curve lateral error @2s (over the expert's lateral)", "path/curve_lateral_error@2s")]
 """Curve following (``metrics/functional/displacement.py``): how much of a curve the plan turns."""
 SEED_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),

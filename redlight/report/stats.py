@@ -8,7 +8,8 @@ within-seed difference. Reading conditions as unpaired means ± std over seeds t
 The hierarchical bootstrap follows the two sources of variation a rerun would redraw: each resample draws S
 seeds with replacement out of the S both conditions have, then, within each drawn seed, the test sequences
 with replacement (the same draw for both conditions: they were scored on the same sequences), and averages
-the drawn seeds' differences of the ratio estimates Σ value / Σ mask. This is the stratified, two-level
+the drawn seeds' differences of the ratio estimates Σ value·mask / Σ denominator (the mask, or weight·mask
+for a ``Spec.weight`` ratio). This is the stratified, two-level
 resampling that rliable recommends for few runs, with the sequence (not the frame) as the inner unit because
 frames of one sequence are correlated. Where it departs from rliable: no interquartile mean (the effects are
 differences of ratios, not normalised scores), and the probability of improvement is replaced by the sign
@@ -60,7 +61,8 @@ class StatsConfig:
 @dataclass
 class SequenceSums:
     """One run's test metrics as per-sequence sums: ``groups`` (G,) sequence ids, ``sums``/``counts`` (G, M)
-    for the keys ``keys`` (M,), with each key's direction ``higher_is_better``."""
+    for the keys ``keys`` (M,), with each key's direction ``higher_is_better``. ``counts`` are each key's
+    denominators: frame counts for a mean, sums of the weight for a ``Spec.weight`` ratio."""
 
     groups: np.ndarray
     keys: list[str]

@@ -70,7 +70,9 @@ def scenario_buckets(batch: dict, cfg: MetricConfig) -> dict[str, Tensor]:
 
 
 def displacement_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConfig()) -> dict[str, Tensor]:
-    """Per-sample ADE/FDE at each horizon, validity, slice and bucket membership. All (B,).
+    """Per-sample ADE/FDE at each horizon, validity, slice and bucket membership, and for each curve horizon
+    the curve-frame mask, the plan's signed lateral position, the expert's |lateral position| and their
+    difference (m). All (B,).
 
     Args:
         pred_delta: (B, 50, 2) predicted displacements (m).

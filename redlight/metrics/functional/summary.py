@@ -19,9 +19,9 @@ val/test (``decision_frame``). Every columns function provides it (``sampled_fra
 class Spec:
     """A reported number: mean of column ``value`` over the frames where every mask column is True.
 
-    With ``weight`` (a column name) it is the ratio estimator Σ value / Σ weight over those frames instead
-    (``n`` stays their count): the sequence bootstrap then resamples numerator and denominator together,
-    as it does for a mean (whose weight is 1 per frame).
+    With ``weight`` (a column name, non-negative) it is the ratio estimator Σ value / Σ weight over those
+    frames instead (``n`` stays their count): the sequence bootstrap then resamples numerator and denominator
+    together, as it does for a mean (whose weight is 1 per frame).
 
     ``population`` "sampled" (the default) also requires ``SAMPLED``: the overall metrics keep the evenly
     spread frames as their population. "all" counts the decision frames too (the decision slices, which
