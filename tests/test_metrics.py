@@ -89,6 +89,13 @@ def test_curve_gain_and_lateral_error_are_ratios_of_sums_over_curve_frames():
     assert res["path/curve_lateral_error@3s"].item() == pytest.approx(1.5 / 4.5, abs=1e-5)
     # A plan that turns the wrong way scores a negative gain.
     assert displacement(-pred, batch)["path/curve_gain@3s"].item() == pytest.approx(-3.0 / 4.5, abs=1e-5)
+    # Curve entries: only frames whose history drives straight. Frame b's last history row now curves at
+    # κ = a_y / v² = 1.0 / 100 = 0.01 1/m (above the 0.005 entry threshold), so only frame a is an entry.
+    batch["ego_history"][1, -1, 3] = 1.0
+    res = displacement(pred, batch)
+    assert res["path/curve_gain@3s/n"].item() == 2 and res["path/curve_entry_gain@3s/n"].item() == 1
+    assert res["path/curve_entry_gain@3s"].item() == pytest.approx(1.5 / 3.0, abs=1e-5)
+    assert res["path/curve_entry_lateral_error@3s"].item() == pytest.approx(1.5 / 3.0, abs=1e-5)
 
 
 def test_a_ratio_key_keeps_its_weights_through_the_collection_and_the_sequence_sums():

@@ -254,7 +254,9 @@ SENSITIVITY_ROWS = [("route following @3s (1: follows the road)", "probe/route_f
 """The plan-sensitivity probe (``metrics/functional/sensitivity.py``): what a lateral plan depends on."""
 CURVE_ROWS = [*((f"curve gain @{h}s (1: turns as far as the road)", f"path/curve_gain@{h}s")
                 for h in MetricConfig().curve_horizons_s),
-              ("curve lateral error @2s (over the expert's lateral)", "path/curve_lateral_error@2s")]
+              ("curve lateral error @2s (over the expert's lateral)", "path/curve_lateral_error@2s"),
+              ("curve entries (history straight): gain @2s", "path/curve_entry_gain@2s"),
+              ("curve entries: lateral error @2s", "path/curve_entry_lateral_error@2s")]
 """Curve following (``metrics/functional/displacement.py``): how much of a curve the plan turns."""
 SEED_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),
              ("curve gain @2s", "path/curve_gain@2s"),

@@ -18,6 +18,8 @@ class MetricConfig:
         curve_horizons_s: horizons H (s) of ``path/curve_gain@Hs`` and ``path/curve_lateral_error@Hs``.
         curve_min_lateral_m: a frame is a curve frame at H when the expert's lateral position at H (ego frame)
             is at least this (m): a 20 m radius reaches it after 4.5 m of travel, a 150 m radius after 12 m.
+        curve_entry_max_history_curvature: a curve frame is a curve entry when the history's current |κ| is at
+            most this (1/m): 0.005 is a 200 m radius, straighter than every arc of the synthetic world (20-150 m).
         rule_horizon_s: horizon of the rule-compliance and comfort metrics (frames need it fully valid).
         speed_low: v0 below this (m/s) is stationary.
         speed_medium: ...below this is low speed.
@@ -38,6 +40,7 @@ class MetricConfig:
     bucket_horizon_s: int = 5
     curve_horizons_s: tuple[int, ...] = (1, 2, 3)
     curve_min_lateral_m: float = 0.5
+    curve_entry_max_history_curvature: float = 0.005
     rule_horizon_s: int = 5
     speed_low: float = 1.0
     speed_medium: float = 5.0
