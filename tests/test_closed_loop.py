@@ -250,6 +250,51 @@ def test_running_a_red_light_at_constant_speed():
     assert m["driving_score"][0] == pytest.approx(0.7)  # full route completion x 0.7
 
 
+def test_leaving_the_road_per_km_driven_and_the_share_that_a_stall_wins():
+    # 250 m at 10 m/s, then off the road: one exit over 0.25 km; the same distance completed: none over 0.25 km.
+    s = np.linspace(0.0, 250.0, 251)
+    left = drive_metrics(trace(s, np.full(251, 10.0), [], failure="off_road"))
+    assert left["off_road_per_km"] == (1, pytest.approx(0.25)) and left["failure_rate"] == (1, 1.0)
+    assert drive_metrics(trace(s, np.full(251, 10.0), []))["off_road_per_km"] == (0, pytest.approx(0.25))
+    # An invalid plan ends the drive (failure_rate) but is not leaving the road.
+    assert drive_metrics(trace(s, np.full(251, 10.0), [], failure="invalid_plan"))["off_road_per_km"][0] == 0
+    # A stall: no distance, never off the road; it adds nothing to either side of the per-km ratio.
+    parked = drive_metrics(trace(np.zeros(50), np.zeros(50), []))
+    assert parked["off_road_per_km"] == (0, 0.0) and parked["failure_rate"] == (0, 1.0)
+    rows = [left, parked, parked, parked]
+    summary = summarize_drives(rows)
+    assert summary["failure_rate"]["value"] == pytest.approx(0.25)  # the share is diluted by the stalls
+    assert summary["off_road_per_km"]["value"] == pytest.approx(4.0)  # the rate is not: 1 exit / 0.25 km
+
+
+def test_rows_written_before_off_road_per_km_get_it_from_their_events():
+    from redlight.closed_loop.metrics import row_metrics
+    from redlight.report.closed_loop import summary_of
+
+    cases = scenarios(6)
+    expert = ExpertReplayPolicy()
+
+    def swerve(batch):
+        plan = expert(batch)
+        for row, sid in enumerate(batch["sequence_id"]):
+            if sid.endswith(("000002", "000004")):
+                plan[row, :, 1] += 0.2 * np.arange(1, plan.shape[1] + 1)
+        return torch.from_numpy(plan)
+
+    result = run_closed_loop(swerve, cases)
+    assert sum(r["ended"] == "off_road" for r in result.scenarios) == 2
+    stored = json.loads(json.dumps({"summary": result.summary, "scenarios": result.scenarios,
+                                    "config": result.config}))
+    old = json.loads(json.dumps(stored))
+    del old["summary"]["off_road_per_km"]
+    for row in old["scenarios"]:
+        del row["metrics"]["off_road_per_km"]
+    for new_row, old_row in zip(stored["scenarios"], old["scenarios"]):
+        assert row_metrics(old_row)["off_road_per_km"] == tuple(new_row["metrics"]["off_road_per_km"])
+    assert summary_of(old)["off_road_per_km"] == stored["summary"]["off_road_per_km"]  # the same bootstrap too
+    assert summary_of(stored) == stored["summary"]
+
+
 def test_stopping_distance_error_and_green_launch_delay():
     # Red until t = 3 s, then green. The ego rests 2 m before the line, the expert 3 m; the ego launches
     # and passes 1 m/s 1.2 s after green (its speed ramps 0.5 m/s per step from 0.8 s after green).

@@ -114,3 +114,46 @@ def test_closed_loop_section_table_figure_strip_and_seed_spread(tmp_path):
     assert any(line.startswith("| driving score |") and "±" in line for line in text.splitlines())
     assert (tmp_path / "report" / "closed_loop_violations.png").is_file()
     assert (tmp_path / "report" / "closed_loop_strip_full-seed0.png").is_file()
+
+
+def closed_loop_json(folder, scores, off_road, km=0.5):
+    """A stored closed loop of len(scores) scenarios (ids synth-0-00000i): driving score scores[i], off the road
+    where off_road[i], each having driven ``km`` km; every other metric (0, 1)."""
+    from redlight.closed_loop.metrics import METRIC_NAMES
+
+    rows = []
+    for i, (score, off) in enumerate(zip(scores, off_road)):
+        metrics = {name: [0, 1.0] for name in METRIC_NAMES}
+        metrics["driving_score"] = [score, 1.0]
+        metrics["off_road_per_km"] = [int(off), km]
+        rows.append({"scenario_id": f"synth-0-{i:06d}", "metrics": metrics, "ended": "off_road" if off else "completed",
+                     "failure": "off_road" if off else None, "driven_km": km})
+    (folder / "closed_loop").mkdir()
+    summary = {"driving_score": {"value": float(np.mean(scores)), "low": 0.0, "high": 1.0, "n": len(rows)},
+               "scenarios": {"value": len(rows), "n": len(rows)}}
+    (folder / "closed_loop" / "closed_loop.json").write_text(json.dumps({"summary": summary, "scenarios": rows,
+                                                                         "config": {"replan_s": 0.5}}))
+
+
+def test_closed_loop_verdicts_pair_conditions_on_the_same_scenarios_within_each_seed(tmp_path):
+    for seed in (0, 1, 2):
+        base = [0.2 + 0.2 * seed, 0.5, 0.9, 0.4]  # a seed effect both conditions share
+        fake_run(tmp_path, f"baseline-seed{seed}", [], False)
+        closed_loop_json(tmp_path / f"baseline-seed{seed}", base, [True, False, False, False])
+        fake_run(tmp_path, f"full-seed{seed}", ["dccl", "accl"], True)
+        # Full stores its scenarios in another order: pairing goes by scenario id, not by position.
+        folder = tmp_path / f"full-seed{seed}"
+        closed_loop_json(folder, [b + 0.1 for b in base], [True, True, False, False])
+        stored = json.loads((folder / "closed_loop" / "closed_loop.json").read_text())
+        stored["scenarios"].reverse()
+        (folder / "closed_loop" / "closed_loop.json").write_text(json.dumps(stored))
+    _, _, text = build_report(tmp_path)
+    section = text[text.index("## Closed loop (full closed loop"):]
+    assert section.index("### Paired verdicts") < section.index("### Per run")
+    assert "| full - baseline | +0.100, +0.100, +0.100 | +0.100 [+0.100, +0.100] | 3/3 | better |" in section
+    # Off the road per km: 1 exit / 2 km against 2 / 2 km on every seed; the summaries predate the key, so
+    # the per-run table aggregates it from the scenario rows.
+    verdicts = section[section.index("#### drives that left the road / km driven"):]
+    assert verdicts.splitlines()[4].startswith("| full - baseline | +0.500, +0.500, +0.500 | +0.500 [")
+    row = next(line for line in section.splitlines() if line.startswith("| drives that left the road / km driven |"))
+    assert row.count("0.500 [") == 3 and row.count("1.000 [") == 3

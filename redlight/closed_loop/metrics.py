@@ -41,6 +41,9 @@ ego's front projected on its lane, lights are non-dark intersections):
 - ``lane_deviation_m``: mean |offset from the lane centre| (m); ``lane_deviation_max_m``: per-scenario max.
 - ``jerk_rms``, ``max_decel``, ``max_lateral_accel``: of the driven trajectory (m/s³, m/s², m/s²), per scenario.
 - ``failure_rate``: scenarios ended early by leaving the road or an invalid (non-finite) plan.
+- ``off_road_per_km``: drives that left the road per km driven (the exposure-normalised rate, as the CARLA
+  leaderboard states infractions per km). Read it beside ``failure_rate``: a share of scenarios rewards a
+  policy that stalls, because a car that does not move never leaves the road; per km it does not.
 - ``driving_score``: CARLA-style, route completion x red_light_penalty^violations x collision_penalty^collisions;
   leaving the road or an invalid plan ends the route (its completion stops there), as route deviation does in
   CARLA; a collision does not.
@@ -69,6 +72,7 @@ METRICS: tuple[tuple[str, bool], ...] = (
     ("expert_green_launch_delay_s", False), ("false_stop_rate_at_green", False), ("false_stops", False),
     ("collision_rate", False), ("min_ttc_s", True), ("lane_deviation_m", False), ("lane_deviation_max_m", False),
     ("jerk_rms", False), ("max_decel", False), ("max_lateral_accel", False), ("failure_rate", False),
+    ("off_road_per_km", False),
 )
 """(name, higher is better) of every aggregate, in report order."""
 METRIC_NAMES = tuple(name for name, _ in METRICS)
@@ -283,12 +287,34 @@ def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMet
         "max_decel": (float(max(0.0, -a[:-1].min())) if n > 1 else 0.0, 1.0),
         "max_lateral_accel": (float(np.abs(lateral[:-1]).max()) if n > 1 else 0.0, 1.0),
         "failure_rate": (failed, 1.0),
+        "off_road_per_km": off_road_entry(trace.failure, driven_km),
     }
     out["events"] = {"red_light_violations": violations, "red_approaches": red_approaches,
                      "red_creep_violations": creeps, "red_waits": red_waits,
                      "green_approaches": len(green_approached), "amber_crossings": amber, "false_stops": false_stops,
                      "collision": bool(collided), "collisions": int(trace.collisions), "failure": trace.failure,
                      "progress_m": progress, "expert_progress_m": expert_progress, "driven_km": driven_km}
+    return out
+
+
+def off_road_entry(failure: str | None, driven_km: float) -> tuple[int, float]:
+    """``off_road_per_km``'s (numerator, denominator) of one drive: whether it ended off the road, and the km it
+    drove (``driven_km``, km)."""
+    return int(failure == "off_road"), float(driven_km)
+
+
+DERIVED_FROM_EVENTS = {"off_road_per_km": lambda row: off_road_entry(row["failure"], row["driven_km"])}
+"""Metrics a stored scenario row written before they existed still determines: its ``failure`` and
+``driven_km`` events fix ``off_road_per_km`` exactly."""
+
+
+def row_metrics(row: dict) -> dict[str, tuple[float, float]]:
+    """``{name: (numerator, denominator)}`` of one stored scenario row (``closed_loop.json``'s ``scenarios``),
+    with the metrics of ``DERIVED_FROM_EVENTS`` filled in where a row written before them lacks them."""
+    out = {k: tuple(v) for k, v in row["metrics"].items()}
+    for name, derive in DERIVED_FROM_EVENTS.items():
+        if name not in out:
+            out[name] = derive(row)
     return out
 
 

@@ -2,6 +2,11 @@
 violations-vs-progress figure per condition, and one scenario's strip (the driven path in BEV, the light's
 colour over time with the ego's speed, and camera frames the policy saw).
 
+Each mode opens with paired verdicts: every scenario is driven by every condition and seed (the first N test
+sequences), so a condition's difference from its reference is taken within one seed on the same scenarios and
+resampled hierarchically (seeds, then scenarios) exactly as the open-loop verdicts resample test sequences
+(``stats.py``): a scenario row's (numerator, denominator) per metric is its per-sequence sum.
+
 Reads ``<run>/closed_loop/closed_loop.json`` and ``closed_loop_traces.npz`` (``redlight closed-loop``).
 """
 
@@ -15,9 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from redlight.closed_loop.metrics import METRICS
+from redlight.closed_loop.metrics import METRIC_NAMES, METRICS, row_metrics, summarize_drives
 from redlight.closed_loop.modes import MODE_FOLDERS
+from redlight.metrics.bootstrap import BootstrapConfig
 from redlight.report import figures
+from redlight.report.paired import _by_condition, comparisons, verdict_tables
+from redlight.report.stats import SequenceSums, StatsConfig
 
 ROWS = [("driving score (CARLA-style)", "driving_score"), ("route completion", "route_completion"),
         ("red-light violations / red approach", "red_violation_rate"),
@@ -35,11 +43,21 @@ ROWS = [("driving score (CARLA-style)", "driving_score"), ("route completion", "
         ("lane deviation mean (m)", "lane_deviation_m"), ("lane deviation max (m)", "lane_deviation_max_m"),
         ("jerk RMS (m/s³)", "jerk_rms"), ("max deceleration (m/s²)", "max_decel"),
         ("max lateral acceleration (m/s²)", "max_lateral_accel"),
-        ("ended early (off road or invalid plan)", "failure_rate")]
+        ("ended early (off road or invalid plan)", "failure_rate"),
+        ("drives that left the road / km driven", "off_road_per_km")]
 SEED_ROWS = [("driving score", "driving_score"), ("red violations / red approach", "red_violation_rate"),
              ("creeps / red wait", "red_creep_violations"), ("red waits ending in a launch", "red_wait_launch_share"),
              ("false stops at green", "false_stop_rate_at_green"), ("collisions / scenario", "collision_rate"),
-             ("progress / expert's", "progress_ratio")]
+             ("progress / expert's", "progress_ratio"), ("ended early", "failure_rate"),
+             ("left the road / km", "off_road_per_km")]
+PAIRED_ROWS = [("driving score", "driving_score"), ("drives that left the road / km driven", "off_road_per_km"),
+               ("scenarios ended early (off road or invalid plan)", "failure_rate"),
+               ("red-light violations / red approach", "red_violation_rate"),
+               ("creeps / red wait", "red_creep_violations"),
+               ("red waits that ended in a launch on green", "red_wait_launch_share"),
+               ("progress / expert's", "progress_ratio")]
+"""The closed-loop metrics the paired verdicts resolve: the score, leaving the road per km beside the share of
+scenarios (which a stalled policy wins), the red-light decisions, and progress (what a stall costs)."""
 OPEN_LOOP_ROWS = [("open loop: red-light overshoot", "test/rule/red_overshoot"),
                   ("open loop: green false stop", "test/rule/green_false_stop")]
 assert {k for _, k in ROWS} == {k for k, _ in METRICS}, "every closed-loop metric has a report row"
@@ -81,6 +99,59 @@ MODES = ((MODE_FOLDERS["policy"], "full closed loop: the tracker follows the pol
 def load(run_folder: Path, folder: str = "closed_loop") -> dict | None:
     path = run_folder / folder / "closed_loop.json"
     return json.loads(path.read_text()) if path.is_file() else None
+
+
+def summary_of(result: dict) -> dict:
+    """The stored summary, with the metrics it predates (``DERIVED_FROM_EVENTS``) aggregated from its scenario
+    rows under the run's own bootstrap settings."""
+    summary = dict(result["summary"])
+    absent = [k for k in METRIC_NAMES if k not in summary]
+    if absent and result.get("scenarios"):
+        bootstrap = BootstrapConfig(**result.get("config", {}).get("bootstrap", {}))
+        rows = [row_metrics(r) for r in result["scenarios"]]
+        if all(k in r for r in rows for k in absent):
+            summary.update({k: v for k, v in summarize_drives(rows, bootstrap).items() if k in absent})
+    return summary
+
+
+def scenario_sums(result: dict) -> SequenceSums | None:
+    """A run's closed loop as per-scenario sums (``stats.SequenceSums``: the scenario id is the group, each
+    metric's numerator the sum and its denominator the count), over the metrics every row has; None without
+    scenario rows."""
+    rows = result.get("scenarios") or []
+    if not rows:
+        return None
+    entries = [row_metrics(r) for r in rows]
+    keys = [k for k in METRIC_NAMES if all(k in e for e in entries)]
+    higher = dict(METRICS)
+    return SequenceSums(np.array([str(r["scenario_id"]) for r in rows]), keys,
+                        np.array([[e[k][0] for k in keys] for e in entries], dtype=np.float64),
+                        np.array([[e[k][1] for k in keys] for e in entries], dtype=np.float64),
+                        [higher[k] for k in keys])
+
+
+def paired_closed_loop(runs, results: dict[str, dict], cfg: StatsConfig = StatsConfig()) -> list[str]:  # noqa: B008
+    """The paired verdicts of one closed-loop mode over the runs that drove in it (``results``: run name ->
+    its ``closed_loop.json``): the pairs of the open-loop verdicts (``paired.comparisons``), on
+    ``PAIRED_ROWS``. Empty when no pair drove."""
+    driven = [r for r in runs if results.get(r.name) is not None]
+    pairs = comparisons(driven)
+    if not pairs:
+        return []
+    groups = _by_condition(driven)
+    sums = {name: {seed: scenario_sums(results[r.name]) for seed, r in g.items()} for name, g in groups.items()}
+    every = [s for g in sums.values() for s in g.values() if s is not None]
+    # A metric no drive of this mode has an event of (leaving the road, where the tracker keeps the lane) has
+    # nothing to pair: its rows would be zeros.
+    keys = [(label, key) for label, key in PAIRED_ROWS
+            if any((c := s.column(key)) is not None and np.any(c[0] != 0) for s in every)]
+    tables, _ = verdict_tables(pairs, groups, sums, keys, "", cfg, level="####")
+    if not tables:
+        return []
+    return ["### Paired verdicts", "",
+            "Each Δ is condition - reference within one seed on the same scenarios; the 95% CI is a hierarchical "
+            "bootstrap (seeds, then scenarios within each seed); k/n counts the seeds on which the condition is "
+            "better; fewer than three seeds give no verdict.", "", *tables]
 
 
 def _condition(name: str) -> str:
@@ -192,14 +263,15 @@ def closed_loop_section(runs, out: Path) -> list[str]:
         results = {k: v for k, v in results.items() if v}
         if not results:
             continue
-        summaries = {k: v["summary"] for k, v in results.items()}
+        summaries = {k: summary_of(v) for k, v in results.items()}
         first = next(iter(results.values()))
         md += [f"## Closed loop ({meaning})", "",
                f"Each run drove {first['summary'].get('scenarios', {}).get('value', '?')} test scenarios (world "
                "sequences) from their logged start, replanning every "
                f"{first.get('config', {}).get('replan_s', 0.5)} s; values are `value [95% CI] (n)` with a "
-               "scenario-level bootstrap. The open-loop rule rates of the same checkpoints are underneath.", "",
-               closed_loop_table(summaries, {r.name: r.metrics for r in runs}), ""]
+               "scenario-level bootstrap. The open-loop rule rates of the same checkpoints are underneath.", ""]
+        md += paired_closed_loop(runs, results)
+        md += ["### Per run", "", closed_loop_table(summaries, {r.name: r.metrics for r in runs}), ""]
         md += _across_seeds(summaries)
         figure = f"{folder}_violations.png"
         violations_progress_figure(summaries, out / figure)

@@ -106,14 +106,28 @@ def paired_section(runs, out: Path, cfg: StatsConfig = StatsConfig()) -> list[st
                   f"{', '.join(lacking)}; their pairs are left out.")
     if missing_lines or lacking:
         md.append("")
-    head, md = md, []
-    panels = []
-    for label, key in PAIRED_KEYS:
+    head = md
+    md, panels = verdict_tables(pairs, groups, sums, PAIRED_KEYS, PREFIX, cfg)
+    if panels:  # the figure first, then the tables it was drawn from
+        figures.paired_figure(panels, out / "paired.png")
+        head += [PAIRED_FIGURE, ""]
+    return head + md
+
+
+def verdict_tables(pairs: list[tuple[str, str]], groups: dict, sums: dict[str, dict[int, SequenceSums | None]],
+                   keys: list[tuple[str, str]], prefix: str = PREFIX, cfg: StatsConfig = StatsConfig(),  # noqa: B008
+                   level: str = "###") -> tuple[list[str], list[tuple[str, list]]]:
+    """One verdict table per metric of ``keys`` ((label, key) pairs; ``prefix`` + key is the column of
+    ``sums``, condition -> seed -> per-unit sums) over the (reference, condition) ``pairs``, with the power
+    line where the paper states the effect; and the paired figure's panels. Metrics no pair reports are
+    left out."""
+    md, panels = [], []
+    for label, key in keys:
         rows, panel, power = [], [], None
         for ref, name in pairs:
             a = {s: v for s, v in sums[ref].items() if v is not None}
             b = {s: v for s, v in sums[name].items() if v is not None}
-            result = paired_comparison(a, b, PREFIX + key, cfg)
+            result = paired_comparison(a, b, prefix + key, cfg)
             if result is None:
                 continue
             title = f"{name} - {ref}"
@@ -125,15 +139,13 @@ def paired_section(runs, out: Path, cfg: StatsConfig = StatsConfig()) -> list[st
                 power = _power_line(label, key, result, cfg)  # the paper's effect is Full vs Baseline
         if not rows:
             continue
-        md += [f"### {label}", "", "| comparison | Δ per seed | mean Δ [95% CI] | k/n better | verdict | MDD (80%) |",
+        md += [f"{level} {label}", "",
+               "| comparison | Δ per seed | mean Δ [95% CI] | k/n better | verdict | MDD (80%) |",
                "|---|---|---|---|---|---|", *rows, ""]
         if power:
             md += [power, ""]
         panels.append((label, panel))
-    if panels:  # the figure first, then the tables it was drawn from
-        figures.paired_figure(panels, out / "paired.png")
-        head += [PAIRED_FIGURE, ""]
-    return head + md
+    return md, panels
 
 
 PAIRED_FIGURE = "![paired differences](paired.png)"
