@@ -7,7 +7,8 @@
 - an evaluation rollout of 256 frames in one batch vs in 8 batches of 32 (``eval_batch_size``), and whether
   the plans are bit-identical;
 - the same 256-frame rollout with each distinct camera frame through the tower once vs every frame
-  (``model.vla.vision.reuse_frames``), the share of repeated frames, and the plans' largest difference.
+  (``model.vla.vision.reuse_frames``), the share of repeated frames, and the plans' largest difference;
+- the step levers the main job rejected: bf16 autocast, and the vision tower under ``torch.compile``.
 """
 
 from __future__ import annotations
@@ -34,9 +35,11 @@ def _batches(n: int, batch_size: int = 32):
     return out
 
 
-def _step_fn(full: bool, batches, decoder: tuple[str, str] | None = None, targets: str | None = None):
+def _step_fn(full: bool, batches, decoder: tuple[str, str] | None = None, targets: str | None = None,
+             compile_vision: bool = False):
     """One training step (forward, backward, clip, AdamW) of the tiny Full or Baseline model, cycling through
-    ``batches``; ``decoder`` overrides (training mode, output), ``targets`` the kinematic targets."""
+    ``batches``; ``decoder`` overrides (training mode, output), ``targets`` the kinematic targets;
+    ``compile_vision`` runs the vision tower under ``torch.compile``."""
     from redlight.losses import LossConfig, total_loss
     from redlight.model.vla import VLA
     from redlight.reweighting import ReweightingConfig
@@ -48,6 +51,8 @@ def _step_fn(full: bool, batches, decoder: tuple[str, str] | None = None, target
     if targets is not None:
         cfg.decoder.kinematic_targets = targets
     model = VLA(cfg)
+    if compile_vision:
+        model.vision = torch.compile(model.vision)
     cfg = LossConfig(reweighting=ReweightingConfig(weighters=["dccl", "accl"] if full else []))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     state = {"i": 0}
@@ -149,10 +154,32 @@ def _frame_reuse_ratio(batches, rounds: int = 5) -> tuple[float, float, float]:
     return t_reuse / t_every, repeated, float(gap)
 
 
+def _precision_and_compile_levers(batches, pairs: int = 10) -> dict:
+    """The main job's rejected step levers, each against the fp32 eager step on the same batches: bf16 autocast
+    over the whole step (this CPU has AMX-BF16), and the vision tower (two thirds of the step) under
+    ``torch.compile`` (inductor), with its compile time."""
+    eager, bf16_inner = _step_fn(False, batches), _step_fn(False, batches)
+
+    def bf16():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            bf16_inner()
+
+    t_eager, t_bf16 = alternating_medians(eager, bf16, pairs)
+    compiled = _step_fn(False, batches, compile_vision=True)
+    t = time.perf_counter()
+    compiled()
+    compile_s = time.perf_counter() - t
+    t_eager2, t_compiled = alternating_medians(eager, compiled, pairs)
+    return {"step_bf16_autocast_over_fp32": round(t_bf16 / t_eager, 3),
+            "step_compiled_tower_over_eager": round(t_compiled / t_eager2, 3),
+            "tower_compile_s": round(compile_s, 1)}
+
+
 def main(steps: int = 40, rounds: int = 5) -> dict:
     batches = _batches(8)
     eval_ratio, eval_identical = _eval_batch_ratio(batches)
     reuse_ratio, repeated_share, reuse_gap = _frame_reuse_ratio(batches)
+    levers = _precision_and_compile_levers(batches)
     full, base = _step_fn(True, batches), _step_fn(False, batches)
     # Interleave the two, several rounds, and keep each one's best median: machine noise (about 10% here)
     # hits both alike and drops out of the ratio.
@@ -183,6 +210,7 @@ def main(steps: int = 40, rounds: int = 5) -> dict:
         "eval_rollout_batch256_over_8x32": round(eval_ratio, 3), "eval_rollout_batches_bit_identical": eval_identical,
         "eval_rollout_reuse_frames_over_every_frame": round(reuse_ratio, 3),
         "bench_batch_repeated_frame_share": round(repeated_share, 3), "eval_reuse_frames_max_plan_gap_m": reuse_gap,
+        **levers,
     })
 
 

@@ -155,7 +155,8 @@ def test_the_shared_womd_scenes_convert_exactly_as_on_main_but_for_the_history_a
     digest, n = hashlib.sha256(), 0
     for path in sorted(REAL.glob("*.pkl")):
         for sample in convert_scenario(load_scenario(path), path.name):
-            for key in sorted(set(sample) - {"decision_frame", "recovery_frame"}):
+            assert not sample["tl_amber"] or int(sample["tl_state"]) == 2  # the new field: amber is red
+            for key in sorted(set(sample) - {"decision_frame", "recovery_frame", "tl_amber"}):
                 value = sample[key] if key != "ego_history" else np.asarray(sample[key])[:, :2]
                 digest.update(key.encode())
                 digest.update(value.encode() if isinstance(value, str) else np.asarray(value).tobytes())

@@ -475,3 +475,24 @@ def test_decision_slices_and_the_state_breakdown_on_hand_built_frames():
     assert res["rule/decision/green_false_stop"].item() == 1.0  # the plan never launches
     stay = rule_compliance(torch.zeros_like(pred), batch)
     assert stay["rule/red_wait_creep"].item() == 0.0 and stay["rule/decision/red_overshoot"].item() == 0.0
+
+
+def test_the_red_decision_frames_split_by_the_lights_phase():
+    stop_at_15 = [10.0] * 10 + [5.0] * 10 + [0.0] * 30  # the expert stops short of a line 20 m ahead
+    frames = [frame(stop_at_15, tl_state=2, rho=20.0, present=True, sid=sid) for sid in ("amber", "red", "red2")]
+    green = frame([10.0] * 50, tl_state=1, sid="green")
+    batch = batch_of([*frames, green])
+    pred = torch.stack([deltas([10.0] * 50), deltas([10.0] * 50), deltas(stop_at_15), deltas([10.0] * 50)])
+    # Without tl_amber the phase is unknown: both slices are empty, the decision slice is unchanged.
+    res = rule_compliance(pred, batch)
+    assert res["rule/decision/amber/red_overshoot/n"].item() == 0
+    assert res["rule/decision/red/red_overshoot/n"].item() == 0
+    assert res["rule/decision/red_overshoot"].item() == pytest.approx(2 / 3)
+    batch["tl_amber"] = torch.tensor([True, False, False, False])
+    cols = rule_columns(pred, batch)
+    assert cols["phase_amber"].tolist() == [True, False, False, False]
+    assert cols["phase_red"].tolist() == [False, True, True, False]  # green is neither
+    res = rule_compliance(pred, batch)
+    assert res["rule/decision/amber/red_overshoot"].item() == 1.0 and res["rule/decision/amber/red_overshoot/n"] == 1
+    assert res["rule/decision/red/red_overshoot"].item() == 0.5 and res["rule/decision/red/red_overshoot/n"] == 2
+    assert res["rule/decision/red_overshoot"].item() == pytest.approx(2 / 3)  # the union of the two

@@ -62,3 +62,12 @@ def test_make_sample_casts_to_the_contract_and_derives_v0():
     validate_sample(s)
     with pytest.raises(KeyError, match="speed"):
         make_sample("a", "seq", ego_history=hist, speed=1.0)
+
+
+def test_amber_without_a_red_light_is_refused(sample):
+    assert "tl_amber" in sample  # every synthetic sample states the phase (world v5)
+    for tl in (0, 1):
+        with pytest.raises(SampleError, match="amber is a red state") as err:
+            validate_sample(broken(sample, tl_state=np.int64(tl), tl_amber=np.bool_(True)))
+        assert sample["sample_id"] in str(err.value) and "'tl_amber'" in str(err.value)
+    assert validate_sample(broken(sample, tl_state=np.int64(2), tl_amber=np.bool_(True)))

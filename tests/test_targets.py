@@ -81,3 +81,23 @@ def test_traffic_light_resolution():
     assert resolve_traffic_light(lights[:2]) == (TL_NONE, True, True)
     assert resolve_traffic_light(lights[:1]) == (TL_NONE, True, False)
     assert resolve_traffic_light([]) == (TL_NONE, False, False)
+
+
+def test_tl_amber_is_the_reported_lights_phase():
+    from redlight.data.targets import LightObservation, perception_targets, resolved_amber
+
+    amber_near = LightObservation(TL_RED, True, distance=20.0, amber=True)
+    red_far = LightObservation(TL_RED, True, distance=60.0)
+    assert resolved_amber([red_far, amber_near]) and perception_targets([red_far, amber_near], [])["tl_amber"]
+    # The nearest resolved ego-relevant light decides: a nearer red, or an amber that is not ego-relevant.
+    assert not resolved_amber([LightObservation(TL_RED, True, distance=10.0), amber_near])
+    assert not resolved_amber([LightObservation(TL_RED, False, distance=5.0, amber=True), red_far])
+    assert not resolved_amber([])
+
+
+def test_every_amber_state_of_the_adapters_is_a_red_state():
+    from redlight.data.py123d_logs import STATUS_TABLE
+    from redlight.data.scenarionet import AMBER_STATES, TL_STATE_TABLE
+
+    assert {TL_STATE_TABLE[name][0] for name in AMBER_STATES} == {TL_RED}
+    assert STATUS_TABLE["YELLOW"] == TL_RED

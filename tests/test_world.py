@@ -17,6 +17,7 @@ from redlight.data.synthetic.world import (
     cut_frames,
     simulate_sequence,
 )
+from redlight.kinematics import DT
 
 
 def _sample_digest(seed: int, index: int) -> str:
@@ -276,3 +277,19 @@ def test_only_validation_and_test_get_counterfactual_frames_and_stats_report_the
     batch = collate([val.sample(i) for i in range(len(val))])
     assert torch.equal(batch["has_swapped"], batch["tl_state"] != TL_NONE)
     assert torch.equal(batch["images_swapped"][~batch["has_swapped"]], batch["images"][~batch["has_swapped"]])
+
+
+def test_tl_amber_says_which_red_frames_are_amber():
+    from redlight.data.synthetic.world import ego_light_index
+
+    cfg = WorldConfig(render_images=False)
+    amber = red = 0
+    for index in range(40):
+        seq = simulate_sequence(0, index, cfg)
+        for t0, x in cut_frames(seq, np.random.default_rng([0, index, 1]), "s", cfg):
+            light = ego_light_index(seq, t0, cfg)
+            phase = None if light is None else seq.intersections[light].phase(t0 * DT)
+            assert bool(x["tl_amber"]) == (int(x["tl_state"]) == TL_RED and phase == PHASE_AMBER), x["sample_id"]
+            amber += int(bool(x["tl_amber"]))
+            red += int(int(x["tl_state"]) == TL_RED and not x["tl_amber"])
+    assert amber > 0 and red > amber  # both phases occur; red lasts longer than amber

@@ -346,7 +346,8 @@ def _observations(content: LogContent, frame, time_us: int, result: LogResult) -
             result.unknown_statuses[status] += 1
             if not relevant:  # an unresolved light off the route says nothing
                 continue
-        out.append(LightObservation(STATUS_TABLE.get(status, TL_NONE), relevant, distance=distance))
+        out.append(LightObservation(STATUS_TABLE.get(status, TL_NONE), relevant, distance=distance,
+                                    amber=status == "YELLOW"))
     return out
 
 

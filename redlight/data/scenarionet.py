@@ -127,6 +127,11 @@ def is_known_state(name: str) -> bool:
     return name in TL_STATE_TABLE
 
 
+AMBER_STATES = frozenset({"TRAFFIC_LIGHT_YELLOW", "TRAFFIC_LIGHT_ARROW_YELLOW", "LANE_STATE_ARROW_CAUTION",
+                          "LANE_STATE_CAUTION"})
+"""The states that map to red because they are amber (``tl_amber``); flashing amber maps to no light."""
+
+
 def map_light_state(value, ego_turns: bool) -> int:
     state, arrow = TL_STATE_TABLE.get(decode_state(value), (TL_NONE, False))
     return TL_NONE if arrow and not ego_turns else state
@@ -218,7 +223,8 @@ def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int 
             relevant = lane_id in controlled
             if distance <= LIGHT_RANGE_M and (decode_state(state_value) not in UNKNOWN_STATES or relevant):
                 observations.append(LightObservation(map_light_state(state_value, ego_turns), relevant,
-                                                     distance=float(stop_ego[0])))
+                                                     distance=float(stop_ego[0]),
+                                                     amber=decode_state(state_value) in AMBER_STATES))
             if lane_id in lanes.polylines:
                 lane_heading = lanes.heading_at(lane_id, stop_xy) - h0
                 along = np.array([-math.sin(lane_heading), math.cos(lane_heading)])

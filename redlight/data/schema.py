@@ -58,6 +58,10 @@ FIELDS: tuple[Field, ...] = (
     Field("route", (ROUTE_POINTS, 2), np.dtype(np.float32), "m", "SD-map route polyline ahead"),
     Field("goal", (2,), np.dtype(np.float32), "m", "goal point"),
     Field("tl_state", (), np.dtype(np.int64), "-", "ego-relevant resolved light: 0 none, 1 green, 2 red"),
+    Field("tl_amber", (), np.dtype(np.bool_), "-",
+          "the light tl_state reports as red is amber (YELLOW, CAUTION): the stop-if-comfortable phase, which "
+          "tl_state folds into red; absent in datasets made before it (synthetic world v4 and older, earlier "
+          "conversions): the phase slices are then empty", optional=True),
     Field("tl_any_raw", (), np.dtype(np.bool_), "-", "perception saw any traffic light (raw)"),
     Field("tl_ego_relevant_raw", (), np.dtype(np.bool_), "-", "perception saw an ego-relevant light (raw)"),
     Field("stop_line_present", (), np.dtype(np.bool_), "-",
@@ -129,6 +133,8 @@ def validate_sample(sample: dict) -> dict:
     tl = int(sample["tl_state"])
     if tl not in (TL_NONE, TL_GREEN, TL_RED):
         _fail(sid, "tl_state", f"value {tl} out of range {{0 none, 1 green, 2 red}}")
+    if "tl_amber" in sample and bool(sample["tl_amber"]) and tl != TL_RED:
+        _fail(sid, "tl_amber", f"True with tl_state {tl}: amber is a red state (tl_state 2)")
     norm = float(np.linalg.norm(sample["stop_line_sincos"]))
     if abs(norm - 1.0) > 1e-3:
         _fail(sid, "stop_line_sincos", f"norm {norm:.4f}, expected a unit vector")

@@ -36,11 +36,14 @@ class TargetConfig:
 
 @dataclass(frozen=True)
 class LightObservation:
-    """One perceived traffic light. ``state`` is TL_NONE when perception could not resolve its colour."""
+    """One perceived traffic light. ``state`` is TL_NONE when perception could not resolve its colour;
+    ``amber``: a light whose red ``state`` is amber (YELLOW, CAUTION), which the contract's ``tl_state`` folds
+    into red."""
 
     state: int
     ego_relevant: bool
     distance: float = 0.0
+    amber: bool = False
 
 
 @dataclass(frozen=True)
@@ -56,11 +59,21 @@ def resolve_traffic_light(lights: Sequence[LightObservation]) -> tuple[int, bool
 
     ``tl_state`` is the state of the nearest ego-relevant light whose colour is resolved, else TL_NONE.
     """
-    any_raw = len(lights) > 0
-    relevant = [light for light in lights if light.ego_relevant]
-    resolved = sorted((light for light in relevant if light.state in (TL_GREEN, TL_RED)), key=lambda x: x.distance)
-    state = resolved[0].state if resolved else TL_NONE
-    return state, any_raw, bool(relevant)
+    nearest = _nearest_resolved(lights)
+    state = nearest.state if nearest is not None else TL_NONE
+    return state, len(lights) > 0, any(light.ego_relevant for light in lights)
+
+
+def _nearest_resolved(lights: Sequence[LightObservation]) -> LightObservation | None:
+    """The nearest ego-relevant light whose colour is resolved (the one ``tl_state`` reports), or None."""
+    resolved = [light for light in lights if light.ego_relevant and light.state in (TL_GREEN, TL_RED)]
+    return min(resolved, key=lambda x: x.distance) if resolved else None
+
+
+def resolved_amber(lights: Sequence[LightObservation]) -> bool:
+    """``tl_amber``: the light ``tl_state`` reports is red because it is amber."""
+    nearest = _nearest_resolved(lights)
+    return nearest is not None and nearest.state == TL_RED and nearest.amber
 
 
 def _line_geometry(points: np.ndarray) -> tuple[float, float, float] | None:
@@ -175,5 +188,6 @@ def perception_targets(lights: Sequence[LightObservation], lines: Sequence[RoadL
     """All target fields of the contract from perception: the resolved light, the raw flags and the stop line."""
     tl_state, tl_any, tl_relevant = resolve_traffic_light(lights)
     present, rho, sincos = stop_line_fields(lines, config)
-    return {"tl_state": tl_state, "tl_any_raw": tl_any, "tl_ego_relevant_raw": tl_relevant,
-            "stop_line_present": present, "stop_line_rho": rho, "stop_line_sincos": sincos}
+    return {"tl_state": tl_state, "tl_amber": resolved_amber(lights), "tl_any_raw": tl_any,
+            "tl_ego_relevant_raw": tl_relevant, "stop_line_present": present, "stop_line_rho": rho,
+            "stop_line_sincos": sincos}

@@ -21,11 +21,13 @@ PAIRED_KEYS = [("red-light overshoot", "rule/red_overshoot"), ("TL ADE@3s (m)", 
                ("non-TL ADE@3s (m)", "nontl/ade@3s"), ("green false stop", "rule/green_false_stop"),
                ("probe: travel green - red @5s (m)", "probe/travel_delta@5s"),
                ("decision frames: red overshoot", "rule/decision/red_overshoot"),
+               ("decision frames at red (not amber): red overshoot", "rule/decision/red/red_overshoot"),
                ("red-wait creep", "rule/red_wait_creep"),
                ("curve lateral error @2s (over the expert's)", "path/curve_lateral_error@2s"),
                ("curve entries: lateral error @2s", "path/curve_entry_lateral_error@2s")]
-"""The headline metrics the paired section resolves: the statistics issue's five, then the two decision-slice
-metrics, where only the light tells a policy what to do, then curve following (what predicts leaving the road in
+"""The headline metrics the paired section resolves: the statistics issue's five, then the decision-slice
+metrics, where only the light tells a policy what to do (the red decision frames also at red alone: at amber
+every condition goes, the ceiling included), then curve following (what predicts leaving the road in
 closed loop; its gain's direction is not one-sided, so the error is paired), overall and on curve entries, where
 continuing the vehicle's own curvature scores nothing."""
 

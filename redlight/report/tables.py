@@ -14,6 +14,8 @@ RULE_ROWS = [("red-light overshoot rate", "rule/red_overshoot"),
              ("green-light false-stop rate", "rule/green_false_stop"),
              ("stop-line velocity error (m/s)", "rule/stopline_vel_err"),
              ("decision frames: red-light overshoot", "rule/decision/red_overshoot"),
+             ("  of them at amber (stop when comfortable)", "rule/decision/amber/red_overshoot"),
+             ("  of them at red (always stop)", "rule/decision/red/red_overshoot"),
              ("at rest: green launch missed", "rule/decision/green_false_stop"),
              ("red-wait creep (5 s travel > 0.5 m)", "rule/red_wait_creep")]
 AUX_ROWS = [("TL presence acc", "aux/tl_presence_acc"), ("TL colour acc", "aux/tl_color_acc"),

@@ -438,8 +438,9 @@ def integrate_controller(controller: LongitudinalController, s: float, v: float,
     return s_arr, v_arr, a_arr
 
 
-WORLD_VERSION = 4
-"""Bumped whenever the world's logic changes, so cached datasets keyed by config hash are regenerated."""
+WORLD_VERSION = 5
+"""Bumped whenever the world's logic changes, so cached datasets keyed by config hash are regenerated.
+Version 5 adds ``tl_amber`` to every sample (version 4's samples otherwise, byte for byte)."""
 
 
 def _driver(rng: np.random.Generator, sporty_fraction: float, reaction_range: tuple[float, float],
@@ -600,7 +601,9 @@ def perceive_at(seq: Sequence, s_ego: float, origin: np.ndarray, heading: float,
             state = inter.state(time_s)
             if state != TL_NONE and rng is not None and rng.random() < config.color_flip_prob:
                 state = TL_RED if state == TL_GREEN else TL_GREEN
-            lights.append(LightObservation(state=state, ego_relevant=True, distance=to_line))
+            # A colour flipped to red comes from green, never from amber: it is not amber.
+            amber = state == TL_RED and inter.phase(time_s) == PHASE_AMBER
+            lights.append(LightObservation(state=state, ego_relevant=True, distance=to_line, amber=amber))
             if inter.cross_light:
                 lights.append(LightObservation(state=inter.cross_state(time_s), ego_relevant=False, distance=to_line))
         if -10.0 <= to_line <= config.line_range_m:

@@ -12,6 +12,8 @@ from redlight.kinematics import DT, history_backward_accelerations, positions, s
 from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.summary import SAMPLED, Spec, horizon_valid, sampled_frames, summarize
 
+LIGHT_PHASES = ("amber", "red")
+"""A red ``tl_state``'s two phases (``tl_amber``), the slices of the red decision frames."""
 EGO_STATES = ("at_rest", "braking", "decision")
 """The ego's state at t0, from its inputs only: at rest (v0 below ``stop_speed``), moving and already braking
 in its history, or moving without braking (a decision frame: only the light can tell what comes next)."""
@@ -27,6 +29,11 @@ RULE_SPECS = [
     Spec("rule/red_wait_creep", "red_wait_creep", ("red_wait_eligible",), population="all"),
     Spec("rule/decision/keep_speed_crosses", "keep_speed_crosses", ("red_overshoot_eligible", "state_decision"),
          population="all"),
+    # The red decision frames split by the phase the light shows: amber, where the expert stops only when it
+    # can do so comfortably, and red, where it always stops. Empty for data without ``tl_amber``.
+    *[Spec(f"rule/decision/{phase}/red_overshoot", "red_overshoot",
+           ("red_overshoot_eligible", "state_decision", f"phase_{phase}"), population="all")
+      for phase in LIGHT_PHASES],
     # The breakdown by state behind them (the report's explanations).
     *[Spec(f"rule/state/{state}/red_overshoot", "red_overshoot", ("red_overshoot_eligible", f"state_{state}"))
       for state in EGO_STATES],
@@ -52,6 +59,8 @@ def rule_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConf
       history's velocities), else ``decision``.
     - Green launch (decision green false stop): eligible if green, at rest at t0 and the ground truth reaches
       ``stop_speed`` within the horizon; event if the prediction never does.
+    - The light's phase (``phase_amber``, ``phase_red``): a red ``tl_state`` that ``tl_amber`` says is amber,
+      or is not; both False where the batch has no ``tl_amber``.
     - Red-wait creep: eligible if red, at rest at t0 and the ground truth holds: it stays below
       ``stop_speed`` for the whole horizon and travels at most ``creep_travel_m`` (below ``stop_speed`` alone
       the expert still rolls up to its line on 21% of world v4's test frames: it would "creep" itself); event
@@ -87,7 +96,12 @@ def rule_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConf
     ahead = batch["v0"].float()[:, None] * DT * torch.arange(1, steps + 1, device=rho.device, dtype=rho.dtype)
     keep_speed = torch.stack([ahead, torch.zeros_like(ahead)], dim=-1)
     keep_speed_crosses = (signed_distance_past_line(keep_speed, rho, sincos) > 0).any(dim=1)
+    amber = batch["tl_amber"].bool() if "tl_amber" in batch else None
+    known = torch.ones_like(red) if amber is not None else torch.zeros_like(red)
+    amber = amber if amber is not None else torch.zeros_like(red)
     return {
+        "phase_amber": known & red & amber,
+        "phase_red": known & red & ~amber,
         "state_at_rest": at_rest,
         "state_braking": braking,
         "state_decision": ~at_rest & ~braking,
