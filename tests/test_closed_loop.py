@@ -125,6 +125,9 @@ def test_the_first_observation_is_the_open_loop_sample():
             for key in ("ego_history", "route", "goal", "images", "v0"):
                 np.testing.assert_allclose(batch[key][0].double().numpy(), np.asarray(sample[key], dtype=float),
                                            atol=1e-5, err_msg=f"{key} at t0={t0}")
+            # Perception at the logged pose, noise-free here: the phase agrees wherever the colour does.
+            if int(batch["tl_state"][0]) == int(sample["tl_state"]):
+                assert bool(batch["tl_amber"][0]) == bool(sample["tl_amber"]), t0
 
 
 def test_expert_replay_scores_about_zero_infractions():

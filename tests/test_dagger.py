@@ -22,6 +22,8 @@ def test_replaying_the_log_the_labels_are_the_logged_future():
     labeller = ExpertLabeller("r1")
     run_closed_loop(ExpertReplayPolicy(), cases, ClosedLoopConfig(lateral="lane"), keep_frames=0, recorder=labeller)
     assert labeller.frames > 30
+    # Every recorded frame keeps perception's phase, and amber only on a red light.
+    assert all("tl_amber" in s and (not s["tl_amber"] or int(s["tl_state"]) == 2) for s in labeller.samples)
     by_id = {sc.scenario_id: sc for sc in cases}
     for sample in labeller.samples[::7]:
         seq = by_id[sample["sequence_id"]].seq

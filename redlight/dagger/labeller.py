@@ -17,8 +17,8 @@ from redlight.data.schema import make_sample
 from redlight.data.synthetic.expert import expert_plan, logged_controller
 from redlight.data.synthetic.world import LongitudinalController
 
-INPUT_FIELDS = ("ego_history", "route", "goal", "images", "tl_state", "tl_any_raw", "tl_ego_relevant_raw",
-                "stop_line_present", "stop_line_rho", "stop_line_sincos")
+INPUT_FIELDS = ("ego_history", "route", "goal", "images", "tl_state", "tl_amber", "tl_any_raw",
+                "tl_ego_relevant_raw", "stop_line_present", "stop_line_rho", "stop_line_sincos")
 """What a recorded frame keeps of the observation batch: the model inputs and perception at the driven pose
 (the rule heads' targets, and the oracle's inputs)."""
 
