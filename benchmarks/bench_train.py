@@ -179,7 +179,6 @@ def main(steps: int = 40, rounds: int = 5) -> dict:
     batches = _batches(8)
     eval_ratio, eval_identical = _eval_batch_ratio(batches)
     reuse_ratio, repeated_share, reuse_gap = _frame_reuse_ratio(batches)
-    levers = _precision_and_compile_levers(batches)
     full, base = _step_fn(True, batches), _step_fn(False, batches)
     # Interleave the two, several rounds, and keep each one's best median: machine noise (about 10% here)
     # hits both alike and drops out of the ratio.
@@ -198,6 +197,8 @@ def main(steps: int = 40, rounds: int = 5) -> dict:
             n += len(b["sample_id"])
     loader_rate = n / (time.perf_counter() - t)
     train_rate = 32 / t_full
+    rss = _peak_rss_of_fit()
+    levers = _precision_and_compile_levers(batches)  # last: inductor's workers must not touch the timings above
     return write_result("train", {
         "batch_size": 32,
         "full_step_ms": round(1e3 * t_full, 1), "baseline_step_ms": round(1e3 * t_base, 1),
@@ -206,7 +207,7 @@ def main(steps: int = 40, rounds: int = 5) -> dict:
         "lightning_over_plain": round(lightning / plain, 3),
         "loader_samples_per_s": round(loader_rate, 1), "train_samples_per_s": round(train_rate, 1),
         "loader_over_training": round(loader_rate / train_rate, 2),
-        "peak_rss_mib_tiny_fit": round(_peak_rss_of_fit(), 1),
+        "peak_rss_mib_tiny_fit": round(rss, 1),
         "eval_rollout_batch256_over_8x32": round(eval_ratio, 3), "eval_rollout_batches_bit_identical": eval_identical,
         "eval_rollout_reuse_frames_over_every_frame": round(reuse_ratio, 3),
         "bench_batch_repeated_frame_share": round(repeated_share, 3), "eval_reuse_frames_max_plan_gap_m": reuse_gap,

@@ -113,3 +113,15 @@ def test_writer_rejects_invalid_samples_naming_them(tmp_path):
     samples[2]["tl_state"] = np.int64(7)
     with pytest.raises(ValueError, match=samples[2]["sample_id"]):
         write(tmp_path, samples)
+
+
+def test_a_field_some_shards_lack_and_without_a_default_is_absent_for_the_split(tmp_path):
+    samples = small_samples(images=False)
+    for s in samples[:8]:  # the first shard written before tl_amber existed
+        s.pop("tl_amber")
+        s.pop("recovery_frame")
+    write(tmp_path, samples)
+    data = SplitData(tmp_path, "train")
+    # Unknown on some frames is unknown for the split (never read as False); a field with a default gets it.
+    assert "tl_amber" not in data.columns and "tl_amber" not in data.sample(9)
+    assert data.columns["recovery_frame"].dtype == np.bool_ and not data.columns["recovery_frame"].any()

@@ -65,8 +65,8 @@ def build_batch(drives: list[Drive], t: int, with_images: bool, noise_seed: int 
         if with_images:
             images.append(np.stack([drive.frame(t - IMAGE_STRIDE * k) for k in range(IMAGE_FRAMES - 1, -1, -1)]))
     dtypes = {"ego_history": np.float32, "route": np.float32, "goal": np.float32, "tl_state": np.int64,
-              "tl_amber": np.bool_, "tl_any_raw": np.bool_, "tl_ego_relevant_raw": np.bool_, "stop_line_present": np.bool_,
-              "stop_line_rho": np.float32, "stop_line_sincos": np.float32}
+              "tl_amber": np.bool_, "tl_any_raw": np.bool_, "tl_ego_relevant_raw": np.bool_,
+              "stop_line_present": np.bool_, "stop_line_rho": np.float32, "stop_line_sincos": np.float32}
     batch: dict = {k: torch.from_numpy(np.stack(v).astype(dtypes[k])) for k, v in rows.items()}
     batch["v0"] = torch.linalg.vector_norm(batch["ego_history"][:, -1, :2], dim=-1)
     if with_images:

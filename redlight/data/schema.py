@@ -73,7 +73,7 @@ FIELDS: tuple[Field, ...] = (
           "count it, so the overall metrics keep the evenly spread frames as their population"),
     Field("recovery_frame", (), np.dtype(np.bool_), "-",
           "a training frame whose ego starts from a perturbed pose, labelled with the expert's plan back "
-          "(synthetic train split, WorldConfig.recovery); absent = False", optional=True),
+          "(synthetic train split, WorldConfig.recovery); absent = False", optional=True, default=False),
     Field("rules_known", (), np.dtype(np.bool_), "-",
           "the light and stop-line targets come from a map; False for a real log converted without one, whose "
           "light relevance and stop lines are unknown (the aux losses skip the frame); absent = True",

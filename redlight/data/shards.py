@@ -184,7 +184,9 @@ class SplitData:
             if f.name in ("images", "images_swapped") or f.name not in table.column_names:
                 continue
             col = table.column(f.name).combine_chunks()
-            if col.null_count and f.default is not None:  # shards written without the field: its default
+            if col.null_count and f.default is None:
+                continue  # some shards were written without a field that has no default: unknown for the split
+            if col.null_count:  # shards written without the field: its default
                 col = col.fill_null(pa.scalar(f.default, pa.from_numpy_dtype(f.dtype)))
             if f.shape:
                 values = col.values.to_numpy(zero_copy_only=False)

@@ -109,9 +109,17 @@ def summary_of(result: dict) -> dict:
     if absent and result.get("scenarios"):
         bootstrap = BootstrapConfig(**result.get("config", {}).get("bootstrap", {}))
         rows = [row_metrics(r) for r in result["scenarios"]]
-        if all(k in r for r in rows for k in absent):
-            summary.update({k: v for k, v in summarize_drives(rows, bootstrap).items() if k in absent})
+        known = [k for k in absent if all(k in r for r in rows)]
+        if known:  # aggregate only what every row has; the rest stays absent (n/a)
+            rows = [{k: r[k] for k in known} for r in rows]
+            summary.update(_summarize_some(rows, known, bootstrap))
     return summary
+
+
+def _summarize_some(rows: list[dict], keys: list[str], bootstrap: BootstrapConfig) -> dict:
+    """``summarize_drives`` over the metrics ``keys`` only (rows stored before the others existed)."""
+    full = [{name: r.get(name, (0.0, 0.0)) for name in METRIC_NAMES} for r in rows]
+    return {k: v for k, v in summarize_drives(full, bootstrap).items() if k in keys}
 
 
 def scenario_sums(result: dict) -> SequenceSums | None:
