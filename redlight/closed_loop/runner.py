@@ -21,7 +21,7 @@ import torch
 from redlight.atomic import atomic_write_bytes, atomic_write_json
 from redlight.closed_loop.config import ClosedLoopConfig
 from redlight.closed_loop.drive import CAMERA_SPAN_STEPS, ENDED_OK, Drive
-from redlight.closed_loop.metrics import DriveTrace, drive_metrics, summarize_drives
+from redlight.closed_loop.metrics import DriveTrace, drive_metrics, row_metrics, summarize_drives
 from redlight.closed_loop.observation import build_batch, plan_to_world
 from redlight.closed_loop.scenario import Scenario
 from redlight.closed_loop.tracker import (
@@ -269,8 +269,7 @@ def run_closed_loop(policy: Policy, scenarios: list[Scenario], config: ClosedLoo
         traces.update(tr)
         frames.update(fr)
         peak = max(peak, held)
-    summary = summarize_drives([{k: tuple(v) for k, v in row["metrics"].items()} for row in rows],
-                               config.bootstrap)
+    summary = summarize_drives([row_metrics(row) for row in rows], config.bootstrap)
     summary["scenarios"] = {"value": len(rows), "n": len(rows)}
     summary["ended"] = {k: sum(r["ended"] == k for r in rows) for k in sorted({r["ended"] for r in rows})}
     sim = float(sum(r["sim_seconds"] for r in rows))

@@ -96,12 +96,14 @@ def rule_columns(pred_delta: Tensor, batch: dict, cfg: MetricConfig = MetricConf
     ahead = batch["v0"].float()[:, None] * DT * torch.arange(1, steps + 1, device=rho.device, dtype=rho.dtype)
     keep_speed = torch.stack([ahead, torch.zeros_like(ahead)], dim=-1)
     keep_speed_crosses = (signed_distance_past_line(keep_speed, rho, sincos) > 0).any(dim=1)
-    amber = batch["tl_amber"].bool() if "tl_amber" in batch else None
-    known = torch.ones_like(red) if amber is not None else torch.zeros_like(red)
-    amber = amber if amber is not None else torch.zeros_like(red)
+    if "tl_amber" in batch:
+        amber = batch["tl_amber"].bool()
+        phase_amber, phase_red = red & amber, red & ~amber
+    else:  # the phase is unknown: neither slice has a frame
+        phase_amber = phase_red = torch.zeros_like(red)
     return {
-        "phase_amber": known & red & amber,
-        "phase_red": known & red & ~amber,
+        "phase_amber": phase_amber,
+        "phase_red": phase_red,
         "state_at_rest": at_rest,
         "state_braking": braking,
         "state_decision": ~at_rest & ~braking,
