@@ -9,11 +9,18 @@ import numpy as np
 import pytest
 from test_closed_loop import scenarios, write_checkpoint, write_config
 
-from redlight.closed_loop import ClosedLoopConfig, ConstantVelocityPolicy, ExpertReplayPolicy, run_closed_loop
+from redlight.closed_loop import (
+    AlwaysStopPolicy,
+    ClosedLoopConfig,
+    ConstantVelocityPolicy,
+    ExpertReplayPolicy,
+    run_closed_loop,
+)
 from redlight.dagger.labeller import ExpertLabeller
 from redlight.dagger.rounds import DaggerConfig, run_dagger
 from redlight.data.shards import SplitData, read_manifest
 from redlight.data.synthetic.expert import controller_states, expert_plan
+from redlight.data.synthetic.world import PHASE_GREEN
 from redlight.errors import ConfigError, ConfigKeyError
 
 
@@ -76,7 +83,7 @@ def test_rounds_write_datasets_naming_policy_and_round_and_a_rerun_repeats_none(
     for r, policy in ((1, ckpt), (2, out / "round-1" / "model.ckpt")):
         generator = read_manifest(out / f"round-{r}" / "data")["generator"]
         assert generator["name"] == "redlight.dagger" and generator["round"] == r
-        assert generator["policy"] == str(policy)
+        assert generator["policy"] == str(policy) and generator["rest_at_red"] == "hold"
         data = SplitData(out / f"round-{r}" / "data", "train")
         assert len(data) == json.loads((out / f"round-{r}" / "round.json").read_text())["frames"] > 0
         assert all(f"-dagger-r{r}-t" in sid for sid in data.sample_ids)
@@ -132,6 +139,10 @@ def test_bad_knobs_are_named():
         DaggerConfig(rounds=0)
     with pytest.raises(ConfigError, match="--lateral"):
         DaggerConfig(lateral="sideways")
+    with pytest.raises(ConfigError, match="--rest_at_red must be one of hold, move_up"):
+        DaggerConfig(rest_at_red="creep")
+    # "hold" holds below the closed loop's at-rest speed, the speed its creep metric calls rest.
+    assert DaggerConfig().hold_below == 0.3 and DaggerConfig(rest_at_red="move_up").hold_below is None
 
 
 @pytest.mark.slow
@@ -151,3 +162,57 @@ def test_more_rounds_keep_the_finished_ones_and_a_redone_round_redoes_the_next(t
     run_dagger([config], ckpt, DaggerConfig(rounds=2, scenarios=2, steps=2, batch_size=4), out, log=lines.append)
     assert any("round 1: finished, skipped" in line for line in lines)
     assert not any("round 2: finished, skipped" in line for line in lines)
+
+
+def test_the_holding_labeller_differs_only_at_rest_stopping_for_a_light_and_there_it_holds():
+    # AlwaysStopPolicy halts short of whatever lies ahead: the state DAgger asks the expert about when a
+    # policy stops short of a red line. The recorder does not change the drives, so both see the same states.
+    cases = scenarios(8)
+    labels = {}
+    for hold in (None, 0.3):
+        labeller = ExpertLabeller("r1", hold_below=hold)
+        result = run_closed_loop(AlwaysStopPolicy(), cases, ClosedLoopConfig(lateral="lane"), keep_frames=0,
+                                 recorder=labeller)
+        labels[hold] = {s["sample_id"]: s["future_delta"] for s in labeller.samples}
+    assert labels[None].keys() == labels[0.3].keys()
+    by_id = {sc.scenario_id: sc for sc in cases}
+    differing = held_at_red = 0
+    for sid, moved in labels[None].items():
+        if np.array_equal(moved, labels[0.3][sid]):
+            continue
+        differing += 1
+        scenario, t = sid.rsplit("-r1-t", 1)
+        trace = result.traces[scenario]
+        k = int(np.nonzero(trace["step"] == int(t))[0][0])
+        assert trace["v"][k] < 0.3, sid  # only at rest ...
+        ahead = [i for i in by_id[scenario].seq.intersections if -0.5 <= i.s_line - trace["s"][k] <= 150.0]
+        assert ahead, sid  # ... before a light
+        held = np.linalg.norm(labels[0.3][sid], axis=-1)
+        assert held[0] <= 0.5 * trace["v"][k] * 0.1 + 1e-6, sid  # it stops where it stands ...
+        # ... and stays there while the light is not green (it may already be: a green not reacted to yet).
+        red = [ahead[0].phase((int(t) + j) * 0.1) != PHASE_GREEN for j in range(1, len(held))]
+        still_red = next((j for j, r in enumerate(red) if not r), len(red))
+        assert np.all(held[1:1 + still_red] == 0.0), sid
+        held_at_red += int(still_red > 0)
+        assert np.linalg.norm(moved, axis=-1).sum() > np.linalg.norm(labels[0.3][sid], axis=-1).sum()
+    assert differing > 5 and held_at_red > 5  # (the others: a green the expert has not reacted to yet)
+
+
+@pytest.mark.slow
+def test_the_fine_tune_only_control_trains_the_same_rounds_on_the_training_set_alone(tiny_dataset, tmp_path):
+    ckpt = write_checkpoint(tmp_path / "model.ckpt")
+    config = str(write_config(tmp_path / "config.yaml", tiny_dataset, wandb=False))
+    runs = {}
+    for control in (False, True):
+        out = tmp_path / ("control" if control else "dagger")
+        cfg = DaggerConfig(rounds=2, scenarios=2, steps=2, batch_size=4, fine_tune_only=control)
+        last = run_dagger([config], ckpt, cfg, out, log=lambda *_: None)
+        runs[control] = [json.loads((out / f"round-{r}" / "round.json").read_text()) for r in (1, 2)]
+        assert last.read_bytes() != ckpt.read_bytes()
+        assert (out / "round-1" / "data").exists() != control  # the control drives nowhere and writes no frames
+    dagger, control = runs[False], runs[True]
+    assert [r["frames"] for r in control] == [0, 0] and all(r["frames"] > 0 for r in dagger)
+    # Its training set is DAgger's without the rounds' frames, in every round.
+    assert [r["aggregated_frames"] for r in control] == [dagger[0]["aggregated_frames"] - dagger[0]["frames"]] * 2
+    # A control round is never taken for a DAgger round (its record differs), and the reverse.
+    assert control[0]["dagger"]["fine_tune_only"] and not dagger[0]["dagger"]["fine_tune_only"]

@@ -157,3 +157,43 @@ def test_a_manifests_world_config_round_trips_with_its_nested_configs():
 
     world = WorldConfig(recovery=RecoveryConfig(share=0.5), decision_frames=DecisionFrameConfig(3, 2, 1))
     assert world_config_from_manifest(json.loads(json.dumps(asdict(world)))) == world
+
+
+def _red_ahead(line=100.0, red_for_s=8.0):
+    """A straight road whose only light, at ``line`` m, is red for the first ``red_for_s`` s, then green."""
+    from redlight.data.synthetic.world import Intersection
+
+    seq, _ = _straight(speed=12.0)
+    light = Intersection(s_line=line, skew=0.0, dark=False, green_s=30.0, red_s=red_for_s, phase_s=30.0,
+                         cross_light=False, offset_decoy=None)
+    seq.intersections = [light]
+    return seq, LongitudinalController(seq.road, [light], seq.ego_driver)
+
+
+def test_at_rest_short_of_a_red_line_the_holding_expert_stays_until_green_and_the_other_moves_up():
+    seq, controller = _red_ahead()
+    travel = {}
+    for hold in (None, 0.3):  # at rest 30 m short of the line, red for another 8 s
+        delta, _ = expert_plan(seq, 0, 70.0, 0.0, 0.0, 0.0, controller, hold_below=hold)
+        travel[hold] = np.cumsum(np.linalg.norm(delta, axis=-1))
+    assert travel[None][-1] > 5.0  # the IDM's gap to the line moves it up at red
+    assert travel[0.3][-1] == 0.0  # held: not a centimetre within the 5 s of red
+    # Green after 8 s: from there the holding expert launches like the other.
+    seq, controller = _red_ahead(red_for_s=2.0)
+    held = np.cumsum(np.linalg.norm(expert_plan(seq, 0, 70.0, 0.0, 0.0, 0.0, controller, hold_below=0.3)[0], axis=-1))
+    assert held[15] == 0.0 and held[-1] > 3.0  # 2 s of red held, then it drives off on green
+    assert controller.going == set() and controller.stopping == set()  # the given controller is unchanged
+
+
+def test_the_holding_expert_changes_nothing_where_it_is_not_at_rest_for_a_light():
+    seq, controller = _red_ahead()
+    for s0, speed in ((20.0, 12.0), (60.0, 6.0), (99.0, 0.5)):  # approaching the red line, moving
+        moving = [expert_plan(seq, 0, s0, 0.0, 0.0, speed, controller, hold_below=h)[0] for h in (None, 0.3)]
+        speeds = [np.linalg.norm(d, axis=-1) / DT for d in moving]
+        # The same approach; only the last centimetres before the line, where it slows below 0.3 m/s, end in
+        # a stop instead of the IDM's crawl.
+        np.testing.assert_allclose(speeds[0], speeds[1], atol=0.31)
+    seq, _ = _straight()  # no light: at rest it drives off either way, identically
+    free = [expert_plan(seq, 0, 20.0, 0.0, 0.0, 0.0, LongitudinalController(seq.road, [], seq.ego_driver),
+                        hold_below=h)[0] for h in (None, 0.3)]
+    np.testing.assert_array_equal(free[0], free[1])

@@ -25,7 +25,7 @@ folder complete): the report reads the folder as the condition fine-tuned with D
 
 
 def add_parser(sub) -> None:
-    from redlight.dagger.rounds import DaggerConfig
+    from redlight.dagger.rounds import REST_AT_RED, DaggerConfig
 
     d = DaggerConfig()
     dp = sub.add_parser("dagger", help="closed-loop fine-tuning (DAgger) with the world's expert as labeller")
@@ -38,6 +38,10 @@ def add_parser(sub) -> None:
     dp.add_argument("--lateral", choices=("policy", "lane"), default=d.lateral, help="collection drive mode")
     dp.add_argument("--replan_s", type=float, default=d.replan_s, help="replanning period (s)")
     dp.add_argument("--batch_size", type=int, default=d.batch_size, help="scenarios driven together")
+    dp.add_argument("--rest_at_red", choices=REST_AT_RED, default=d.rest_at_red,
+                    help="the riding expert at rest short of a red line: hold there, or move up to the line")
+    dp.add_argument("--fine_tune_only", action="store_true",
+                    help="the control: the same fine-tuning rounds on the training set alone (no drives, no frames)")
     dp.add_argument("--seed", type=int, default=None, help="fine-tuning seed (default: the run's seed_everything)")
     dp.add_argument("--out", default=None, help="rounds folder (default: dagger/ beside the first config)")
     dp.add_argument("--evaluate", default=None, metavar="DIR",
@@ -94,7 +98,8 @@ def run(args) -> int:
         if not Path(path).is_file():
             raise InputNotFoundError(f"config {path!r} not found")
     cfg = DaggerConfig(rounds=args.rounds, scenarios=args.scenarios, steps=args.steps, lr_scale=args.lr_scale,
-                       lateral=args.lateral, replan_s=args.replan_s, batch_size=args.batch_size)
+                       lateral=args.lateral, replan_s=args.replan_s, batch_size=args.batch_size,
+                       rest_at_red=args.rest_at_red, fine_tune_only=args.fine_tune_only)
     out = Path(args.out) if args.out else Path(args.config[0]).parent / "dagger"
     seed = _run_seed(args.config) if args.seed is None else args.seed
     last = run_dagger(args.config, args.ckpt_path, cfg, out, seed)

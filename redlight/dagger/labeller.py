@@ -6,6 +6,8 @@ The expert's light decisions (stop or go at each light) are those of the logged 
 start, then of the same controller advanced over the driven speeds and positions: an expert sitting in the
 policy's car, deciding from where the car actually is. Its plan (``expert_plan``) returns from the driven
 offset and heading error to the lane centre and follows the logged vehicles ahead, as the log's expert did.
+At rest short of a red line, where the log's expert never is, it holds there by default rather than moving up
+(``DaggerConfig.rest_at_red``).
 """
 
 from __future__ import annotations
@@ -28,10 +30,12 @@ class ExpertLabeller:
 
     Args:
         tag: part of every sample id (``<scenario>-<tag>-t<step>``), e.g. ``dagger-r1``.
+        hold_below: m/s; at rest below it and stopping for a light, the expert holds where the car stands
+            (``expert_plan``'s ``hold_below``); None: it moves up to the line.
     """
 
-    def __init__(self, tag: str):
-        self.tag = tag
+    def __init__(self, tag: str, hold_below: float | None = None):
+        self.tag, self.hold_below = tag, hold_below
         self.samples: list[dict] = []
         self._riding: dict[str, tuple[LongitudinalController, int]] = {}
 
@@ -52,7 +56,8 @@ class ExpertLabeller:
             s, offset, v = float(drive.s[t]), float(drive.offset[t]), float(drive.v[t])
             _, lane_heading, _ = road.at(s)
             error = math.atan2(math.sin(drive.heading[t] - lane_heading), math.cos(drive.heading[t] - lane_heading))
-            delta, mask = expert_plan(drive.seq, t, s, offset, error, v, self._controller_at(drive, t))
+            delta, mask = expert_plan(drive.seq, t, s, offset, error, v, self._controller_at(drive, t),
+                                      hold_below=self.hold_below)
             fields = {k: batch[k][row].cpu().numpy() for k in INPUT_FIELDS if k in batch}
             sid = drive.scenario.scenario_id
             self.samples.append(make_sample(f"{sid}-{self.tag}-t{t:03d}", sid, future_delta=delta,

@@ -8,7 +8,8 @@ expert's plan from the driven state (``labeller.py``), writes those frames as a 
 then fine-tunes the round's policy on the run's training set plus every round's frames so far (DAgger's
 aggregation) and saves ``OUT/round-r/model.ckpt``. ``OUT/round-r/round.json`` is written last: a round with
 it is done and is skipped on a rerun; any other round folder is redone from scratch, so an interruption
-repeats no finished round and leaves no half-written one behind.
+repeats no finished round and leaves no half-written one behind. ``fine_tune_only`` is the control that
+separates DAgger's labels from its extra training: the same rounds of fine-tuning with no frames.
 
 The fine-tuning budget follows CAT-K (closed-loop supervised fine-tuning of a pretrained SMART): a short
 fine-tune from the trained policy at a reduced learning rate, not a retrain. The defaults spend per round a
@@ -29,6 +30,7 @@ from redlight.data.shards import file_sha256
 from redlight.errors import ConfigError, InputNotFoundError
 
 ROUND_FILE = "round.json"
+REST_AT_RED = ("hold", "move_up")
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,16 @@ class DaggerConfig:
         lateral: closed-loop mode of the collection drives (policy: the full loop; lane: speed only).
         replan_s: replanning period of the collection drives (s); every replan is one recorded frame.
         batch_size: scenarios driven together.
+        rest_at_red: what the riding expert plans from rest (below the closed loop's ``stop_speed``) before a
+            red or amber line it stops for. "hold": it stays where it stands until its reaction to green;
+            "move_up": it moves up to the line, as the IDM's gap to the line has it. The logged expert is
+            never at rest short of a line, so the log does not decide; "move_up" labels teach a policy that
+            stopped short to move at red, and a policy that cannot judge the distance from the camera then
+            creeps (docs/results.md, DAgger), so "hold" is the default.
+        fine_tune_only: the control: the same rounds of fine-tuning (steps, LR, seeds) on the training set
+            alone, with no drives and no frames. DAgger's effect is its difference from this control; its
+            difference from the trained policy also holds the extra training (docs/results.md). Any dataset
+            will do: no expert is asked.
     """
 
     rounds: int = 2
@@ -53,6 +65,8 @@ class DaggerConfig:
     lateral: str = "policy"
     replan_s: float = 0.5
     batch_size: int = 64
+    rest_at_red: str = "hold"
+    fine_tune_only: bool = False
 
     def __post_init__(self):
         for name in ("rounds", "scenarios", "steps", "batch_size"):
@@ -62,6 +76,15 @@ class DaggerConfig:
             raise ConfigError(f"dagger --lr_scale must be > 0, got {self.lr_scale}")
         if self.lateral not in ("policy", "lane"):
             raise ConfigError(f"dagger --lateral must be policy or lane, got {self.lateral!r}")
+        if self.rest_at_red not in REST_AT_RED:
+            raise ConfigError(f"dagger --rest_at_red must be one of {', '.join(REST_AT_RED)}, got {self.rest_at_red!r}")
+
+    @property
+    def hold_below(self) -> float | None:
+        """The labeller's ``hold_below`` (m/s): the closed loop's at-rest speed for "hold", else None."""
+        from redlight.closed_loop.config import ClosedLoopMetricConfig
+
+        return ClosedLoopMetricConfig().stop_speed if self.rest_at_red == "hold" else None
 
 
 def check_source(datamodule, module) -> Path:
@@ -120,7 +143,7 @@ def collect(module, dataset: Path, cfg: DaggerConfig, round_index: int, policy: 
         raise ConfigError(f"dagger round {round_index}: the train split of {dataset} has {first + len(scenarios)} "
                           f"sequences; {cfg.rounds} rounds of --scenarios {cfg.scenarios} need "
                           f"{cfg.rounds * cfg.scenarios}")
-    labeller = ExpertLabeller(f"dagger-r{round_index}")
+    labeller = ExpertLabeller(f"dagger-r{round_index}", hold_below=cfg.hold_below)
     wall = time.perf_counter()
     result = run_closed_loop(ModulePolicy(module), scenarios,
                              ClosedLoopConfig(replan_s=cfg.replan_s, batch_size=cfg.batch_size, lateral=cfg.lateral),
@@ -131,6 +154,7 @@ def collect(module, dataset: Path, cfg: DaggerConfig, round_index: int, policy: 
     write_manifest(out, {"train": entry}, {
         "name": "redlight.dagger", "policy": str(policy), "round": round_index, "source_dataset": str(dataset),
         "world_version": source.get("world_version"), "lateral": cfg.lateral, "replan_s": cfg.replan_s,
+        "rest_at_red": cfg.rest_at_red,
         "scenarios": [sc.scenario_id for sc in scenarios]})
     drove = {k: result.summary[k]["value"] for k in ("driving_score", "failure_rate", "red_violation_rate",
                                                      "collision_rate")}
@@ -183,12 +207,16 @@ def run_dagger(configs: list[str], ckpt: str | Path, cfg: DaggerConfig, out: str
             shutil.rmtree(folder)  # an interrupted round: redo it whole
         folder.mkdir(parents=True)
         module = RedLightModule.load_from_checkpoint(str(policy), map_location="cpu")
-        dataset = check_source(datamodule, module)
-        collected = collect(module, dataset, cfg, r, policy, folder / "data")
-        log(f"dagger round {r}: {collected['frames']} frames from {cfg.scenarios} train scenarios "
-            f"({collected['sim_seconds_per_wall_second']:.1f} sim-s per wall-s)")
+        if cfg.fine_tune_only:
+            collected, rounds_data = {"frames": 0}, []
+        else:
+            dataset = check_source(datamodule, module)
+            collected = collect(module, dataset, cfg, r, policy, folder / "data")
+            log(f"dagger round {r}: {collected['frames']} frames from {cfg.scenarios} train scenarios "
+                f"({collected['sim_seconds_per_wall_second']:.1f} sim-s per wall-s)")
+            rounds_data = [str(out / f"round-{k}" / "data") for k in range(1, r + 1)]
         tuning = copy.copy(datamodule)
-        tuning.extra_train = [str(out / f"round-{k}" / "data") for k in range(1, r + 1)]
+        tuning.extra_train = rounds_data
         tuning._splits = {}
         fit_seconds = fine_tune(module, tuning, cfg, folder, seed + r)
         atomic_write_json(folder / ROUND_FILE, {**expected, **collected, "fit_seconds": fit_seconds,

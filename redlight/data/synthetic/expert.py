@@ -72,6 +72,23 @@ def controller_states(seq: Sequence, upto: int | None = None) -> list[Longitudin
     return states
 
 
+class HoldAtRest:
+    """A controller that holds where it stands when it is at rest (below ``below`` m/s) and stopping for a
+    light, instead of moving up to the stop line as the IDM's gap to the line would have it. It makes the
+    same decisions as ``controller`` (whose state it advances) and differs only in that acceleration.
+
+    Why: the logged expert is never at rest short of a red line, so what it would do there is undefined;
+    DAgger's riding expert is asked exactly there whenever a policy stops short (``DaggerConfig.rest_at_red``).
+    """
+
+    def __init__(self, controller: LongitudinalController, below: float):
+        self.controller, self.below = controller, below
+
+    def accel(self, t: int, s: float, v: float, leaders: list[tuple[float, float]]) -> float:
+        a = self.controller.accel(t, s, v, leaders)
+        return -v / DT if v < self.below and self.controller.stopping_for_light else a
+
+
 def logged_controller(seq: Sequence, t: int) -> LongitudinalController:
     """The logged expert's controller before step t (``controller_states(seq)[t]`` without the other steps)."""
     return controller_states(seq, upto=t)[-1]
@@ -112,17 +129,20 @@ def lateral_offsets(along: np.ndarray, offset: float, heading_error: float, leng
 
 
 def expert_plan(seq: Sequence, t0: int, s0: float, offset: float, heading_error: float, speed: float,
-                controller: LongitudinalController, cfg: ExpertConfig = ExpertConfig()):
+                controller: LongitudinalController, cfg: ExpertConfig = ExpertConfig(),
+                hold_below: float | None = None):
     """The expert's plan from a pose at step ``t0``: arc length ``s0`` (m, where it projects onto the lane),
     ``offset`` (m, left of the centre), ``heading_error`` (rad, against the lane), ``speed`` (m/s).
 
     ``controller`` is the logged expert's state before t0 (``controller_states(seq)[t0]``); it is copied, not
-    changed. Returns (future_delta (50, 2) m in the ego frame of that pose, future_mask (50,) bool: steps
-    past the log's end are invalid, as in ``cut_frames``).
+    changed. ``hold_below`` (m/s): below this speed a stop for a light holds where the car stands
+    (``HoldAtRest``); None moves up to the line. Returns (future_delta (50, 2) m in the ego frame of that
+    pose, future_mask (50,) bool: steps past the log's end are invalid, as in ``cut_frames``).
     """
     steps = len(seq.ego_s)
     leaders = list(zip(seq.others_s, seq.others_valid))
-    s, _, _ = integrate_controller(fork(controller), s0, speed, t0, FUTURE_STEPS + 1, leaders, steps)
+    driver = fork(controller) if hold_below is None else HoldAtRest(fork(controller), hold_below)
+    s, _, _ = integrate_controller(driver, s0, speed, t0, FUTURE_STEPS + 1, leaders, steps)
     centre, heading, _ = seq.road.at(s)
     normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
     length = return_distance(offset, heading_error, speed, cfg)

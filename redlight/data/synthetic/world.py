@@ -346,6 +346,7 @@ class LongitudinalController:
         self.road, self.lights, self.driver, self.hard_brake = road, lights, driver, hard_brake
         self.going: set[int] = set()  # red lights the vehicle was too close to stop for: it crosses
         self.stopping: set[int] = set()  # red lights the vehicle decided to stop at: it keeps stopping
+        self.stopping_for_light = False  # whether the last ``accel`` call aimed at a light's stop line
 
     def accel(self, t: int, s: float, v: float, leaders: list[tuple[float, float]]) -> float:
         """Acceleration (m/s²) at step t for a vehicle at arc length s (m, its front) and speed v (m/s).
@@ -358,6 +359,7 @@ class LongitudinalController:
         v_des = min(self.road.speed_limit * driver.speed_factor,
                     self.road.curve_speed(s, driver.a_lat, driver.b_comf))
         gap, lead_v = 1e9, v_des
+        self.stopping_for_light = False
         for idx, inter in enumerate(self.lights):
             to_line = inter.s_line - s
             if to_line < -0.5 or to_line > 150.0:
@@ -378,10 +380,12 @@ class LongitudinalController:
                     (self.going if too_late else self.stopping).add(idx)
                 if idx in self.stopping and to_line < gap:
                     gap, lead_v = to_line, 0.0
+                    self.stopping_for_light = True
             elif idx in self.stopping and inter.phase(time - driver.reaction_s) != PHASE_GREEN:
                 # Green, but the driver has not reacted yet: it keeps holding (or stopping) at the line.
                 if to_line < gap:
                     gap, lead_v = to_line, 0.0
+                    self.stopping_for_light = True
             else:
                 self.going.discard(idx)
                 self.stopping.discard(idx)
