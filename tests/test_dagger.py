@@ -165,8 +165,9 @@ def test_more_rounds_keep_the_finished_ones_and_a_redone_round_redoes_the_next(t
 
 
 def test_the_holding_labeller_differs_only_at_rest_stopping_for_a_light_and_there_it_holds():
-    # AlwaysStopPolicy halts short of whatever lies ahead: the state DAgger asks the expert about when a
-    # policy stops short of a red line. The recorder does not change the drives, so both see the same states.
+    # AlwaysStopPolicy brakes to a standstill from the start and stays: short of the red lines ahead, the
+    # state DAgger asks the expert about when a policy stops short. The recorder does not change the drives,
+    # so both labellers see the same states.
     cases = scenarios(8)
     labels = {}
     for hold in (None, 0.3):
@@ -214,5 +215,10 @@ def test_the_fine_tune_only_control_trains_the_same_rounds_on_the_training_set_a
     assert [r["frames"] for r in control] == [0, 0] and all(r["frames"] > 0 for r in dagger)
     # Its training set is DAgger's without the rounds' frames, in every round.
     assert [r["aggregated_frames"] for r in control] == [dagger[0]["aggregated_frames"] - dagger[0]["frames"]] * 2
-    # A control round is never taken for a DAgger round (its record differs), and the reverse.
+    # A control round is never taken for a DAgger round, nor put in its place: refused, naming the folder.
     assert control[0]["dagger"]["fine_tune_only"] and not dagger[0]["dagger"]["fine_tune_only"]
+    before = (tmp_path / "dagger" / "round-1" / "model.ckpt").read_bytes()
+    with pytest.raises(ConfigError, match=r"dagger/round-1/round\.json: a DAgger round is there.*--out"):
+        run_dagger([config], ckpt, DaggerConfig(rounds=1, scenarios=2, steps=2, fine_tune_only=True),
+                   tmp_path / "dagger")
+    assert (tmp_path / "dagger" / "round-1" / "model.ckpt").read_bytes() == before

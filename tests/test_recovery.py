@@ -178,7 +178,7 @@ def test_at_rest_short_of_a_red_line_the_holding_expert_stays_until_green_and_th
         travel[hold] = np.cumsum(np.linalg.norm(delta, axis=-1))
     assert travel[None][-1] > 5.0  # the IDM's gap to the line moves it up at red
     assert travel[0.3][-1] == 0.0  # held: not a centimetre within the 5 s of red
-    # Green after 8 s: from there the holding expert launches like the other.
+    # Red for 2 s, then green: the holding expert launches like the other.
     seq, controller = _red_ahead(red_for_s=2.0)
     held = np.cumsum(np.linalg.norm(expert_plan(seq, 0, 70.0, 0.0, 0.0, 0.0, controller, hold_below=0.3)[0], axis=-1))
     assert held[15] == 0.0 and held[-1] > 3.0  # 2 s of red held, then it drives off on green
@@ -190,9 +190,11 @@ def test_the_holding_expert_changes_nothing_where_it_is_not_at_rest_for_a_light(
     for s0, speed in ((20.0, 12.0), (60.0, 6.0), (99.0, 0.5)):  # approaching the red line, moving
         moving = [expert_plan(seq, 0, s0, 0.0, 0.0, speed, controller, hold_below=h)[0] for h in (None, 0.3)]
         speeds = [np.linalg.norm(d, axis=-1) / DT for d in moving]
-        # The same approach; only the last centimetres before the line, where it slows below 0.3 m/s, end in
-        # a stop instead of the IDM's crawl.
-        np.testing.assert_allclose(speeds[0], speeds[1], atol=0.31)
+        # The same approach up to the first step below 0.3 m/s; from there the holding one stops (a crawl of
+        # at most 0.3 m/s less).
+        slow = int(np.argmax(speeds[0] < 0.3)) if (speeds[0] < 0.3).any() else len(speeds[0])
+        np.testing.assert_array_equal(moving[0][:slow], moving[1][:slow])
+        assert np.all(speeds[0][slow:] - speeds[1][slow:] <= 0.3 + 1e-6) and np.all(speeds[1][slow + 1:] < 1e-6)
     seq, _ = _straight()  # no light: at rest it drives off either way, identically
     free = [expert_plan(seq, 0, 20.0, 0.0, 0.0, 0.0, LongitudinalController(seq.road, [], seq.ego_driver),
                         hold_below=h)[0] for h in (None, 0.3)]

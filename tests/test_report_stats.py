@@ -197,3 +197,12 @@ def test_recovery_conditions_are_paired_with_the_same_condition_without_recovery
     pairs = comparisons([*runs, dagger])
     assert ("baseline", "baseline_dagger") in pairs and not any(ref == "baseline_dagger" for ref, _ in pairs)
     assert ("baseline_dagger", "full") not in pairs
+    # DAgger's control (its marker says fine_tune_only) is no DAgger run: it pairs with the condition, and the
+    # DAgger run with it.
+    control = run("baseline_finetune")
+    control.folder.mkdir(parents=True)
+    (control.folder / "dagger.json").write_text('{"fine_tune_only": true}')
+    assert control.is_fine_tune_control and not control.is_dagger and control.is_variant
+    pairs = comparisons([*runs, dagger, control])
+    assert ("baseline", "baseline_finetune") in pairs and ("baseline_finetune", "baseline_dagger") in pairs
+    assert not any(ref == "baseline_finetune" for ref, name in pairs if name != "baseline_dagger")

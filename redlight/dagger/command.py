@@ -43,7 +43,8 @@ def add_parser(sub) -> None:
     dp.add_argument("--fine_tune_only", action="store_true",
                     help="the control: the same fine-tuning rounds on the training set alone (no drives, no frames)")
     dp.add_argument("--seed", type=int, default=None, help="fine-tuning seed (default: the run's seed_everything)")
-    dp.add_argument("--out", default=None, help="rounds folder (default: dagger/ beside the first config)")
+    dp.add_argument("--out", default=None,
+                    help="rounds folder (default: dagger/ beside the first config, dagger_control/ for the control)")
     dp.add_argument("--evaluate", default=None, metavar="DIR",
                     help="test the last round's model and drive it; DIR becomes its run folder")
     dp.add_argument("--closed-loop", type=int, default=100, metavar="N", dest="closed_loop",
@@ -83,8 +84,10 @@ def evaluate(configs: list[str], ckpt: Path, rounds_folder: Path, folder: Path, 
     request = DriveRequest(split="test", scenarios=scenarios, ids=None, lateral=("policy", "lane"))
     drive_module(module, datamodule, request, lambda lateral: folder / MODE_FOLDERS[lateral], log=log)
     rounds = sorted(rounds_folder.glob("round-*/round.json"), key=lambda p: int(p.parent.name.split("-")[1]))
+    records = [json.loads(p.read_text()) for p in rounds]
+    control = any(r.get("dagger", {}).get("fine_tune_only") for r in records)
     atomic_write_json(folder / DAGGER_MARKER, {"checkpoint": str(ckpt), "source_configs": configs,
-                                               "rounds": [json.loads(p.read_text()) for p in rounds]})
+                                               "fine_tune_only": control, "rounds": records})
 
 
 def run(args) -> int:
@@ -100,7 +103,8 @@ def run(args) -> int:
     cfg = DaggerConfig(rounds=args.rounds, scenarios=args.scenarios, steps=args.steps, lr_scale=args.lr_scale,
                        lateral=args.lateral, replan_s=args.replan_s, batch_size=args.batch_size,
                        rest_at_red=args.rest_at_red, fine_tune_only=args.fine_tune_only)
-    out = Path(args.out) if args.out else Path(args.config[0]).parent / "dagger"
+    default_out = "dagger_control" if args.fine_tune_only else "dagger"  # the control never reuses DAgger's rounds
+    out = Path(args.out) if args.out else Path(args.config[0]).parent / default_out
     seed = _run_seed(args.config) if args.seed is None else args.seed
     last = run_dagger(args.config, args.ckpt_path, cfg, out, seed)
     if args.evaluate:

@@ -46,8 +46,9 @@ class DaggerConfig:
         lateral: closed-loop mode of the collection drives (policy: the full loop; lane: speed only).
         replan_s: replanning period of the collection drives (s); every replan is one recorded frame.
         batch_size: scenarios driven together.
-        rest_at_red: what the riding expert plans from rest (below the closed loop's ``stop_speed``) before a
-            red or amber line it stops for. "hold": it stays where it stands until its reaction to green;
+        rest_at_red: what the riding expert plans below the closed loop's at-rest speed (``stop_speed``, 0.3
+            m/s) while it stops for a light. "hold": it stops where it is and stays until its reaction to
+            green (``HoldAtRest``: from rest it never moves up; an approach ends a few cm short);
             "move_up": it moves up to the line, as the IDM's gap to the line has it. The logged expert is
             never at rest short of a line, so the log does not decide; "move_up" labels teach a policy that
             stopped short to move at red, and a policy that cannot judge the distance from the camera then
@@ -127,6 +128,18 @@ def _finished(folder: Path, expected: dict) -> bool:
     return all(done.get(k) == v for k, v in expected.items())
 
 
+def _refuse_the_other_kind(folder: Path, cfg: DaggerConfig) -> None:
+    """A finished round of DAgger is never deleted to make room for a control round, nor the reverse."""
+    path = folder / ROUND_FILE
+    if not path.is_file():
+        return
+    done = json.loads(path.read_text()).get("dagger", {})
+    if bool(done.get("fine_tune_only")) != cfg.fine_tune_only:
+        kinds = {True: "a --fine_tune_only control round", False: "a DAgger round"}
+        raise ConfigError(f"{path}: {kinds[bool(done.get('fine_tune_only'))]} is there; this run would replace it "
+                          f"with {kinds[cfg.fine_tune_only]}: give --out another folder")
+
+
 def collect(module, dataset: Path, cfg: DaggerConfig, round_index: int, policy: Path, out: Path) -> dict:
     """Drive ``module`` through the round's scenarios, label every replan, write ``out`` as a dataset.
     Returns the collection's summary (frames, simulated and wall seconds, how the policy drove)."""
@@ -203,6 +216,7 @@ def run_dagger(configs: list[str], ckpt: str | Path, cfg: DaggerConfig, out: str
             log(f"dagger round {r}: finished, skipped ({folder / ROUND_FILE})")
             policy = folder / "model.ckpt"
             continue
+        _refuse_the_other_kind(folder, cfg)
         if folder.exists():
             shutil.rmtree(folder)  # an interrupted round: redo it whole
         folder.mkdir(parents=True)

@@ -87,12 +87,19 @@ class RunRecord:
     @property
     def is_dagger(self) -> bool:
         """Fine-tuned with DAgger (``redlight dagger --evaluate`` wrote this folder): compared with its condition."""
-        return (self.folder / "dagger.json").is_file()
+        return (self.folder / "dagger.json").is_file() and not self.is_fine_tune_control
+
+    @property
+    def is_fine_tune_control(self) -> bool:
+        """DAgger's control (``redlight dagger --fine_tune_only --evaluate``): the same fine-tune, no frames."""
+        path = self.folder / "dagger.json"
+        return path.is_file() and bool(json.loads(path.read_text()).get("fine_tune_only"))
 
     @property
     def is_variant(self) -> bool:
-        """Recovery-trained or DAgger-fine-tuned: compared with the same condition without, never a reference."""
-        return self.is_recovery or self.is_dagger
+        """Recovery-trained, DAgger-fine-tuned or its control: compared with the same condition without, never a
+        reference."""
+        return self.is_recovery or self.is_dagger or self.is_fine_tune_control
 
     @property
     def is_baseline(self) -> bool:

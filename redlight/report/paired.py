@@ -43,10 +43,11 @@ def _by_condition(runs) -> dict[str, dict[int, object]]:
     return out
 
 
-VARIANT_SUFFIXES = ("_recovery", "_dagger")
-"""A condition trained with recovery frames (``experiments/*_recovery``) or fine-tuned with DAgger
-(``redlight dagger --evaluate``) is named after its condition plus one of these and compared with that
-condition only."""
+VARIANT_SUFFIXES = ("_recovery", "_dagger", "_finetune")
+"""A condition trained with recovery frames (``experiments/*_recovery``), fine-tuned with DAgger
+(``redlight dagger --evaluate``) or by DAgger's control (``--fine_tune_only``) is named after its condition
+plus one of these and compared with that condition; a DAgger run also with its control, which holds the
+same extra training (DAgger's own effect)."""
 
 
 def comparisons(runs) -> list[tuple[str, str]]:
@@ -72,6 +73,9 @@ def comparisons(runs) -> list[tuple[str, str]]:
             without = name.removesuffix(suffix)
             if run.is_variant and without != name and without in groups:
                 out.append((without, name))
+        control = name.removesuffix("_dagger") + "_finetune"
+        if name.endswith("_dagger") and run.is_dagger and control in groups:
+            out.append((control, name))
     return list(dict.fromkeys(out))  # the floor-ceiling pair comes from both loops: once is enough
 
 

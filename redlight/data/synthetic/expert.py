@@ -73,9 +73,12 @@ def controller_states(seq: Sequence, upto: int | None = None) -> list[Longitudin
 
 
 class HoldAtRest:
-    """A controller that holds where it stands when it is at rest (below ``below`` m/s) and stopping for a
-    light, instead of moving up to the stop line as the IDM's gap to the line would have it. It makes the
-    same decisions as ``controller`` (whose state it advances) and differs only in that acceleration.
+    """A controller that stops where it is whenever it is below ``below`` m/s while a light's stop applies
+    (the light red or amber, or green and not yet reacted to; a vehicle ahead may be nearer), instead of
+    moving up to the stop line as the IDM's gap to the line would have it. From rest it stays there; at the
+    end of an approach it stops at the speed's last centimetres instead of the IDM's crawl to the line. It
+    makes the same decisions as ``controller`` (whose state it advances; ``fork`` the controller, not the
+    wrapper) and differs only in that acceleration.
 
     Why: the logged expert is never at rest short of a red line, so what it would do there is undefined;
     DAgger's riding expert is asked exactly there whenever a policy stops short (``DaggerConfig.rest_at_red``).

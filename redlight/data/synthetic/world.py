@@ -346,7 +346,8 @@ class LongitudinalController:
         self.road, self.lights, self.driver, self.hard_brake = road, lights, driver, hard_brake
         self.going: set[int] = set()  # red lights the vehicle was too close to stop for: it crosses
         self.stopping: set[int] = set()  # red lights the vehicle decided to stop at: it keeps stopping
-        self.stopping_for_light = False  # whether the last ``accel`` call aimed at a light's stop line
+        # Whether a light's stop applied in the last ``accel`` call (a vehicle ahead may have been nearer).
+        self.stopping_for_light = False
 
     def accel(self, t: int, s: float, v: float, leaders: list[tuple[float, float]]) -> float:
         """Acceleration (m/s²) at step t for a vehicle at arc length s (m, its front) and speed v (m/s).
