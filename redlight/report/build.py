@@ -14,6 +14,7 @@ import math
 import re
 import statistics
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -84,16 +85,21 @@ class RunRecord:
         """Trained with recovery frames (``WorldConfig.recovery``): compared with the plain Baseline."""
         return float(self.get("data.init_args.world.recovery.share", 0.0) or 0.0) > 0.0
 
+    @cached_property
+    def _dagger_marker(self) -> dict | None:
+        """The folder's ``dagger.json`` (``redlight dagger --evaluate`` wrote it), read once; None without one."""
+        path = self.folder / "dagger.json"
+        return json.loads(path.read_text()) if path.is_file() else None
+
     @property
     def is_dagger(self) -> bool:
         """Fine-tuned with DAgger (``redlight dagger --evaluate`` wrote this folder): compared with its condition."""
-        return (self.folder / "dagger.json").is_file() and not self.is_fine_tune_control
+        return self._dagger_marker is not None and not self.is_fine_tune_control
 
     @property
     def is_fine_tune_control(self) -> bool:
         """DAgger's control (``redlight dagger --fine_tune_only --evaluate``): the same fine-tune, no frames."""
-        path = self.folder / "dagger.json"
-        return path.is_file() and bool(json.loads(path.read_text()).get("fine_tune_only"))
+        return self._dagger_marker is not None and bool(self._dagger_marker.get("fine_tune_only"))
 
     @property
     def is_variant(self) -> bool:
