@@ -16,6 +16,9 @@ CLOSED_LOOP ?= 100
 SEEDS ?=
 # DAgger rounds of sweep-dagger (redlight dagger's other defaults: 100 train scenarios and 200 steps a round).
 DAGGER_ROUNDS ?= 2
+# 1: sweep-dagger also runs DAgger's control, the same fine-tuning without its frames (<condition>_finetune runs),
+# so the report tells DAgger's frames from its extra training (about 3 min more per run on 2 cores); 0: DAgger only.
+DAGGER_CONTROL ?= 1
 
 .DEFAULT_GOAL := help
 .PHONY: help install install-123d test docs lint bench data sweep-2x2 sweep-recovery sweep-dagger sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
@@ -69,9 +72,9 @@ sweep-recovery: install ## the 2x2 and its bounds trained with recovery frames, 
 	    $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/2x2 --print
 
-sweep-dagger: install ## the 2x2 (fitted if missing), then $(DAGGER_ROUNDS) DAgger rounds per run as <condition>_dagger runs; the report
+sweep-dagger: install ## the 2x2 (fitted if missing), then $(DAGGER_ROUNDS) DAgger rounds per run as <condition>_dagger runs and their fine-tune-only controls; the report
 	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) \
-	    --dagger $(DAGGER_ROUNDS) $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
+	    --dagger $(DAGGER_ROUNDS) $(if $(filter 1,$(DAGGER_CONTROL)),--dagger-control) $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/2x2 --print
 
 sweep-4x4: install ## reweighting {off, DCCL, ACCL, both} x aux {off, TL, SL, both}

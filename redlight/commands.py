@@ -209,6 +209,9 @@ def _sweep_parser(sub) -> None:
     sw.add_argument("--dagger", type=int, default=None, metavar="ROUNDS",
                     help="after test (and closed loop), fine-tune each run with ROUNDS of DAgger and evaluate it as "
                          "the run <condition>_dagger-seed<S> beside it (redlight dagger's defaults otherwise)")
+    sw.add_argument("--dagger-control", action="store_true",
+                    help="with --dagger: also DAgger's control, the same rounds of fine-tuning without its frames "
+                         "(redlight dagger --fine_tune_only), evaluated as the run <condition>_finetune-seed<S>")
     sw.add_argument("--slurm", action="store_true", help="write runs/<sweep>/sweep.sbatch instead of running")
     sw.add_argument("--slurm-gpus", type=int, default=1, help="GPUs per run per node under SLURM")
     sw.add_argument("--slurm-nodes", type=int, default=1, help="nodes per run under SLURM")
@@ -228,7 +231,7 @@ def _run_sweep(args) -> int:
     from redlight.sweep import dry_run, load_sweep, run_sweep, write_slurm
 
     sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds), closed_loop=args.closed_loop,
-                       dagger=args.dagger)
+                       dagger=args.dagger, dagger_control=args.dagger_control)
     if args.dry_run:
         dry_run(sweep, args.devices)
         return 0

@@ -90,6 +90,10 @@ class Sweep:
     """Scenarios each run drives in closed loop after its test (``--closed-loop N``); None = no closed loop."""
     dagger: int | None = None
     """DAgger rounds each run is fine-tuned with after its test (``--dagger ROUNDS``); None = none."""
+    dagger_control: bool = False
+    """With ``dagger``: also the same rounds of fine-tuning without DAgger's frames (``redlight dagger
+    --fine_tune_only``), evaluated as ``<condition>_finetune-...`` (``--dagger-control``), so the report can
+    tell DAgger's frames from its extra training."""
 
 
 def drive_request(sweep: Sweep) -> DriveRequest:
@@ -119,21 +123,32 @@ def closed_loop_callback_args(sweep: Sweep) -> list[str]:
             f"--trainer.callbacks.split={request.split}"]
 
 
-def dagger_folder(run: Run) -> Path:
+def dagger_folder(run: Run, suffix: str = "_dagger") -> Path:
     """Where a run's DAgger-fine-tuned model is evaluated: the run ``<condition>_dagger-...`` beside it
-    (``full-seed0`` -> ``full_dagger-seed0``; a run named without its condition gets it in front)."""
+    (``full-seed0`` -> ``full_dagger-seed0``; a run named without its condition gets it in front). ``suffix``
+    ``_finetune``: where its fine-tune-only control is."""
     if run.name.startswith(run.condition):
-        return run.folder.parent / f"{run.condition}_dagger{run.name[len(run.condition):]}"
-    return run.folder.parent / f"{run.condition}_dagger-{run.name}"
+        return run.folder.parent / f"{run.condition}{suffix}{run.name[len(run.condition):]}"
+    return run.folder.parent / f"{run.condition}{suffix}-{run.name}"
 
 
-def dagger_command(sweep: Sweep, run: Run) -> list[str]:
+def control_folder(run: Run) -> Path:
+    """Where a run's DAgger control (fine-tuning alone) is evaluated: ``<condition>_finetune-...`` beside it,
+    the name the report pairs with both the run and its DAgger run."""
+    return dagger_folder(run, "_finetune")
+
+
+def dagger_command(sweep: Sweep, run: Run, control: bool = False) -> list[str]:
     """``redlight dagger`` on the run's fit config and tested checkpoint: rounds into ``<run>/dagger``, the
-    final model tested and driven (``--closed-loop`` scenarios, else 100) as the run ``dagger_folder``."""
+    final model tested and driven (``--closed-loop`` scenarios, else 100) as the run ``dagger_folder``.
+    ``control``: the same with ``--fine_tune_only``, rounds into ``<run>/dagger_control``, evaluated as the run
+    ``control_folder``."""
+    out, target = (run.folder / "dagger_control", control_folder(run)) if control else \
+        (run.folder / "dagger", dagger_folder(run))
     return [sys.executable, "-m", "redlight", "dagger", "--config", str(run.folder / "config.yaml"),
             "--ckpt_path", str(run.tested_checkpoint), "--rounds", str(sweep.dagger),
-            "--out", str(run.folder / "dagger"), "--evaluate", str(dagger_folder(run)),
-            "--closed-loop", str(sweep.closed_loop or 100)]
+            "--out", str(out), "--evaluate", str(target),
+            "--closed-loop", str(sweep.closed_loop or 100)] + (["--fine_tune_only"] if control else [])
 
 
 def _dagger_done(sweep: Sweep, run: Run) -> bool:
@@ -143,12 +158,20 @@ def _dagger_done(sweep: Sweep, run: Run) -> bool:
     return not sweep.dagger or (dagger_folder(run) / DAGGER_MARKER).is_file()
 
 
+def _control_done(sweep: Sweep, run: Run) -> bool:
+    """No control asked for, or its run folder complete (its ``dagger.json`` too is written last)."""
+    from redlight.dagger.command import DAGGER_MARKER
+
+    return not sweep.dagger_control or (control_folder(run) / DAGGER_MARKER).is_file()
+
+
 def run_complete(sweep: Sweep, run: Run) -> bool:
     """Tested, driven in closed loop when the sweep asks for it (with this ``--closed-loop N``), and
-    fine-tuned with DAgger when it asks for that."""
+    fine-tuned with DAgger (and its control) when it asks for that."""
     if not run.finished:
         return False
-    return (sweep.closed_loop is None or not _missing_modes(sweep, run)) and _dagger_done(sweep, run)
+    return ((sweep.closed_loop is None or not _missing_modes(sweep, run)) and _dagger_done(sweep, run)
+            and _control_done(sweep, run))
 
 
 def _missing_modes(sweep: Sweep, run: Run) -> list[str]:
@@ -195,9 +218,10 @@ def format_arg(key: str, value) -> str:
 
 
 def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int] | None = None,
-               closed_loop: int | None = None, dagger: int | None = None) -> Sweep:
+               closed_loop: int | None = None, dagger: int | None = None, dagger_control: bool = False) -> Sweep:
     """Parse and expand a sweep YAML. ``seeds`` adds (or replaces) a ``seed_everything`` axis; ``closed_loop``
-    (scenarios) adds the closed-loop stages after test, ``dagger`` (rounds) the DAgger stage after those.
+    (scenarios) adds the closed-loop stages after test, ``dagger`` (rounds) the DAgger stage after those, and
+    ``dagger_control`` its fine-tune-only control after that.
     They are flags, not YAML keys: W&B validates sweep YAMLs against its schema, which allows no additional
     top-level keys."""
     path = Path(path)
@@ -230,8 +254,11 @@ def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int
         raise SweepError(f"{path}: --closed-loop needs a positive number of scenarios, got {closed_loop}")
     if dagger is not None and dagger < 1:
         raise SweepError(f"{path}: --dagger needs a positive number of rounds, got {dagger}")
+    if dagger_control and not dagger:
+        raise SweepError(f"{path}: --dagger-control is DAgger's control: it needs --dagger ROUNDS")
     sweep = Sweep(name=name, path=path, command=[str(c) for c in command], parameters=axes,
-                  seeds=list(seeds) if seeds is not None else None, closed_loop=closed_loop, dagger=dagger)
+                  seeds=list(seeds) if seeds is not None else None, closed_loop=closed_loop, dagger=dagger,
+                  dagger_control=dagger_control)
     root = Path(runs_root) / name
     keys = list(axes)
     seen = set()
@@ -378,6 +405,12 @@ def _closed_loop_stages(sweep: Sweep, run: Run, env: dict, children: list, stopp
         ended = _stage(sweep, run, "dagger", cmd, env, children, stopping, done=lambda: _dagger_done(sweep, run))
         if ended:
             return ended
+    if global_rank() == 0 and not _control_done(sweep, run):
+        cmd = extra["dagger_control_command"] = dagger_command(sweep, run, control=True)
+        ended = _stage(sweep, run, "dagger-control", cmd, env, children, stopping,
+                       done=lambda: _control_done(sweep, run))
+        if ended:
+            return ended
     _write_status(run, "finished", **({"fit_command": fit_cmd, "test_command": test_cmd} if fit_cmd else {}), **extra)
     return "finished"
 
@@ -495,6 +528,8 @@ def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 
         cmd += ["--seeds", ",".join(str(s) for s in sweep.seeds)]
     if sweep.closed_loop:
         cmd += ["--closed-loop", str(sweep.closed_loop)]
+    if sweep.dagger:  # each task runs its run's later stages too
+        cmd += ["--dagger", str(sweep.dagger)] + (["--dagger-control"] if sweep.dagger_control else [])
     if devices:
         cmd += ["--devices", str(devices)]
     if nodes > 1:

@@ -4,6 +4,7 @@ logs)."""
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -222,3 +223,17 @@ def test_the_fine_tune_only_control_trains_the_same_rounds_on_the_training_set_a
         run_dagger([config], ckpt, DaggerConfig(rounds=1, scenarios=2, steps=2, fine_tune_only=True),
                    tmp_path / "dagger")
     assert (tmp_path / "dagger" / "round-1" / "model.ckpt").read_bytes() == before
+    # The control drives nowhere: the drive knobs do not redo its rounds; its fine-tune's knobs do.
+    lines = []
+    drives_differ = DaggerConfig(rounds=2, scenarios=5, steps=2, batch_size=4, fine_tune_only=True, lateral="lane",
+                                 replan_s=1.0, rest_at_red="move_up")
+    run_dagger([config], ckpt, drives_differ, tmp_path / "control", log=lines.append)
+    assert sum("finished, skipped" in line for line in lines) == 2
+    lines.clear()
+    run_dagger([config], ckpt, replace(drives_differ, steps=3), tmp_path / "control", log=lines.append)
+    assert not any("finished, skipped" in line for line in lines)
+    # DAgger's rounds are redone when a drive knob changes (its frames would differ).
+    lines.clear()
+    run_dagger([config], ckpt, DaggerConfig(rounds=1, scenarios=2, steps=2, batch_size=4, replan_s=1.0),
+               tmp_path / "dagger", log=lines.append)
+    assert not any("finished, skipped" in line for line in lines)

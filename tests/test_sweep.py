@@ -61,6 +61,10 @@ def test_slurm_script_is_an_array_over_the_runs(tmp_path):
     text = script.read_text()
     assert "#SBATCH --array=0-5" in text and "--ntasks-per-node=4" in text and "--nodes=2" in text
     assert "srun" in text and "--only ${SLURM_ARRAY_TASK_ID}" in text and "--devices 4" in text
+    assert "--dagger" not in text
+    staged = load_sweep(ROOT / "sweeps" / "w_max.yaml", tmp_path, closed_loop=7, dagger=2, dagger_control=True)
+    text = write_slurm(staged, tmp_path / "d.sbatch").read_text()  # each task runs its run's later stages too
+    assert "--closed-loop 7 --dagger 2 --dagger-control" in text
 
 
 def tiny_sweep(tmp_path, data, conditions=("baseline", "full"), extra=()):
@@ -281,3 +285,41 @@ def test_the_dagger_stage_runs_after_test_into_a_sibling_run_and_resumes(tmp_pat
     assert len(commands) == 1  # done: a rerun repeats nothing
     with pytest.raises(sweep_module.SweepError, match="--dagger"):
         load_sweep(path, runs, dagger=0)
+
+
+def test_the_dagger_control_stage_runs_after_dagger_into_its_own_sibling_run_and_resumes(tmp_path, monkeypatch):
+    import redlight.sweep as sweep_module
+
+    commands = []
+
+    def fake_stage(cmd, log, env, children):
+        commands.append(cmd)
+        target = Path(cmd[cmd.index("--evaluate") + 1])  # what `redlight dagger --evaluate DIR` leaves
+        target.mkdir(parents=True, exist_ok=True)
+        (target / "metrics.json").write_text("{}")
+        (target / "dagger.json").write_text("{}")
+        return 0
+
+    monkeypatch.setattr(sweep_module, "_run_stage", fake_stage)
+    path, runs = stub_sweep(tmp_path), tmp_path / "runs"
+    sweep = load_sweep(path, runs, dagger=2, dagger_control=True)
+    run = sweep.runs[0]
+    run.folder.mkdir(parents=True)
+    (run.folder / "metrics.json").write_text("{}")
+    sweep_module.dagger_folder(run).mkdir(parents=True)
+    (sweep_module.dagger_folder(run) / "dagger.json").write_text("{}")  # DAgger done before: only the control runs
+    assert not sweep_module.run_complete(sweep, run)
+    assert sweep_module.execute_run(sweep, run, None, dict(os.environ), [], lambda: False) == "finished"
+    (cmd,) = commands
+    assert cmd[3] == "dagger" and cmd[-1] == "--fine_tune_only" and cmd[cmd.index("--rounds") + 1] == "2"
+    assert cmd[cmd.index("--out") + 1] == str(run.folder / "dagger_control")  # never DAgger's rounds
+    target = Path(cmd[cmd.index("--evaluate") + 1])
+    assert target == run.folder.parent / "stub_finetune-seed0"
+    named = sweep_module.Run("full-seed0", {}, tmp_path / "full-seed0", "full")
+    assert sweep_module.control_folder(named).name == "full_finetune-seed0"  # the name the report pairs
+    assert json.loads((run.folder / "run.json").read_text())["dagger_control_command"] == cmd
+    assert sweep_module.run_complete(sweep, run)
+    assert sweep_module.execute_run(sweep, run, None, dict(os.environ), [], lambda: False) == "finished"
+    assert len(commands) == 1  # done: a rerun repeats nothing
+    with pytest.raises(sweep_module.SweepError, match="--dagger-control.*--dagger"):
+        load_sweep(path, runs, dagger_control=True)

@@ -111,21 +111,35 @@ def check_source(datamodule, module) -> Path:
     return path
 
 
+DRIVE_KNOBS = ("scenarios", "lateral", "replan_s", "rest_at_red")
+"""The knobs of the collection drives and their labels, which the control (``fine_tune_only``) never runs."""
+
+
 def _record(cfg: DaggerConfig, policy: Path, round_index: int, configs: list[str]) -> dict:
     """What makes a round the same round: its policy (path and bytes, so a redone round r invalidates r + 1),
     the run's configs and every knob that changes its frames or its fine-tune (not ``rounds``: asking for
-    more rounds keeps the finished ones; not ``batch_size``: scenarios driven together give the same drives)."""
-    knobs = {k: v for k, v in asdict(cfg).items() if k not in ("rounds", "batch_size")}
+    more rounds keeps the finished ones; not ``batch_size``: scenarios driven together give the same drives;
+    for the control, not ``DRIVE_KNOBS``: it drives nowhere)."""
+    ignored = ("rounds", "batch_size") + (DRIVE_KNOBS if cfg.fine_tune_only else ())
+    knobs = {k: v for k, v in asdict(cfg).items() if k not in ignored}
     return {"round": round_index, "policy": str(policy), "policy_sha256": file_sha256(policy),
             "configs": [str(c) for c in configs], "dagger": knobs}
 
 
 def _finished(folder: Path, expected: dict) -> bool:
+    """The round's model and record are there, and the record holds every expected value. Its knobs are
+    compared one by one, so a control round recorded with the drive knobs it ignores still counts, while a
+    round recorded before a knob existed (the knob absent) is redone."""
     path = folder / ROUND_FILE
     if not path.is_file() or not (folder / "model.ckpt").is_file():
         return False
     done = json.loads(path.read_text())
-    return all(done.get(k) == v for k, v in expected.items())
+    knobs = done.get("dagger") or {}
+    return (all(done.get(k) == v for k, v in expected.items() if k != "dagger")
+            and all(knobs.get(k, _ABSENT) == v for k, v in expected["dagger"].items()))
+
+
+_ABSENT = object()
 
 
 def _refuse_the_other_kind(folder: Path, cfg: DaggerConfig) -> None:
