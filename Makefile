@@ -74,7 +74,7 @@ sweep-recovery: install ## the 2x2 and its bounds trained with recovery frames, 
 
 sweep-dagger: install ## the 2x2 (fitted if missing), then $(DAGGER_ROUNDS) DAgger rounds per run as <condition>_dagger runs and their fine-tune-only controls; the report
 	$(BIN)/redlight sweep sweeps/2x2.yaml --runs $(RUNS) --parallel $(PARALLEL) --closed-loop $(CLOSED_LOOP) \
-	    --dagger $(DAGGER_ROUNDS) $(if $(filter 1,$(DAGGER_CONTROL)),--dagger-control) $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
+	    --dagger $(DAGGER_ROUNDS) $(if $(filter-out 0,$(DAGGER_CONTROL)),--dagger-control) $(if $(SEEDS),--seeds $(SEEDS)) $(SWEEP_ARGS)
 	$(BIN)/redlight report $(RUNS)/2x2 --print
 
 sweep-4x4: install ## reweighting {off, DCCL, ACCL, both} x aux {off, TL, SL, both}

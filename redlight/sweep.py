@@ -13,6 +13,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -124,12 +125,17 @@ def closed_loop_callback_args(sweep: Sweep) -> list[str]:
 
 
 def dagger_folder(run: Run, suffix: str = "_dagger") -> Path:
-    """Where a run's DAgger-fine-tuned model is evaluated: the run ``<condition>_dagger-...`` beside it
-    (``full-seed0`` -> ``full_dagger-seed0``; a run named without its condition gets it in front). ``suffix``
-    ``_finetune``: where its fine-tune-only control is."""
-    if run.name.startswith(run.condition):
-        return run.folder.parent / f"{run.condition}{suffix}{run.name[len(run.condition):]}"
-    return run.folder.parent / f"{run.condition}{suffix}-{run.name}"
+    """Where a run's DAgger-fine-tuned model is evaluated: the run beside it named with ``suffix`` before its
+    seed (``full-seed0`` -> ``full_dagger-seed0``; ``aux-max_steps2400-seed1`` ->
+    ``aux-max_steps2400_dagger-seed1``), the name the report pairs with the run (``report.paired``: a
+    variant is its condition plus the suffix; a run named without its condition gets it in front:
+    ``seed0`` of the sweep ``stub`` -> ``stub_dagger-seed0``). ``suffix`` ``_finetune``: where its
+    fine-tune-only control is."""
+    if not run.name.startswith(run.condition):
+        return run.folder.parent / f"{run.condition}{suffix}-{run.name}"
+    seed = re.search(r"-seed\d+$", run.name)
+    head, tail = (run.name[:seed.start()], seed.group()) if seed else (run.name, "")
+    return run.folder.parent / f"{head}{suffix}{tail}"
 
 
 def control_folder(run: Run) -> Path:

@@ -229,6 +229,20 @@ def test_the_fine_tune_only_control_trains_the_same_rounds_on_the_training_set_a
                                  replan_s=1.0, rest_at_red="move_up")
     run_dagger([config], ckpt, drives_differ, tmp_path / "control", log=lines.append)
     assert sum("finished, skipped" in line for line in lines) == 2
+    # A record holding knobs the control ignores (as before they were left out) still counts; one that lacks
+    # a knob the control uses (recorded before the knob existed) is redone.
+    record = tmp_path / "control" / "round-1" / "round.json"
+    stored = json.loads(record.read_text())
+    stored["dagger"].update(scenarios=100, lateral="policy", replan_s=0.5, rest_at_red="hold")
+    record.write_text(json.dumps(stored))
+    lines.clear()
+    run_dagger([config], ckpt, drives_differ, tmp_path / "control", log=lines.append)
+    assert sum("finished, skipped" in line for line in lines) == 2
+    del stored["dagger"]["lr_scale"]
+    record.write_text(json.dumps(stored))
+    lines.clear()
+    run_dagger([config], ckpt, drives_differ, tmp_path / "control", log=lines.append)
+    assert not any("round 1: finished, skipped" in line for line in lines)
     lines.clear()
     run_dagger([config], ckpt, replace(drives_differ, steps=3), tmp_path / "control", log=lines.append)
     assert not any("finished, skipped" in line for line in lines)

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SWEEPS = sorted((ROOT / "sweeps").glob("*.yaml"))
 EXPECTED_RUNS = {"2x2": 6, "toggles_4x4": 16, "w_max": 6, "triggers": 27, "aux_lambda": 9, "rule_tokens": 9,
                  "data_scaling": 5, "weighters": 8, "decoder": 16,
-                 "oracle_decision_train": 2, "oracle_budget": 2, "aux_slot": 3}
+                 "oracle_decision_train": 2, "oracle_budget": 2, "aux_slot": 3, "budget_4x": 4, "decoder_rollout": 6}
 
 
 @pytest.mark.parametrize("path", SWEEPS, ids=[p.stem for p in SWEEPS])
@@ -317,6 +317,15 @@ def test_the_dagger_control_stage_runs_after_dagger_into_its_own_sibling_run_and
     assert target == run.folder.parent / "stub_finetune-seed0"
     named = sweep_module.Run("full-seed0", {}, tmp_path / "full-seed0", "full")
     assert sweep_module.control_folder(named).name == "full_finetune-seed0"  # the name the report pairs
+    # With more axes than the seed, the suffix goes before the seed, so the report's condition
+    # (the name less its seed) is the run's plus the suffix: both pair with it.
+    from redlight.report.paired import condition_of
+
+    axes = sweep_module.Run("aux-max_steps2400-seed1", {}, tmp_path / "aux-max_steps2400-seed1", "aux")
+    for folder in (sweep_module.dagger_folder(axes), sweep_module.control_folder(axes)):
+        assert folder.name in ("aux-max_steps2400_dagger-seed1", "aux-max_steps2400_finetune-seed1")
+        variant = condition_of(sweep_module.Run(folder.name, {}, folder, "aux"))
+        assert variant.removesuffix("_dagger").removesuffix("_finetune") == condition_of(axes)
     assert json.loads((run.folder / "run.json").read_text())["dagger_control_command"] == cmd
     assert sweep_module.run_complete(sweep, run)
     assert sweep_module.execute_run(sweep, run, None, dict(os.environ), [], lambda: False) == "finished"
