@@ -144,31 +144,30 @@ def control_folder(run: Run) -> Path:
     return dagger_folder(run, "_finetune")
 
 
+def _evaluated_folder(run: Run, control: bool) -> Path:
+    """The run folder DAgger's model (``control``: its control's) is evaluated into."""
+    return control_folder(run) if control else dagger_folder(run)
+
+
 def dagger_command(sweep: Sweep, run: Run, control: bool = False) -> list[str]:
     """``redlight dagger`` on the run's fit config and tested checkpoint: rounds into ``<run>/dagger``, the
     final model tested and driven (``--closed-loop`` scenarios, else 100) as the run ``dagger_folder``.
     ``control``: the same with ``--fine_tune_only``, rounds into ``<run>/dagger_control``, evaluated as the run
     ``control_folder``."""
-    out, target = (run.folder / "dagger_control", control_folder(run)) if control else \
-        (run.folder / "dagger", dagger_folder(run))
     return [sys.executable, "-m", "redlight", "dagger", "--config", str(run.folder / "config.yaml"),
             "--ckpt_path", str(run.tested_checkpoint), "--rounds", str(sweep.dagger),
-            "--out", str(out), "--evaluate", str(target),
+            "--out", str(run.folder / ("dagger_control" if control else "dagger")),
+            "--evaluate", str(_evaluated_folder(run, control)),
             "--closed-loop", str(sweep.closed_loop or 100)] + (["--fine_tune_only"] if control else [])
 
 
-def _dagger_done(sweep: Sweep, run: Run) -> bool:
-    """No DAgger asked for, or its run folder complete (``dagger.json`` is written after test and closed loop)."""
+def _dagger_done(sweep: Sweep, run: Run, control: bool = False) -> bool:
+    """Not asked for (``--dagger``; ``control``: ``--dagger-control``), or its run folder complete
+    (``dagger.json`` is written after test and closed loop)."""
     from redlight.dagger.command import DAGGER_MARKER
 
-    return not sweep.dagger or (dagger_folder(run) / DAGGER_MARKER).is_file()
-
-
-def _control_done(sweep: Sweep, run: Run) -> bool:
-    """No control asked for, or its run folder complete (its ``dagger.json`` too is written last)."""
-    from redlight.dagger.command import DAGGER_MARKER
-
-    return not sweep.dagger_control or (control_folder(run) / DAGGER_MARKER).is_file()
+    asked = sweep.dagger_control if control else sweep.dagger
+    return not asked or (_evaluated_folder(run, control) / DAGGER_MARKER).is_file()
 
 
 def run_complete(sweep: Sweep, run: Run) -> bool:
@@ -177,7 +176,7 @@ def run_complete(sweep: Sweep, run: Run) -> bool:
     if not run.finished:
         return False
     return ((sweep.closed_loop is None or not _missing_modes(sweep, run)) and _dagger_done(sweep, run)
-            and _control_done(sweep, run))
+            and _dagger_done(sweep, run, control=True))
 
 
 def _missing_modes(sweep: Sweep, run: Run) -> list[str]:
@@ -406,17 +405,14 @@ def _closed_loop_stages(sweep: Sweep, run: Run, env: dict, children: list, stopp
                        done=lambda: not _missing_modes(sweep, run))
         if ended:
             return ended
-    if global_rank() == 0 and not _dagger_done(sweep, run):
-        cmd = extra["dagger_command"] = dagger_command(sweep, run)
-        ended = _stage(sweep, run, "dagger", cmd, env, children, stopping, done=lambda: _dagger_done(sweep, run))
-        if ended:
-            return ended
-    if global_rank() == 0 and not _control_done(sweep, run):
-        cmd = extra["dagger_control_command"] = dagger_command(sweep, run, control=True)
-        ended = _stage(sweep, run, "dagger-control", cmd, env, children, stopping,
-                       done=lambda: _control_done(sweep, run))
-        if ended:
-            return ended
+    for control in (False, True):  # DAgger, then its control
+        if global_rank() == 0 and not _dagger_done(sweep, run, control):
+            stage = "dagger-control" if control else "dagger"
+            cmd = extra[f"{stage.replace('-', '_')}_command"] = dagger_command(sweep, run, control)
+            ended = _stage(sweep, run, stage, cmd, env, children, stopping,
+                           done=lambda control=control: _dagger_done(sweep, run, control))
+            if ended:
+                return ended
     _write_status(run, "finished", **({"fit_command": fit_cmd, "test_command": test_cmd} if fit_cmd else {}), **extra)
     return "finished"
 

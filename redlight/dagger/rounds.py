@@ -126,31 +126,35 @@ def _record(cfg: DaggerConfig, policy: Path, round_index: int, configs: list[str
             "configs": [str(c) for c in configs], "dagger": knobs}
 
 
-def _finished(folder: Path, expected: dict) -> bool:
-    """The round's model and record are there, and the record holds every expected value. Its knobs are
-    compared one by one, so a control round recorded with the drive knobs it ignores still counts, while a
-    round recorded before a knob existed (the knob absent) is redone."""
+_ABSENT = object()
+
+
+def _stored_record(folder: Path) -> dict | None:
+    """The round's ``round.json`` (written last: the round finished its fine-tune), or None."""
     path = folder / ROUND_FILE
-    if not path.is_file() or not (folder / "model.ckpt").is_file():
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _finished(folder: Path, done: dict | None, expected: dict) -> bool:
+    """The round's model and record (``done``) are there, and the record holds every expected value. Its
+    knobs are compared one by one, so a control round recorded with the drive knobs it ignores still counts,
+    while a round recorded before a knob existed (the knob absent) is redone."""
+    if done is None or not (folder / "model.ckpt").is_file():
         return False
-    done = json.loads(path.read_text())
     knobs = done.get("dagger") or {}
     return (all(done.get(k) == v for k, v in expected.items() if k != "dagger")
             and all(knobs.get(k, _ABSENT) == v for k, v in expected["dagger"].items()))
 
 
-_ABSENT = object()
-
-
-def _refuse_the_other_kind(folder: Path, cfg: DaggerConfig) -> None:
-    """A finished round of DAgger is never deleted to make room for a control round, nor the reverse."""
-    path = folder / ROUND_FILE
-    if not path.is_file():
+def _refuse_the_other_kind(folder: Path, done: dict | None, cfg: DaggerConfig) -> None:
+    """A finished round of DAgger (its record ``done``) is never deleted to make room for a control round, nor
+    the reverse."""
+    if done is None:
         return
-    done = json.loads(path.read_text()).get("dagger", {})
-    if bool(done.get("fine_tune_only")) != cfg.fine_tune_only:
+    stored = bool((done.get("dagger") or {}).get("fine_tune_only"))
+    if stored != cfg.fine_tune_only:
         kinds = {True: "a --fine_tune_only control round", False: "a DAgger round"}
-        raise ConfigError(f"{path}: {kinds[bool(done.get('fine_tune_only'))]} is there; this run would replace it "
+        raise ConfigError(f"{folder / ROUND_FILE}: {kinds[stored]} is there; this run would replace it "
                           f"with {kinds[cfg.fine_tune_only]}: give --out another folder")
 
 
@@ -226,11 +230,12 @@ def run_dagger(configs: list[str], ckpt: str | Path, cfg: DaggerConfig, out: str
     for r in range(1, cfg.rounds + 1):
         folder = out / f"round-{r}"
         expected = _record(cfg, policy, r, configs)
-        if _finished(folder, expected):
+        done = _stored_record(folder)
+        if _finished(folder, done, expected):
             log(f"dagger round {r}: finished, skipped ({folder / ROUND_FILE})")
             policy = folder / "model.ckpt"
             continue
-        _refuse_the_other_kind(folder, cfg)
+        _refuse_the_other_kind(folder, done, cfg)
         if folder.exists():
             shutil.rmtree(folder)  # an interrupted round: redo it whole
         folder.mkdir(parents=True)
