@@ -167,7 +167,12 @@ def _dagger_done(sweep: Sweep, run: Run, control: bool = False) -> bool:
     from redlight.dagger.command import DAGGER_MARKER
 
     asked = sweep.dagger_control if control else sweep.dagger
-    return not asked or (_evaluated_folder(run, control) / DAGGER_MARKER).is_file()
+    if not asked:
+        return True
+    folder = _evaluated_folder(run, control)
+    # A closed loop scored under an older definition is redone (the rounds are kept; only the evaluation reruns).
+    stale = bool(sweep.closed_loop) and bool(missing_modes(folder, drive_request(sweep)))
+    return (folder / DAGGER_MARKER).is_file() and not stale
 
 
 def run_complete(sweep: Sweep, run: Run) -> bool:

@@ -2,6 +2,7 @@
 calibration policies (expert replay, constant velocity, always stop), failures recorded without crashing,
 determinism, reacting leads, and the metric definitions on hand-built drives."""
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -21,9 +22,11 @@ from redlight.closed_loop import (
 from redlight.closed_loop.drive import Drive
 from redlight.closed_loop.metrics import DriveTrace, drive_metrics, summarize_drives
 from redlight.closed_loop.observation import build_batch
+from redlight.closed_loop.runner import too_late_at_start
 from redlight.data.synthetic.generate import make_samples_with_visibility
 from redlight.data.synthetic.render import render_frame, render_view
 from redlight.data.synthetic.world import (
+    PHASE_RED,
     AgentSpec,
     Driver,
     Intersection,
@@ -32,6 +35,7 @@ from redlight.data.synthetic.world import (
     simulate_sequence,
 )
 from redlight.errors import ConfigError
+from redlight.kinematics import DT
 from redlight.metrics.bootstrap import BootstrapConfig, ratio_intervals
 from redlight.metrics.results import json_safe
 
@@ -251,6 +255,38 @@ def test_running_a_red_light_at_constant_speed():
     km = (s[-1] - s[0]) / 1000
     assert m["red_violations_per_100km"][0] == 1 and m["red_violations_per_100km"][1] == pytest.approx(km / 100)
     assert m["driving_score"][0] == pytest.approx(0.7)  # full route completion x 0.7
+
+
+def test_a_red_too_late_to_stop_for_at_the_start_is_not_scored():
+    # The run through a red of the test above, but with the light marked too late at the drive's start: no red
+    # approach, no violation, no penalty; the other light (red too, 100 m on) still counts.
+    red, later = light(50.0, green_s=5.0, red_s=100.0, phase_s=5.0), light(150.0, green_s=5.0, red_s=100.0, phase_s=5.0)
+    s = 10.0 * 0.1 * np.arange(200)
+    v = np.full(200, 10.0)
+    scored = drive_metrics(trace(s, v, [red, later]))
+    assert scored["red_violation_rate"] == (2, 2) and scored["events"]["red_too_late_at_start"] == 0
+    drive = trace(s, v, [red, later])
+    excused = drive_metrics(dataclasses.replace(drive, too_late_at_start=frozenset({0})))
+    assert excused["red_violation_rate"] == (1, 1) and excused["events"]["red_too_late_at_start"] == 1
+    assert excused["driving_score"][0] == pytest.approx(0.7)  # one violation's penalty, not two
+    assert excused["red_violations_per_100km"][0] == 1
+
+
+def test_the_expert_replay_is_not_charged_for_a_red_it_was_already_too_late_for():
+    # World sequence 284 (among the main job's 100 test scenarios): the expert starts 32 m before a line whose
+    # light has been red for 5.8 s at 14.4 m/s, a stop of 3.29 m/s² against the world's MAX_STOP_DECEL of 3.2,
+    # so it decides to go and crosses on red at step 23; the drive starts at step 16 in that same state.
+    (case,) = scenarios(1, start=284)
+    seq = case.seq
+    crossing = int(np.argmax(seq.ego_s >= seq.intersections[0].s_line))
+    assert seq.intersections[0].phase(crossing * DT) == PHASE_RED, "the world changed: pick another case"
+    assert too_late_at_start(seq, 16, len(seq.ego_s)) == frozenset({0})
+    (row,) = run_closed_loop(ExpertReplayPolicy(), [case]).scenarios
+    assert row["red_too_late_at_start"] == 1 and row["red_light_violations"] == 0 and row["red_approaches"] == 0
+    assert row["metrics"]["driving_score"][0] > 0.97
+    # Reds the expert stops for are never excused: the calibration's 60 sequences (which have such reds, and
+    # no drive that starts inside one too late) excuse none.
+    assert all(too_late_at_start(sc.seq, 16, len(sc.seq.ego_s)) == frozenset() for sc in scenarios(60))
 
 
 def test_leaving_the_road_per_km_driven_and_the_share_that_a_stall_wins():

@@ -10,7 +10,7 @@ import torch
 
 from redlight.closed_loop import ClosedLoopConfig, ConstantVelocityPolicy, Scenario, run_closed_loop
 from redlight.closed_loop.drive import CAMERA_SPAN_STEPS, Drive
-from redlight.closed_loop.modes import DriveRequest, missing_modes, result_matches
+from redlight.closed_loop.modes import SCORING_VERSION, DriveRequest, missing_modes, result_matches
 from redlight.data.schema import IMAGE_FRAMES
 from redlight.data.synthetic.world import WorldConfig, simulate_sequence
 from redlight.errors import ConfigError
@@ -79,9 +79,13 @@ def test_the_device_flag():
 def test_a_result_answers_only_the_request_it_was_made_for(tmp_path):
     request = DriveRequest(scenarios=7, lateral=("policy", "lane"))
     (tmp_path / "closed_loop").mkdir()
-    (tmp_path / "closed_loop" / "closed_loop.json").write_text(json.dumps({"request": request.record()}))
+    (tmp_path / "closed_loop" / "closed_loop.json").write_text(json.dumps({"request": request.record(),
+                                                                            "scoring": SCORING_VERSION}))
     assert result_matches(tmp_path / "closed_loop" / "closed_loop.json", request.record())
     assert missing_modes(tmp_path, request) == ["lane"]
+    # The same drives scored under an older definition of the metrics (no "scoring": version 1) are driven again.
+    (tmp_path / "closed_loop" / "closed_loop.json").write_text(json.dumps({"request": request.record()}))
+    assert missing_modes(tmp_path, request) == ["policy", "lane"]
     assert missing_modes(tmp_path, DriveRequest(scenarios=8, lateral=("policy", "lane"))) == ["policy", "lane"]
     (tmp_path / "closed_loop" / "closed_loop.json").write_text(json.dumps({"summary": {}}))  # made before requests
     assert missing_modes(tmp_path, request) == ["policy", "lane"]

@@ -116,10 +116,12 @@ def test_closed_loop_section_table_figure_strip_and_seed_spread(tmp_path):
     assert (tmp_path / "report" / "closed_loop_strip_full-seed0.png").is_file()
 
 
-def closed_loop_json(folder, scores, off_road, km=0.5):
+def closed_loop_json(folder, scores, off_road, km=0.5, scoring=None, too_late=()):
     """A stored closed loop of len(scores) scenarios (ids synth-0-00000i): driving score scores[i], off the road
-    where off_road[i], each having driven ``km`` km; every other metric (0, 1)."""
+    where off_road[i], each having driven ``km`` km; every other metric (0, 1). ``scoring``: its scoring version
+    (None: the current one); scenarios at the indices ``too_late`` start inside a red too late to stop for."""
     from redlight.closed_loop.metrics import METRIC_NAMES
+    from redlight.closed_loop.modes import SCORING_VERSION
 
     rows = []
     for i, (score, off) in enumerate(zip(scores, off_road)):
@@ -127,12 +129,27 @@ def closed_loop_json(folder, scores, off_road, km=0.5):
         metrics["driving_score"] = [score, 1.0]
         metrics["off_road_per_km"] = [int(off), km]
         rows.append({"scenario_id": f"synth-0-{i:06d}", "metrics": metrics, "ended": "off_road" if off else "completed",
-                     "failure": "off_road" if off else None, "driven_km": km})
+                     "failure": "off_road" if off else None, "driven_km": km,
+                     "red_too_late_at_start": int(i in too_late)})
     (folder / "closed_loop").mkdir()
     summary = {"driving_score": {"value": float(np.mean(scores)), "low": 0.0, "high": 1.0, "n": len(rows)},
                "scenarios": {"value": len(rows), "n": len(rows)}}
-    (folder / "closed_loop" / "closed_loop.json").write_text(json.dumps({"summary": summary, "scenarios": rows,
-                                                                         "config": {"replan_s": 0.5}}))
+    (folder / "closed_loop" / "closed_loop.json").write_text(json.dumps({
+        "summary": summary, "scenarios": rows, "config": {"replan_s": 0.5},
+        "scoring": SCORING_VERSION if scoring is None else scoring}))
+
+
+def test_the_report_names_unscored_reds_and_runs_scored_under_an_older_definition(tmp_path):
+    fake_run(tmp_path, "baseline-seed0", [], False)
+    closed_loop_json(tmp_path / "baseline-seed0", [0.5, 0.5, 0.5], [False] * 3, too_late=(1,))
+    fake_run(tmp_path, "full-seed0", ["dccl", "accl"], True)
+    closed_loop_json(tmp_path / "full-seed0", [0.5, 0.5, 0.5], [False] * 3, scoring=1)
+    _, _, text = build_report(tmp_path)
+    section = text[text.index("## Closed loop (full closed loop"):]
+    assert "1 of the 3 scenarios start inside a red light that the log's own expert runs" in section
+    assert "(synth-0-000001)" in section
+    stale = next(line for line in section.splitlines() if line.startswith("**Scored under an older definition**"))
+    assert "full-seed0" in stale and "baseline-seed0" not in stale
 
 
 def test_closed_loop_verdicts_pair_conditions_on_the_same_scenarios_within_each_seed(tmp_path):

@@ -88,6 +88,7 @@ def sweep_cmd(path, runs):
 
 
 STUB = """import json, os, sys, time
+from redlight.closed_loop.modes import SCORING_VERSION
 args = dict(a.split("=", 1) for a in sys.argv[1:] if a.startswith("--") and "=" in a)
 root, stage = args["--trainer.default_root_dir"], sys.argv[1]
 os.makedirs(os.path.join(root, "checkpoints"), exist_ok=True)
@@ -108,8 +109,8 @@ else:
         for mode in json.loads(args["--trainer.callbacks.lateral"]):
             out = os.path.join(root, {"policy": "closed_loop", "lane": "closed_loop_lane"}[mode])
             os.makedirs(out, exist_ok=True)
-            json.dump({"summary": {}, "request": {"split": "test", "scenarios": n, "ids": None, "replan_s": 0.5}},
-                      open(os.path.join(out, "closed_loop.json"), "w"))
+            json.dump({"summary": {}, "request": {"split": "test", "scenarios": n, "ids": None, "replan_s": 0.5},
+                       "scoring": SCORING_VERSION}, open(os.path.join(out, "closed_loop.json"), "w"))
         with open(os.path.join(root, "stages.log"), "a") as fh:
             fh.write(f"test drove {n}\\n")
 """
@@ -177,6 +178,7 @@ def test_failed_runs_are_listed_and_the_sweep_exits_non_zero(tiny_dataset, tmp_p
 
 
 CLOSED_LOOP_STUB = """import json, os, sys
+from redlight.closed_loop.modes import SCORING_VERSION
 args = sys.argv[1:]
 root = args[args.index("--out") + 1]
 modes = args[args.index("--lateral") + 1 : args.index("--out")]
@@ -187,8 +189,8 @@ with open(os.path.join(root, "stages.log"), "a") as fh:
 for mode in modes:
     out = os.path.join(root, {"policy": "closed_loop", "lane": "closed_loop_lane"}[mode])
     os.makedirs(out, exist_ok=True)
-    json.dump({"summary": {}, "request": {"split": "test", "scenarios": n, "ids": None, "replan_s": 0.5}},
-              open(os.path.join(out, "closed_loop.json"), "w"))
+    json.dump({"summary": {}, "request": {"split": "test", "scenarios": n, "ids": None, "replan_s": 0.5},
+               "scoring": SCORING_VERSION}, open(os.path.join(out, "closed_loop.json"), "w"))
 """
 
 
@@ -285,6 +287,36 @@ def test_the_dagger_stage_runs_after_test_into_a_sibling_run_and_resumes(tmp_pat
     assert len(commands) == 1  # done: a rerun repeats nothing
     with pytest.raises(sweep_module.SweepError, match="--dagger"):
         load_sweep(path, runs, dagger=0)
+
+
+def test_closed_loops_scored_under_an_older_definition_are_driven_again_in_the_run_and_its_dagger_run(tmp_path):
+    import redlight.sweep as sweep_module
+    from redlight.closed_loop.modes import SCORING_VERSION
+    from redlight.dagger.command import DAGGER_MARKER
+
+    sweep = load_sweep(stub_sweep(tmp_path), tmp_path / "runs", closed_loop=7, dagger=2)
+    run = sweep.runs[0]
+    request = {"split": "test", "scenarios": 7, "ids": None, "replan_s": 0.5}
+
+    def drove(folder, scoring):
+        for mode in ("closed_loop", "closed_loop_lane"):
+            (folder / mode).mkdir(parents=True, exist_ok=True)
+            stored = {"summary": {}, "request": request} | ({} if scoring is None else {"scoring": scoring})
+            (folder / mode / "closed_loop.json").write_text(json.dumps(stored))
+
+    run.folder.mkdir(parents=True)
+    (run.folder / "metrics.json").write_text("{}")
+    drove(run.folder, None)  # written before the scoring version existed
+    assert sweep_module._missing_modes(sweep, run) == ["policy", "lane"]
+    drove(run.folder, SCORING_VERSION)
+    assert sweep_module._missing_modes(sweep, run) == []
+    target = sweep_module.dagger_folder(run)
+    target.mkdir(parents=True)
+    (target / DAGGER_MARKER).write_text("{}")
+    drove(target, SCORING_VERSION - 1)
+    assert not sweep_module._dagger_done(sweep, run) and not sweep_module.run_complete(sweep, run)
+    drove(target, SCORING_VERSION)
+    assert sweep_module._dagger_done(sweep, run) and sweep_module.run_complete(sweep, run)
 
 
 def test_the_dagger_control_stage_runs_after_dagger_into_its_own_sibling_run_and_resumes(tmp_path, monkeypatch):

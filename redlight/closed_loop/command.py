@@ -180,6 +180,10 @@ def drive_module(module, datamodule, request: DriveRequest, out_for, wandb: dict
             log_to_wandb(wandb, result, out, base if lateral == "policy" else f"{base}-lane")
         log(f"closed loop, lateral = {lateral}:")
         log(closed_loop_table({"policy": result.summary}))
+        excused = [r["scenario_id"] for r in result.scenarios if r.get("red_too_late_at_start")]
+        if excused:
+            log(f"not scored: {len(excused)} red light(s) too late to stop for at the drive's start, which the log's "
+                f"expert runs too ({', '.join(excused)})")
         log(f"{result.sim_seconds:.0f} simulated s in {result.wall_seconds:.1f} s "
             f"({result.sim_seconds / max(result.wall_seconds, 1e-9):.0f} sim-s/s) on {policy.device}; wrote {path}")
     return written

@@ -9,7 +9,11 @@ ego's front projected on its lane, lights are non-dark intersections):
 - ``red_violation_rate``: crossings of a stop line while its light is red (amber is not a violation), per
   red approach: a light that is red when the ego reaches its line, or at which the ego waits (at rest at
   most ``approach_m`` before the line during red or amber). A light the scenario ends before the ego
-  reaches is not an approach.
+  reaches is not an approach, nor one in ``DriveTrace.too_late_at_start``: a red the log's own expert runs
+  because stopping was already too late (by the world's rule) in the state the drive starts from, which the
+  policy is handed. No policy can stop for it, so it scores nothing in any red metric (nuPlan scores only
+  at-fault collisions, for the same reason); the scenario row counts it as the ``red_too_late_at_start``
+  event.
 - ``red_violations_per_100km``: the same per 100 km driven.
 - ``amber_crossings``: crossings during amber per scenario (not an infraction; reported for context).
 - ``red_creep_violations``: crossings on red after coming to rest before that line, per red wait (a light
@@ -102,6 +106,9 @@ class DriveTrace:
     failure: str | None
     collisions: int = 0
     expert_others_s: np.ndarray | None = None
+    too_late_at_start: frozenset[int] = frozenset()
+    """Indices into ``lights`` of the reds the log's expert runs, committed before the drive's first step
+    (``runner.too_late_at_start``); no red metric counts them."""
 
 
 def _phases(inter, steps: np.ndarray) -> np.ndarray:
@@ -179,8 +186,12 @@ def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMet
     green_approached: set[int] = set()
     expert_others = (np.full((0, len(trace.expert_s)), np.nan) if trace.expert_others_s is None
                      else trace.expert_others_s)
+    too_late = 0
     for index, inter in enumerate(trace.lights):
         if inter.dark:
+            continue
+        if index in trace.too_late_at_start:
+            too_late += 1
             continue
         phases = _phases(inter, steps)
         to_line = inter.s_line - s
@@ -290,6 +301,7 @@ def drive_metrics(trace: DriveTrace, cfg: ClosedLoopMetricConfig = ClosedLoopMet
         "off_road_per_km": off_road_entry(trace.failure, driven_km),
     }
     out["events"] = {"red_light_violations": violations, "red_approaches": red_approaches,
+                     "red_too_late_at_start": too_late,
                      "red_creep_violations": creeps, "red_waits": red_waits,
                      "green_approaches": len(green_approached), "amber_crossings": amber, "false_stops": false_stops,
                      "collision": bool(collided), "collisions": int(trace.collisions), "failure": trace.failure,

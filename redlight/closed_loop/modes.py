@@ -32,16 +32,24 @@ class DriveRequest:
                 "replan_s": self.replan_s}
 
 
+SCORING_VERSION = 2
+"""The closed-loop metrics' definition a ``closed_loop.json`` was scored with (its ``scoring`` key; absent: 1).
+2: a red the log's own expert runs, too late to stop for in the state the drive starts from, is not a red
+approach (``metrics.DriveTrace.too_late_at_start``); 1 counted it, against every policy alike."""
+
+
 def result_matches(path: Path, request: dict) -> bool:
-    """Whether the ``closed_loop.json`` at ``path`` exists and answers ``request`` (``DriveRequest.record``):
-    a rerun with another ``--scenarios N`` or split must drive again, not keep the old result."""
+    """Whether the ``closed_loop.json`` at ``path`` exists, answers ``request`` (``DriveRequest.record``) and was
+    scored with ``SCORING_VERSION``: a rerun with another ``--scenarios N`` or split must drive again, not keep
+    the old result, and so must one scored under an older definition (drives are deterministic, so only the
+    scores change)."""
     if not path.is_file():
         return False
     try:
-        recorded = json.loads(path.read_text()).get("request")
+        stored = json.loads(path.read_text())
     except (OSError, ValueError):
         return False
-    return recorded == request
+    return stored.get("request") == request and stored.get("scoring", 1) == SCORING_VERSION
 
 
 def missing_modes(folder: str | Path, request: DriveRequest) -> list[str]:

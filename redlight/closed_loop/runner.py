@@ -22,6 +22,7 @@ from redlight.atomic import atomic_write_bytes, atomic_write_json
 from redlight.closed_loop.config import ClosedLoopConfig
 from redlight.closed_loop.drive import CAMERA_SPAN_STEPS, ENDED_OK, Drive
 from redlight.closed_loop.metrics import DriveTrace, drive_metrics, row_metrics, summarize_drives
+from redlight.closed_loop.modes import SCORING_VERSION
 from redlight.closed_loop.observation import build_batch, plan_to_world
 from redlight.closed_loop.scenario import Scenario
 from redlight.closed_loop.tracker import (
@@ -32,7 +33,8 @@ from redlight.closed_loop.tracker import (
     plan_profile,
     pursuit,
 )
-from redlight.data.synthetic.world import VEHICLE_LENGTH_M
+from redlight.data.synthetic.expert import logged_controller
+from redlight.data.synthetic.world import PHASE_RED, VEHICLE_LENGTH_M, Sequence
 from redlight.errors import ConfigError
 from redlight.kinematics import DT
 from redlight.metrics.results import json_safe
@@ -66,7 +68,8 @@ class ClosedLoopResult:
         """Everything but the traces, as strict JSON (NaN -> null)."""
         return json_safe({"summary": self.summary, "scenarios": self.scenarios, "sim_seconds": self.sim_seconds,
                           "wall_seconds": self.wall_seconds, "config": self.config, "world": self.world,
-                          "request": self.request, "peak_frames_per_drive": self.peak_frames_per_drive})
+                          "request": self.request, "peak_frames_per_drive": self.peak_frames_per_drive,
+                          "scoring": SCORING_VERSION})
 
     def save(self, out: str | Path) -> Path:
         """Write ``closed_loop.json`` and ``closed_loop_traces.npz`` into ``out`` (atomically); return the JSON."""
@@ -195,6 +198,23 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
     return rows, traces, frames, max((d.peak_frames for d in drives if not d.keep_frames), default=0)
 
 
+def too_late_at_start(seq: Sequence, start: int, end: int) -> frozenset[int]:
+    """Indices of ``seq``'s lights that the log's expert runs on red (crosses the line while it is red, steps
+    ``start..end-1``) having already decided, from the state at step ``start``, that stopping was too late (by
+    the world's rule: a stop needing more than ``MAX_STOP_DECEL``). Every drive starts in that logged state, so
+    no policy can stop there: the drive starts inside a red it cannot make (measured: 3 of the 1,500 test
+    sequences of the main job's world, one of them among the 100 it drives)."""
+    going = logged_controller(seq, start + 1).going  # the decisions made up to and at the shared first step
+    s = seq.ego_s[start:end]
+    committed = set()
+    for index in going:
+        inter = seq.intersections[index]
+        crossed = np.nonzero((s[:-1] < inter.s_line) & (s[1:] >= inter.s_line))[0]
+        if any(inter.phase((start + int(k) + 1) * DT) == PHASE_RED for k in crossed):
+            committed.add(index)
+    return frozenset(committed)
+
+
 def _score(drive: Drive, cfg: ClosedLoopConfig, p_red: list, traces: dict) -> dict:
     seq, lo, hi = drive.seq, drive.start, drive.last_step
     span = slice(lo, hi + 1)
@@ -204,7 +224,7 @@ def _score(drive: Drive, cfg: ClosedLoopConfig, p_red: list, traces: dict) -> di
         others_s=drive.others_s[:, span], others_v=drive.others_v[:, span],
         expert_s=seq.ego_s[lo:expert_hi], expert_v=seq.ego_v[lo:expert_hi],
         start=lo, lights=seq.intersections, failure=drive.failure, collisions=drive.collisions,
-        expert_others_s=logged_others(seq, lo, expert_hi),
+        expert_others_s=logged_others(seq, lo, expert_hi), too_late_at_start=too_late_at_start(seq, lo, expert_hi),
     )
     metrics = drive_metrics(trace, cfg.metrics)
     sid = drive.scenario.scenario_id
@@ -228,7 +248,8 @@ def logged_red_approaches(scenario: Scenario, cfg: ClosedLoopConfig) -> int:
     trace = DriveTrace(s=seq.ego_s[lo:hi], offset=np.zeros(n), v=seq.ego_v[lo:hi], a=seq.ego_a[lo:hi],
                        kappa=np.zeros(n), others_s=np.zeros((0, n)), others_v=np.zeros((0, n)),
                        expert_s=seq.ego_s[lo:hi], expert_v=seq.ego_v[lo:hi], start=lo, lights=seq.intersections,
-                       failure=None, expert_others_s=logged_others(seq, lo, hi))
+                       failure=None, expert_others_s=logged_others(seq, lo, hi),
+                       too_late_at_start=too_late_at_start(seq, lo, hi))
     return int(drive_metrics(trace, cfg.metrics)["events"]["red_approaches"])
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from redlight.closed_loop.metrics import METRIC_NAMES, METRICS, row_metrics, summarize_drives
-from redlight.closed_loop.modes import MODE_FOLDERS
+from redlight.closed_loop.modes import MODE_FOLDERS, SCORING_VERSION
 from redlight.metrics.bootstrap import BootstrapConfig
 from redlight.report import figures
 from redlight.report.paired import _by_condition, comparisons, verdict_tables
@@ -278,6 +278,7 @@ def closed_loop_section(runs, out: Path) -> list[str]:
                "sequences) from their logged start, replanning every "
                f"{first.get('config', {}).get('replan_s', 0.5)} s; values are `value [95% CI] (n)` with a "
                "scenario-level bootstrap. The open-loop rule rates of the same checkpoints are underneath.", ""]
+        md += scoring_notes(results)
         md += paired_closed_loop(runs, results)
         md += ["### Per run", "", closed_loop_table(summaries, {r.name: r.metrics for r in runs}), ""]
         md += _across_seeds(summaries)
@@ -291,6 +292,26 @@ def closed_loop_section(runs, out: Path) -> list[str]:
                 if strip_figure(traces, r.name, out / name):
                     md += [f"### One scenario: {r.name}", "", f"![closed-loop strip]({name})", ""]
                 break
+    return md
+
+
+def scoring_notes(results: dict[str, dict]) -> list[str]:
+    """Report lines on how the runs' red lights were scored: the reds no drive could stop for (too late at the
+    drive's start, not scored), and any run scored under an older definition (``SCORING_VERSION``), whose red
+    metrics are not comparable with the others'."""
+    md = []
+    current = {k: v for k, v in results.items() if v.get("scoring", 1) == SCORING_VERSION}
+    if current:
+        rows = next(iter(current.values())).get("scenarios", [])
+        excused = [r["scenario_id"] for r in rows if r.get("red_too_late_at_start")]
+        md += [f"{len(excused)} of the {len(rows)} scenarios start inside a red light that the log's own expert runs, "
+               "too late to stop for in the state every drive starts from; no red metric counts it"
+               + (f" ({', '.join(excused)})." if excused else "."), ""]
+    stale = sorted(set(results) - set(current))
+    if stale:
+        md += [f"**Scored under an older definition** (before scoring version {SCORING_VERSION}, which stopped "
+               f"counting those reds against every run): {', '.join(stale)}. Their red metrics are not comparable "
+               "with the other runs'; rerunning the sweep drives them again.", ""]
     return md
 
 
