@@ -149,6 +149,12 @@ def _evaluated_folder(run: Run, control: bool) -> Path:
     return control_folder(run) if control else dagger_folder(run)
 
 
+def dagger_drive_request(sweep: Sweep) -> DriveRequest:
+    """What a DAgger (or control) run is driven with after its rounds: ``--closed-loop N`` test scenarios, else
+    100 (``redlight dagger``'s default), in both modes."""
+    return DriveRequest(split="test", scenarios=sweep.closed_loop or 100, lateral=tuple(MODE_FOLDERS))
+
+
 def dagger_command(sweep: Sweep, run: Run, control: bool = False) -> list[str]:
     """``redlight dagger`` on the run's fit config and tested checkpoint: rounds into ``<run>/dagger``, the
     final model tested and driven (``--closed-loop`` scenarios, else 100) as the run ``dagger_folder``.
@@ -158,7 +164,7 @@ def dagger_command(sweep: Sweep, run: Run, control: bool = False) -> list[str]:
             "--ckpt_path", str(run.tested_checkpoint), "--rounds", str(sweep.dagger),
             "--out", str(run.folder / ("dagger_control" if control else "dagger")),
             "--evaluate", str(_evaluated_folder(run, control)),
-            "--closed-loop", str(sweep.closed_loop or 100)] + (["--fine_tune_only"] if control else [])
+            "--closed-loop", str(dagger_drive_request(sweep).scenarios)] + (["--fine_tune_only"] if control else [])
 
 
 def _dagger_done(sweep: Sweep, run: Run, control: bool = False) -> bool:
@@ -170,9 +176,9 @@ def _dagger_done(sweep: Sweep, run: Run, control: bool = False) -> bool:
     if not asked:
         return True
     folder = _evaluated_folder(run, control)
-    # A closed loop scored under an older definition is redone (the rounds are kept; only the evaluation reruns).
-    stale = bool(sweep.closed_loop) and bool(missing_modes(folder, drive_request(sweep)))
-    return (folder / DAGGER_MARKER).is_file() and not stale
+    # Its closed loop must answer the request the evaluation makes (dagger_command's --closed-loop) under the
+    # current scoring; otherwise the stage reruns, keeping the rounds: only the evaluation is redone.
+    return (folder / DAGGER_MARKER).is_file() and not missing_modes(folder, dagger_drive_request(sweep))
 
 
 def run_complete(sweep: Sweep, run: Run) -> bool:

@@ -26,6 +26,8 @@ from redlight.closed_loop.runner import too_late_at_start
 from redlight.data.synthetic.generate import make_samples_with_visibility
 from redlight.data.synthetic.render import render_frame, render_view
 from redlight.data.synthetic.world import (
+    PHASE_AMBER,
+    PHASE_GREEN,
     PHASE_RED,
     AgentSpec,
     Driver,
@@ -272,21 +274,38 @@ def test_a_red_too_late_to_stop_for_at_the_start_is_not_scored():
     assert excused["red_violations_per_100km"][0] == 1
 
 
-def test_the_expert_replay_is_not_charged_for_a_red_it_was_already_too_late_for():
-    # World sequence 284 (among the main job's 100 test scenarios): the expert starts 32 m before a line whose
-    # light has been red for 5.8 s at 14.4 m/s, a stop of 3.29 m/s² against the world's MAX_STOP_DECEL of 3.2,
-    # so it decides to go and crosses on red at step 23; the drive starts at step 16 in that same state.
+def test_which_reds_are_too_late_to_stop_for_at_the_start():
+    # The log from the drive's start at step 16: 10 m before a line, red since long before, at 13 m/s, which
+    # needs 8.45 m/s² to stop, more than the tracker's 8; the log drives through at that speed.
+    red = light(20.0, green_s=5.0, red_s=100.0, phase_s=5.0)
+    s, v = 10.0 + 1.3 * np.arange(40), np.full(40, 13.0)
+    assert too_late_at_start([red], s, v, 16, decel_max=8.0) == frozenset({0})
+    # 11 m before it (7.68 m/s² suffices) a drive can stop, although the log runs it: scored.
+    assert too_late_at_start([red], s - 1.0, v, 16, decel_max=8.0) == frozenset()
+    # The light turns green before the log reaches its line: no red to excuse.
+    turning = light(20.0, green_s=5.0, red_s=100.0, phase_s=105.0 - 1.75)  # a 105 s cycle, green from t = 1.75 s
+    assert turning.phase(1.6) == PHASE_RED and turning.phase(1.8) == PHASE_GREEN
+    assert too_late_at_start([turning], s, v, 16, decel_max=8.0) == frozenset()
+    # Amber at the start, red when the log crosses (a faster drive may still make it through before red); a
+    # line already behind; a dark light.
+    amber = light(20.0, green_s=5.0, amber_s=3.0, red_s=100.0, phase_s=6.0)
+    assert amber.phase(1.6) == PHASE_AMBER and amber.phase(2.4) == PHASE_RED
+    behind = light(9.0, green_s=5.0, red_s=100.0, phase_s=5.0)
+    dark = light(20.0, dark=True)
+    assert too_late_at_start([amber, behind, dark], s, v, 16, decel_max=8.0) == frozenset()
+
+
+def test_the_expert_replay_is_not_charged_for_a_red_no_drive_can_stop_for():
+    # World sequence 284, among the main job's 100 test scenarios: at step 16, where every drive starts, the
+    # expert is 10.2 m before a line red for 7.4 s, at 13.7 m/s (9.2 m/s² to stop), and crosses at step 24.
     (case,) = scenarios(1, start=284)
     seq = case.seq
     crossing = int(np.argmax(seq.ego_s >= seq.intersections[0].s_line))
     assert seq.intersections[0].phase(crossing * DT) == PHASE_RED, "the world changed: pick another case"
-    assert too_late_at_start(seq, 16, len(seq.ego_s)) == frozenset({0})
+    assert too_late_at_start(seq.intersections, seq.ego_s[16:], seq.ego_v[16:], 16, 8.0) == frozenset({0})
     (row,) = run_closed_loop(ExpertReplayPolicy(), [case]).scenarios
     assert row["red_too_late_at_start"] == 1 and row["red_light_violations"] == 0 and row["red_approaches"] == 0
     assert row["metrics"]["driving_score"][0] > 0.97
-    # Reds the expert stops for are never excused: the calibration's 60 sequences (which have such reds, and
-    # no drive that starts inside one too late) excuse none.
-    assert all(too_late_at_start(sc.seq, 16, len(sc.seq.ego_s)) == frozenset() for sc in scenarios(60))
 
 
 def test_leaving_the_road_per_km_driven_and_the_share_that_a_stall_wins():

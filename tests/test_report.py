@@ -146,10 +146,20 @@ def test_the_report_names_unscored_reds_and_runs_scored_under_an_older_definitio
     closed_loop_json(tmp_path / "full-seed0", [0.5, 0.5, 0.5], [False] * 3, scoring=1)
     _, _, text = build_report(tmp_path)
     section = text[text.index("## Closed loop (full closed loop"):]
-    assert "1 of the 3 scenarios start inside a red light that the log's own expert runs" in section
-    assert "(synth-0-000001)" in section
+    assert "no drive can stop for (the log's expert runs it too), not scored: synth-0-000001." in section
     stale = next(line for line in section.splitlines() if line.startswith("**Scored under an older definition**"))
-    assert "full-seed0" in stale and "baseline-seed0" not in stale
+    assert "left out here: full-seed0." in stale and "baseline-seed0" not in stale
+    per_run = section[section.index("### Per run"):]
+    header = next(line for line in per_run.splitlines() if line.startswith("| metric |"))
+    assert "baseline-seed0" in header and "full-seed0" not in header
+    # All scored under the older definition: they stay, comparable among themselves.
+    old = tmp_path / "old"
+    old.mkdir()
+    fake_run(old, "baseline-seed0", [], False)
+    closed_loop_json(old / "baseline-seed0", [0.5, 0.5, 0.5], [False] * 3, scoring=1)
+    _, _, text = build_report(old)
+    assert "kept, comparable only among themselves: baseline-seed0." in text
+    assert "not scored:" not in text
 
 
 def test_closed_loop_verdicts_pair_conditions_on_the_same_scenarios_within_each_seed(tmp_path):

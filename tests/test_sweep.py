@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from redlight.closed_loop.modes import SCORING_VERSION
 from redlight.sweep import SweepError, format_arg, load_sweep, run_name, stage_command, write_slurm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -253,6 +254,16 @@ def test_under_slurm_only_global_rank_zero_drives(tmp_path, monkeypatch):
     assert "--trainer.callbacks.scenarios=3" in fresh
 
 
+def drove(folder, scenarios, scoring=SCORING_VERSION):
+    """What a closed loop of the first ``scenarios`` test scenarios leaves in run folder ``folder`` (both modes),
+    scored under ``scoring`` (None: written before results recorded it)."""
+    request = {"split": "test", "scenarios": scenarios, "ids": None, "replan_s": 0.5}
+    for mode in ("closed_loop", "closed_loop_lane"):
+        (folder / mode).mkdir(parents=True, exist_ok=True)
+        stored = {"summary": {}, "request": request} | ({} if scoring is None else {"scoring": scoring})
+        (folder / mode / "closed_loop.json").write_text(json.dumps(stored))
+
+
 def test_the_dagger_stage_runs_after_test_into_a_sibling_run_and_resumes(tmp_path, monkeypatch):
     import redlight.sweep as sweep_module
 
@@ -264,6 +275,7 @@ def test_the_dagger_stage_runs_after_test_into_a_sibling_run_and_resumes(tmp_pat
             target = Path(cmd[cmd.index("--evaluate") + 1])
             target.mkdir(parents=True, exist_ok=True)
             (target / "metrics.json").write_text("{}")
+            drove(target, int(cmd[cmd.index("--closed-loop") + 1]))
             (target / "dagger.json").write_text("{}")  # last: the folder is complete
         return 0
 
@@ -291,32 +303,31 @@ def test_the_dagger_stage_runs_after_test_into_a_sibling_run_and_resumes(tmp_pat
 
 def test_closed_loops_scored_under_an_older_definition_are_driven_again_in_the_run_and_its_dagger_run(tmp_path):
     import redlight.sweep as sweep_module
-    from redlight.closed_loop.modes import SCORING_VERSION
     from redlight.dagger.command import DAGGER_MARKER
 
     sweep = load_sweep(stub_sweep(tmp_path), tmp_path / "runs", closed_loop=7, dagger=2)
     run = sweep.runs[0]
-    request = {"split": "test", "scenarios": 7, "ids": None, "replan_s": 0.5}
-
-    def drove(folder, scoring):
-        for mode in ("closed_loop", "closed_loop_lane"):
-            (folder / mode).mkdir(parents=True, exist_ok=True)
-            stored = {"summary": {}, "request": request} | ({} if scoring is None else {"scoring": scoring})
-            (folder / mode / "closed_loop.json").write_text(json.dumps(stored))
-
     run.folder.mkdir(parents=True)
     (run.folder / "metrics.json").write_text("{}")
-    drove(run.folder, None)  # written before the scoring version existed
+    drove(run.folder, 7, scoring=None)  # written before the scoring version existed
     assert sweep_module._missing_modes(sweep, run) == ["policy", "lane"]
-    drove(run.folder, SCORING_VERSION)
+    drove(run.folder, 7)
     assert sweep_module._missing_modes(sweep, run) == []
     target = sweep_module.dagger_folder(run)
     target.mkdir(parents=True)
     (target / DAGGER_MARKER).write_text("{}")
-    drove(target, SCORING_VERSION - 1)
+    drove(target, 7, scoring=SCORING_VERSION - 1)
     assert not sweep_module._dagger_done(sweep, run) and not sweep_module.run_complete(sweep, run)
-    drove(target, SCORING_VERSION)
+    drove(target, 7)
     assert sweep_module._dagger_done(sweep, run) and sweep_module.run_complete(sweep, run)
+    # Without --closed-loop the DAgger run is still driven, through `redlight dagger`'s 100 scenarios: those
+    # are what its folder must hold, under the current scoring.
+    unasked = load_sweep(stub_sweep(tmp_path), tmp_path / "runs", dagger=2)
+    assert not sweep_module._dagger_done(unasked, unasked.runs[0])  # it holds 7
+    drove(target, 100, scoring=None)
+    assert not sweep_module._dagger_done(unasked, unasked.runs[0])
+    drove(target, 100)
+    assert sweep_module._dagger_done(unasked, unasked.runs[0])
 
 
 def test_the_dagger_control_stage_runs_after_dagger_into_its_own_sibling_run_and_resumes(tmp_path, monkeypatch):
@@ -327,6 +338,7 @@ def test_the_dagger_control_stage_runs_after_dagger_into_its_own_sibling_run_and
     def fake_stage(cmd, log, env, children):
         commands.append(cmd)
         target = Path(cmd[cmd.index("--evaluate") + 1])  # what `redlight dagger --evaluate DIR` leaves
+        drove(target, int(cmd[cmd.index("--closed-loop") + 1]))
         target.mkdir(parents=True, exist_ok=True)
         (target / "metrics.json").write_text("{}")
         (target / "dagger.json").write_text("{}")
@@ -339,6 +351,7 @@ def test_the_dagger_control_stage_runs_after_dagger_into_its_own_sibling_run_and
     run.folder.mkdir(parents=True)
     (run.folder / "metrics.json").write_text("{}")
     sweep_module.dagger_folder(run).mkdir(parents=True)
+    drove(sweep_module.dagger_folder(run), 100)
     (sweep_module.dagger_folder(run) / "dagger.json").write_text("{}")  # DAgger done before: only the control runs
     assert not sweep_module.run_complete(sweep, run)
     assert sweep_module.execute_run(sweep, run, None, dict(os.environ), [], lambda: False) == "finished"

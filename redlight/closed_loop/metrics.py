@@ -9,11 +9,11 @@ ego's front projected on its lane, lights are non-dark intersections):
 - ``red_violation_rate``: crossings of a stop line while its light is red (amber is not a violation), per
   red approach: a light that is red when the ego reaches its line, or at which the ego waits (at rest at
   most ``approach_m`` before the line during red or amber). A light the scenario ends before the ego
-  reaches is not an approach, nor one in ``DriveTrace.too_late_at_start``: a red the log's own expert runs
-  because stopping was already too late (by the world's rule) in the state the drive starts from, which the
-  policy is handed. No policy can stop for it, so it scores nothing in any red metric (nuPlan scores only
-  at-fault collisions, for the same reason); the scenario row counts it as the ``red_too_late_at_start``
-  event.
+  reaches is not an approach, nor one in ``DriveTrace.too_late_at_start``: red when the drive starts, in the
+  log's state, with its line closer than the tracker's hardest braking can stop in, and run by the log's
+  expert too. No drive can stop for it, and a drive never comes back to a line it crossed, so no metric scores
+  anything at that light (nuPlan scores only at-fault collisions, for the same reason); the scenario row
+  counts it as the ``red_too_late_at_start`` event.
 - ``red_violations_per_100km``: the same per 100 km driven.
 - ``amber_crossings``: crossings during amber per scenario (not an infraction; reported for context).
 - ``red_creep_violations``: crossings on red after coming to rest before that line, per red wait (a light
@@ -107,8 +107,8 @@ class DriveTrace:
     collisions: int = 0
     expert_others_s: np.ndarray | None = None
     too_late_at_start: frozenset[int] = frozenset()
-    """Indices into ``lights`` of the reds the log's expert runs, committed before the drive's first step
-    (``runner.too_late_at_start``); no red metric counts them."""
+    """Indices into ``lights`` of the reds no drive can stop for from its first state (``runner.too_late_at_start``);
+    no metric scores anything at them."""
 
 
 def _phases(inter, steps: np.ndarray) -> np.ndarray:

@@ -34,8 +34,8 @@ class DriveRequest:
 
 SCORING_VERSION = 2
 """The closed-loop metrics' definition a ``closed_loop.json`` was scored with (its ``scoring`` key; absent: 1).
-2: a red the log's own expert runs, too late to stop for in the state the drive starts from, is not a red
-approach (``metrics.DriveTrace.too_late_at_start``); 1 counted it, against every policy alike."""
+2: a red that no drive can stop for from the logged state it starts in is not scored
+(``metrics.DriveTrace.too_late_at_start``); 1 counted it, against every policy alike."""
 
 
 def result_matches(path: Path, request: dict) -> bool:

@@ -33,8 +33,7 @@ from redlight.closed_loop.tracker import (
     plan_profile,
     pursuit,
 )
-from redlight.data.synthetic.expert import logged_controller
-from redlight.data.synthetic.world import PHASE_RED, VEHICLE_LENGTH_M, Sequence
+from redlight.data.synthetic.world import PHASE_RED, VEHICLE_LENGTH_M
 from redlight.errors import ConfigError
 from redlight.kinematics import DT
 from redlight.metrics.results import json_safe
@@ -198,21 +197,25 @@ def _run_batch(policy: Policy, scenarios: list[Scenario], cfg: ClosedLoopConfig,
     return rows, traces, frames, max((d.peak_frames for d in drives if not d.keep_frames), default=0)
 
 
-def too_late_at_start(seq: Sequence, start: int, end: int) -> frozenset[int]:
-    """Indices of ``seq``'s lights that the log's expert runs on red (crosses the line while it is red, steps
-    ``start..end-1``) having already decided, from the state at step ``start``, that stopping was too late (by
-    the world's rule: a stop needing more than ``MAX_STOP_DECEL``). Every drive starts in that logged state, so
-    no policy can stop there: the drive starts inside a red it cannot make (measured: 3 of the 1,500 test
-    sequences of the main job's world, one of them among the 100 it drives)."""
-    going = logged_controller(seq, start + 1).going  # the decisions made up to and at the shared first step
-    s = seq.ego_s[start:end]
-    committed = set()
-    for index in going:
-        inter = seq.intersections[index]
-        crossed = np.nonzero((s[:-1] < inter.s_line) & (s[1:] >= inter.s_line))[0]
+def too_late_at_start(lights: list, log_s: np.ndarray, log_v: np.ndarray, start: int,
+                      decel_max: float) -> frozenset[int]:
+    """Indices of the ``lights`` that no drive starting at step ``start`` can stop for: red at that step, with
+    the stop line closer than the braking distance at ``decel_max`` (m/s², the tracker's hardest braking,
+    reached at once: a lower bound on any drive's stopping distance), and crossed on red by the log itself.
+
+    ``log_s`` (m, the front's arc length) and ``log_v`` (m/s) are the log from step ``start`` on, (T,) each;
+    every drive starts in their first state. Measured: 3 of the 1,500 test sequences of the main job's world
+    start inside such a red, one of them among the 100 it drives (``docs/closed-loop.md``)."""
+    excused = set()
+    s0, v0 = float(log_s[0]), float(log_v[0])
+    for index, inter in enumerate(lights):
+        to_line = inter.s_line - s0
+        if inter.dark or inter.phase(start * DT) != PHASE_RED or to_line < 0 or v0 * v0 <= 2 * decel_max * to_line:
+            continue
+        crossed = np.nonzero((log_s[:-1] < inter.s_line) & (log_s[1:] >= inter.s_line))[0]
         if any(inter.phase((start + int(k) + 1) * DT) == PHASE_RED for k in crossed):
-            committed.add(index)
-    return frozenset(committed)
+            excused.add(index)
+    return frozenset(excused)
 
 
 def _score(drive: Drive, cfg: ClosedLoopConfig, p_red: list, traces: dict) -> dict:
@@ -224,7 +227,9 @@ def _score(drive: Drive, cfg: ClosedLoopConfig, p_red: list, traces: dict) -> di
         others_s=drive.others_s[:, span], others_v=drive.others_v[:, span],
         expert_s=seq.ego_s[lo:expert_hi], expert_v=seq.ego_v[lo:expert_hi],
         start=lo, lights=seq.intersections, failure=drive.failure, collisions=drive.collisions,
-        expert_others_s=logged_others(seq, lo, expert_hi), too_late_at_start=too_late_at_start(seq, lo, expert_hi),
+        expert_others_s=logged_others(seq, lo, expert_hi),
+        too_late_at_start=too_late_at_start(seq.intersections, seq.ego_s[lo:expert_hi], seq.ego_v[lo:expert_hi], lo,
+                                            cfg.tracker.decel_max),
     )
     metrics = drive_metrics(trace, cfg.metrics)
     sid = drive.scenario.scenario_id
@@ -249,7 +254,8 @@ def logged_red_approaches(scenario: Scenario, cfg: ClosedLoopConfig) -> int:
                        kappa=np.zeros(n), others_s=np.zeros((0, n)), others_v=np.zeros((0, n)),
                        expert_s=seq.ego_s[lo:hi], expert_v=seq.ego_v[lo:hi], start=lo, lights=seq.intersections,
                        failure=None, expert_others_s=logged_others(seq, lo, hi),
-                       too_late_at_start=too_late_at_start(seq, lo, hi))
+                       too_late_at_start=too_late_at_start(seq.intersections, seq.ego_s[lo:hi], seq.ego_v[lo:hi], lo,
+                                                           cfg.tracker.decel_max))
     return int(drive_metrics(trace, cfg.metrics)["events"]["red_approaches"])
 
 

@@ -271,6 +271,7 @@ def closed_loop_section(runs, out: Path) -> list[str]:
         results = {k: v for k, v in results.items() if v}
         if not results:
             continue
+        notes, results = scoring_notes(results)
         summaries = {k: summary_of(v) for k, v in results.items()}
         first = next(iter(results.values()))
         md += [f"## Closed loop ({meaning})", "",
@@ -278,7 +279,7 @@ def closed_loop_section(runs, out: Path) -> list[str]:
                "sequences) from their logged start, replanning every "
                f"{first.get('config', {}).get('replan_s', 0.5)} s; values are `value [95% CI] (n)` with a "
                "scenario-level bootstrap. The open-loop rule rates of the same checkpoints are underneath.", ""]
-        md += scoring_notes(results)
+        md += notes
         md += paired_closed_loop(runs, results)
         md += ["### Per run", "", closed_loop_table(summaries, {r.name: r.metrics for r in runs}), ""]
         md += _across_seeds(summaries)
@@ -295,24 +296,27 @@ def closed_loop_section(runs, out: Path) -> list[str]:
     return md
 
 
-def scoring_notes(results: dict[str, dict]) -> list[str]:
-    """Report lines on how the runs' red lights were scored: the reds no drive could stop for (too late at the
-    drive's start, not scored), and any run scored under an older definition (``SCORING_VERSION``), whose red
-    metrics are not comparable with the others'."""
-    md = []
+def scoring_notes(results: dict[str, dict]) -> tuple[list[str], dict[str, dict]]:
+    """How the runs' red lights were scored, as report lines, and the results to compare.
+
+    The lines name the scenarios whose red no drive could stop for (not scored), and any run scored under an
+    older definition (``SCORING_VERSION``): its red metrics are not comparable with the others', so where
+    runs of both kinds are present the older ones are left out of the section; where all are older they stay,
+    comparable among themselves."""
     current = {k: v for k, v in results.items() if v.get("scoring", 1) == SCORING_VERSION}
-    if current:
-        rows = next(iter(current.values())).get("scenarios", [])
-        excused = [r["scenario_id"] for r in rows if r.get("red_too_late_at_start")]
-        md += [f"{len(excused)} of the {len(rows)} scenarios start inside a red light that the log's own expert runs, "
-               "too late to stop for in the state every drive starts from; no red metric counts it"
-               + (f" ({', '.join(excused)})." if excused else "."), ""]
     stale = sorted(set(results) - set(current))
+    md = []
+    if current:
+        excused = sorted({r["scenario_id"] for v in current.values() for r in v.get("scenarios", [])
+                          if r.get("red_too_late_at_start")})
+        md += [f"Scenarios that start inside a red light no drive can stop for (the log's expert runs it too), "
+               f"not scored: {', '.join(excused) if excused else 'none'}.", ""]
     if stale:
+        kept = "left out here" if current else "kept, comparable only among themselves"
         md += [f"**Scored under an older definition** (before scoring version {SCORING_VERSION}, which stopped "
-               f"counting those reds against every run): {', '.join(stale)}. Their red metrics are not comparable "
-               "with the other runs'; rerunning the sweep drives them again.", ""]
-    return md
+               f"counting those reds against every run), {kept}: {', '.join(stale)}. Rerunning the sweep drives "
+               "them again.", ""]
+    return md, current or results
 
 
 def _across_seeds(summaries: dict[str, dict]) -> list[str]:
