@@ -204,7 +204,7 @@ def too_late_at_start(lights: list, log_s: np.ndarray, log_v: np.ndarray, start:
     reached at once: a lower bound on any drive's stopping distance), and crossed on red by the log itself.
 
     ``log_s`` (m, the front's arc length) and ``log_v`` (m/s) are the log from step ``start`` on, (T,) each;
-    every drive starts in their first state. Measured: 3 of the 1,500 test sequences of the main job's world
+    every drive starts in their first state. Measured: 2 of the 1,500 test sequences of the main job's world
     start inside such a red, one of them among the 100 it drives (``docs/closed-loop.md``)."""
     excused = set()
     s0, v0 = float(log_s[0]), float(log_v[0])
