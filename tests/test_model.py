@@ -240,3 +240,39 @@ def test_br_in_training_logs_the_weights_of_the_batch_it_trained_on(tiny_dataset
     for mean, expected_mean, top, expected_top in checks:
         assert mean == pytest.approx(expected_mean) and top == expected_top
     assert any(top > 1.0 for _, _, top, _ in checks), "some training batch must fire a trigger"
+
+
+def test_history_dropout_hides_the_history_in_training_only_and_moves_no_other_start(batch):
+    from redlight.model.encoders import ContextConfig, drop_history
+
+    off = VLA(VLAConfig())
+    assert off.ego_dropped is None and not any("ego_dropped" in k for k in off.state_dict())
+    on = VLA(VLAConfig(context=ContextConfig(history_dropout=1.0)))
+    shared = off.state_dict()
+    assert all(torch.equal(v, shared[k]) for k, v in on.state_dict().items() if k in shared)  # common random numbers
+    other = dict(batch, ego_history=batch["ego_history"].flip(0) + 1.0)
+    on.train()
+    assert torch.equal(on.encode(batch), on.encode(other))  # every history dropped: the bus never sees it
+    on.eval()
+    assert not torch.allclose(on.encode(batch), on.encode(other))  # inference always reads it
+    assert torch.equal(on.encode(batch), off.eval().encode(batch))  # and is the model without the option
+    # The share dropped is the configured probability (4,000 samples: 0.5 +- 0.025 at 3 sigma is 0.024).
+    torch.manual_seed(0)
+    tokens, dropped = torch.zeros(4000, 4, 8), torch.ones(4, 8)
+    share = drop_history(tokens, dropped, 0.5)[:, 0, 0].mean()
+    assert abs(float(share) - 0.5) < 0.025
+    assert torch.equal(drop_history(tokens, dropped, 0.0), tokens)
+    with pytest.raises(ConfigError, match=r"model\.vla\.context\.history_dropout=1\.5"):
+        ContextConfig(history_dropout=1.5)
+
+
+def test_every_parameter_gets_a_gradient_with_history_dropout(batch):
+    from redlight.losses import LossConfig, total_loss
+    from redlight.model.encoders import ContextConfig
+
+    for p in (0.0 + 1e-9, 1.0):  # none dropped, all dropped: both kinds of token stay in the graph
+        model = VLA(VLAConfig(context=ContextConfig(history_dropout=p),
+                              llm=TowerConfig(config=_tiny_qwen3(), train_mode="full"))).train()
+        total_loss(model(batch), batch, LossConfig(), model.cfg.decoder)["loss"].backward()
+        missing = [n for n, q in model.named_parameters() if q.requires_grad and q.grad is None]
+        assert not missing, missing

@@ -159,10 +159,20 @@ class ContextConfig:
     Attributes:
         ego_tokens: tokens for the (16, 4) ego history (16 must split evenly).
         route_tokens: tokens for the (20, 2) route polyline (20 must split evenly).
+        history_dropout: training only: the probability that a sample's ego-history tokens are replaced by
+            learned "no history" tokens (ChauffeurNet's past-motion dropout, 0.5 there), so the plan cannot
+            take a stop's onset from the braking already in the history and has to take it from the scene.
+            The plan's measured start state (v0 and the last row's acceleration and curvature) is kept. 0
+            (the default): off, and the model has no such tokens (checkpoints without them load unchanged).
     """
 
     ego_tokens: int = 4
     route_tokens: int = 4
+    history_dropout: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.history_dropout <= 1.0:
+            raise ConfigError(f"model.vla.context.history_dropout={self.history_dropout}: must be in [0, 1]")
 
 
 class EgoEncoder(ChunkTokens):
@@ -170,6 +180,13 @@ class EgoEncoder(ChunkTokens):
 
     def __init__(self, tokens: int, d_model: int):
         super().__init__(HISTORY_STEPS, 4, tokens, d_model, SPEED_SCALE)
+
+
+def drop_history(tokens: Tensor, dropped: Tensor, p: float) -> Tensor:
+    """Past-motion dropout: each sample's ego tokens (B, ego_tokens, d) become ``dropped`` (ego_tokens, d)
+    with probability ``p``, drawn from torch's global generator (seeded, and checkpointed for exact resume)."""
+    drop = torch.rand(tokens.shape[0], device=tokens.device) < p
+    return torch.where(drop[:, None, None], dropped.to(tokens.dtype).expand_as(tokens), tokens)
 
 
 class RouteEncoder(nn.Module):

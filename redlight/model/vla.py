@@ -24,7 +24,14 @@ from redlight.data.schema import IMAGE_FRAMES
 from redlight.errors import ConfigKeyError
 from redlight.model.action_decoder import ActionDecoder, DecoderConfig
 from redlight.model.backbone import TowerConfig, build_tower, hidden_size
-from redlight.model.encoders import ContextConfig, EgoEncoder, RouteEncoder, VisionConfig, VisionEncoder
+from redlight.model.encoders import (
+    ContextConfig,
+    EgoEncoder,
+    RouteEncoder,
+    VisionConfig,
+    VisionEncoder,
+    drop_history,
+)
 from redlight.model.init import run_seed, seeded_init
 from redlight.model.oracle import OracleConfig, OracleEncoder
 from redlight.model.rule_tokens import AuxTaskConfig, RuleTokens
@@ -110,6 +117,10 @@ class VLA(nn.Module):
             self.vision = VisionEncoder(cfg.vision, d) if cfg.vision.enabled else None
         with seeded_init(seed, "ego"):
             self.ego = EgoEncoder(cfg.context.ego_tokens, d)
+        self.ego_dropped = None  # context.history_dropout's "no history" tokens; absent when it is off
+        if cfg.context.history_dropout > 0:
+            with seeded_init(seed, "ego_dropped"):
+                self.ego_dropped = nn.Parameter(torch.randn(cfg.context.ego_tokens, d) * 0.02)
         with seeded_init(seed, "route"):
             self.route = RouteEncoder(cfg.context.route_tokens, d)
         with seeded_init(seed, "rules"):
@@ -150,7 +161,10 @@ class VLA(nn.Module):
                 raise ConfigKeyError("model.vla.vision.enabled is true but the batch has no 'images' "
                                "(set model.vla.vision.enabled: false for camera-less data)")
             parts["vision"] = self.vision(batch["images"]) + self.segment_embedding[0]
-        parts["ego"] = self.ego(batch["ego_history"]) + self.segment_embedding[1]
+        ego = self.ego(batch["ego_history"])
+        if self.training and self.ego_dropped is not None:
+            ego = drop_history(ego, self.ego_dropped, self.cfg.context.history_dropout)
+        parts["ego"] = ego + self.segment_embedding[1]
         parts["route"] = self.route(batch["route"], batch["goal"]) + self.segment_embedding[2]
         if self.oracle is not None:
             parts["oracle"] = self.oracle(batch)
