@@ -10,7 +10,8 @@ method: grid
 metric: {name: val/tl/ade@3s, goal: minimize}
 parameters:
   config:
-    values: [experiments/oracle.yaml, experiments/aux.yaml, experiments/baseline.yaml]
+    values: [experiments/oracle.yaml, experiments/aux.yaml, experiments/baseline.yaml, experiments/full.yaml,
+             experiments/blind.yaml, experiments/br.yaml]
   model.vla.context.history_dropout:
     values: [0.5]
   seed_everything:

@@ -19,7 +19,8 @@ SWEEPS = sorted((ROOT / "sweeps").glob("*.yaml"))
 EXPECTED_RUNS = {"2x2": 6, "toggles_4x4": 16, "w_max": 6, "triggers": 27, "aux_lambda": 9, "rule_tokens": 9,
                  "data_scaling": 5, "weighters": 8, "decoder": 16,
                  "oracle_decision_train": 2, "oracle_budget": 2, "aux_slot": 3, "budget_4x": 4, "decoder_rollout": 6,
-                 "decoder_rollout_4x": 4, "history_dropout": 3}
+                 "decoder_rollout_4x": 4, "history_dropout": 6,
+                 "history_dropout_4x": 4}
 
 
 @pytest.mark.parametrize("path", SWEEPS, ids=[p.stem for p in SWEEPS])
