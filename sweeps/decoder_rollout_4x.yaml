@@ -1,7 +1,7 @@
-# A diagnostic, not the benchmark: the two levers of issue 20 together. The decoder trained on its own rollouts
-# (model.vla.decoder.training: rollout; sweeps/decoder_rollout.yaml) is what the oracle's red line answered to at
-# the main job's 600 steps; 4x the steps (sweeps/budget_4x.yaml) is what leaving the road answered to. This
-# trains the oracle, AUX, Full and Baseline with both (about 17 min a run on 2 CPU cores; `--only` picks runs).
+# A diagnostic, not the benchmark: two of issue 20's levers together. The decoder trained on its own rollouts
+# (model.vla.decoder.training: rollout; sweeps/decoder_rollout.yaml) removed the oracle's red crossings on two
+# seeds of three at the main job's 600 steps; 4x the steps (sweeps/budget_4x.yaml) cut leaving the road. This
+# trains the oracle, AUX, Full and Baseline with both (about 10 min a run on 2 CPU cores; `--only` picks runs).
 # Each run pairs with the same condition and seed of sweeps/2x2.yaml, budget_4x and decoder_rollout.
 #   redlight sweep sweeps/decoder_rollout_4x.yaml --closed-loop 100 --only 0,1
 name: decoder_rollout_4x

@@ -1,6 +1,6 @@
 # A diagnostic, not the benchmark: past-motion dropout (sweeps/history_dropout.yaml) at 4x the main job's
-# steps (sweeps/budget_4x.yaml), the budget at which leaving the road stopped being the problem. The oracle, AUX,
-# Full and Baseline, about 9 min a run on 2 CPU cores (`--only` picks runs). Each run pairs with the same
+# steps (sweeps/budget_4x.yaml), the budget that cut leaving the road most. The oracle, AUX, Full and
+# Baseline, about 9 min a run on 2 CPU cores (`--only` picks runs). Each run pairs with the same
 # condition and seed of budget_4x (common random numbers).
 #   redlight sweep sweeps/history_dropout_4x.yaml --closed-loop 100 --only 0,1
 name: history_dropout_4x

@@ -248,6 +248,7 @@ def test_history_dropout_hides_the_history_in_training_only_and_moves_no_other_s
     off = VLA(VLAConfig())
     assert off.ego_dropped is None and not any("ego_dropped" in k for k in off.state_dict())
     on = VLA(VLAConfig(context=ContextConfig(history_dropout=1.0)))
+    assert "ego_dropped" in dict(on.named_parameters())
     shared = off.state_dict()
     assert all(torch.equal(v, shared[k]) for k, v in on.state_dict().items() if k in shared)  # common random numbers
     other = dict(batch, ego_history=batch["ego_history"].flip(0) + 1.0)

@@ -160,10 +160,12 @@ class ContextConfig:
         ego_tokens: tokens for the (16, 4) ego history (16 must split evenly).
         route_tokens: tokens for the (20, 2) route polyline (20 must split evenly).
         history_dropout: training only: the probability that a sample's ego-history tokens are replaced by
-            learned "no history" tokens (ChauffeurNet's past-motion dropout, 0.5 there), so the plan cannot
-            take a stop's onset from the braking already in the history and has to take it from the scene.
-            The plan's measured start state (v0 and the last row's acceleration and curvature) is kept. 0
-            (the default): off, and the model has no such tokens (checkpoints without them load unchanged).
+            learned "no history" tokens (ChauffeurNet's past-motion dropout, 0.5 there): on those samples the
+            plan cannot read a stop's onset off the braking already in the history and has to take it from
+            the scene. The plan's measured start state (v0 and the last row's acceleration and curvature,
+            which still seed its first chunk) is kept. 0 (the default): off, and the model has no such tokens
+            (checkpoints without them load unchanged). The tokens are the parameter ``vla.ego_dropped``: an
+            LR multiplier set for the prefix ``vla.ego`` does not reach them.
     """
 
     ego_tokens: int = 4
@@ -184,7 +186,8 @@ class EgoEncoder(ChunkTokens):
 
 def drop_history(tokens: Tensor, dropped: Tensor, p: float) -> Tensor:
     """Past-motion dropout: each sample's ego tokens (B, ego_tokens, d) become ``dropped`` (ego_tokens, d)
-    with probability ``p``, drawn from torch's global generator (seeded, and checkpointed for exact resume)."""
+    with probability ``p``, drawn from torch's default generator of the tokens' device (seeded, and
+    checkpointed for exact resume; the draw moves later draws of that stream, e.g. noisy-teacher noise)."""
     drop = torch.rand(tokens.shape[0], device=tokens.device) < p
     return torch.where(drop[:, None, None], dropped.to(tokens.dtype).expand_as(tokens), tokens)
 
