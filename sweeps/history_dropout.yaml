@@ -4,7 +4,8 @@
 # score well in open loop and never start braking in closed loop). Each run pairs with the same condition and
 # seed of sweeps/2x2.yaml (common random numbers: the same data, and the same initial weights for every module
 # the two share).
-#   redlight sweep sweeps/history_dropout.yaml --seeds 0,1,2 --closed-loop 100 --only 0,1,2,3,4,5  (oracle, AUX)
+#   redlight sweep sweeps/history_dropout.yaml --seeds 0,1,2 --closed-loop 100  (with --only 0,1,...,11: the
+#   oracle, AUX, Baseline and Full, the runs in docs/results.md)
 name: history_dropout
 method: grid
 metric: {name: val/tl/ade@3s, goal: minimize}
