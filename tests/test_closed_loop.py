@@ -265,9 +265,9 @@ def test_a_red_too_late_to_stop_for_at_the_start_is_not_scored():
     red, later = light(50.0, green_s=5.0, red_s=100.0, phase_s=5.0), light(150.0, green_s=5.0, red_s=100.0, phase_s=5.0)
     s = 10.0 * 0.1 * np.arange(200)
     v = np.full(200, 10.0)
-    scored = drive_metrics(trace(s, v, [red, later]))
-    assert scored["red_violation_rate"] == (2, 2) and scored["events"]["red_too_late_at_start"] == 0
     drive = trace(s, v, [red, later])
+    scored = drive_metrics(drive)
+    assert scored["red_violation_rate"] == (2, 2) and scored["events"]["red_too_late_at_start"] == 0
     excused = drive_metrics(dataclasses.replace(drive, too_late_at_start=frozenset({0})))
     assert excused["red_violation_rate"] == (1, 1) and excused["events"]["red_too_late_at_start"] == 1
     assert excused["driving_score"][0] == pytest.approx(0.7)  # one violation's penalty, not two

@@ -209,8 +209,8 @@ def too_late_at_start(lights: list, log_s: np.ndarray, log_v: np.ndarray, start:
     excused = set()
     s0, v0 = float(log_s[0]), float(log_v[0])
     for index, inter in enumerate(lights):
-        to_line = inter.s_line - s0
-        if inter.dark or inter.phase(start * DT) != PHASE_RED or to_line < 0 or v0 * v0 <= 2 * decel_max * to_line:
+        # A dark light has no phase, and a line behind the start is never crossed: neither is excused.
+        if inter.phase(start * DT) != PHASE_RED or v0 * v0 <= 2 * decel_max * (inter.s_line - s0):
             continue
         crossed = np.nonzero((log_s[:-1] < inter.s_line) & (log_s[1:] >= inter.s_line))[0]
         if any(inter.phase((start + int(k) + 1) * DT) == PHASE_RED for k in crossed):
