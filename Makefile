@@ -55,7 +55,11 @@ docs: install ## build the docs site into site/ (mkdocs; `.venv/bin/mkdocs serve
 lint: install ## ruff
 	$(BIN)/ruff check redlight tests benchmarks
 
-bench: install ## ratio benchmarks (numbers go to benchmarks/results/)
+$(VENV)/.installed-bench: $(VENV)/.installed-123d
+	$(BIN)/python -m pip install --quiet -e ".[dev,123d,bench]"
+	touch $@
+
+bench: $(VENV)/.installed-bench ## ratio benchmarks (numbers go to benchmarks/results/)
 	$(BIN)/python benchmarks/run_all.py
 
 data: install ## generate (or reuse) the default synthetic dataset that training uses, and print its statistics

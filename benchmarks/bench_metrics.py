@@ -11,7 +11,7 @@ from common import bench_dataset, tiny_config, write_result
 
 def _synthetic_batches(total: int, batch_size: int = 1000):
     from redlight.data.schema import collate
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
 
     data = SplitData(bench_dataset(), "train")
     base = collate([data.sample(i) for i in range(min(batch_size, len(data)))])

@@ -8,11 +8,13 @@ import bench_decoder
 import bench_metrics
 import bench_report
 import bench_reweighting
+import bench_storage
 import bench_train
 import gpu_step
 
 if __name__ == "__main__":
     bench_data.main()
+    bench_storage.main()
     bench_convert.main()
     bench_convert_123d.main()
     bench_reweighting.main()

@@ -12,7 +12,7 @@ from pathlib import Path
 import yaml
 
 from redlight.atomic import atomic_write_bytes
-from redlight.data.shards import SplitData
+from redlight.data.split import SplitData
 from redlight.data.stats import split_batch
 from redlight.reweighting import ReweightingConfig, trigger_masks
 

@@ -25,11 +25,19 @@ def _data_parser(sub) -> None:
                        help="rendered frame size (default 64 128)")
     synth.add_argument("--no-images", action="store_true", help="camera-less dataset")
     stats = dsub.add_parser("stats", help="print Table 1, target figures and trigger coverage")
-    stats.add_argument("dir", help="dataset directory")
+    stats.add_argument("dir", help="dataset: a directory or a URI (s3://, gs://, file://)")
     stats.add_argument("--json", help="also write the statistics as JSON here")
+    verify = dsub.add_parser("verify", help="check every file of a dataset against its manifest's sizes and SHA-256 "
+                                            "(reads the whole dataset once)")
+    verify.add_argument("dir", help="dataset: a directory or a URI")
+    upgrade = dsub.add_parser("upgrade", help="convert a format-v2 dataset (raw frames under zlib) to v3 (each frame "
+                                              "stored once, in an image codec); the samples stay the same")
+    upgrade.add_argument("src", help="the v2 dataset directory")
+    upgrade.add_argument("out", help="the v3 dataset to write: a directory or a URI")
+    _codec_arguments(upgrade, default="raw")
     conv = dsub.add_parser("convert-scenarionet", help="convert ScenarioNet pickles into the on-disk format")
     conv.add_argument("--src", required=True, help="folder of ScenarioNet scenario .pkl files")
-    conv.add_argument("--out", required=True, help="dataset directory to write")
+    conv.add_argument("--out", required=True, help="dataset to write: a directory or a URI (s3://, gs://, file://)")
     conv.add_argument("--val-fraction", type=float, default=0.2)
     conv.add_argument("--test-fraction", type=float, default=0.2)
     conv.add_argument("--seed", type=int, default=0)
@@ -40,7 +48,7 @@ def _data_parser(sub) -> None:
     c123 = dsub.add_parser("convert-123d", help="convert 123D logs (py123d: nuPlan, nuScenes, Waymo, AV2, CARLA, ...) "
                                              "with their front camera into the on-disk format")
     c123.add_argument("--src", required=True, help="a 123D data root (logs/ and maps/) or any folder of 123D logs")
-    c123.add_argument("--out", required=True, help="dataset directory to write")
+    c123.add_argument("--out", required=True, help="dataset to write: a directory or a URI (s3://, gs://, file://)")
     c123.add_argument("--maps", default=None, help="the 123D maps folder (default: SRC/maps when SRC is a data root; "
                                                    "per-log maps are found in their log folders)")
     c123.add_argument("--camera", default="pcam_f0", help="the camera, as py123d names it (pcam_f0: the front one)")
@@ -48,6 +56,7 @@ def _data_parser(sub) -> None:
                       help="frames are resized to this (bilinear; untouched at their native size); the paper's is "
                            "480 960")
     c123.add_argument("--no-images", action="store_true", help="camera-less dataset (no camera needed)")
+    _codec_arguments(c123, default="jpeg")
     c123.add_argument("--frame-stride", type=int, default=10, help="steps of 0.1 s between frames cut from a log")
     c123.add_argument("--val-fraction", type=float, default=0.2)
     c123.add_argument("--test-fraction", type=float, default=0.2)
@@ -62,6 +71,22 @@ def _data_parser(sub) -> None:
     e123.add_argument("--split", default="redlight_test", help="py123d split name of the logs")
     e123.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
                       help="rendered frame size (default 64 128)")
+
+
+def _codec_arguments(parser, default: str) -> None:
+    from redlight.data.codecs import CODECS, DEFAULT_JPEG_QUALITY, SUBSAMPLING
+
+    parser.add_argument("--image-codec", choices=CODECS, default=default,
+                        help=f"how camera frames are stored (default {default}; raw and png are lossless)")
+    parser.add_argument("--jpeg-quality", type=int, default=DEFAULT_JPEG_QUALITY, help="JPEG quality 1-100")
+    parser.add_argument("--jpeg-subsampling", choices=tuple(SUBSAMPLING), default="4:2:0",
+                        help="JPEG chroma subsampling")
+
+
+def _codec(args):
+    from redlight.data.codecs import FrameCodec
+
+    return FrameCodec(args.image_codec, args.jpeg_quality, args.jpeg_subsampling)
 
 
 def _print_conversion(summary: dict, smooth: str) -> int:
@@ -96,6 +121,19 @@ def _run_data(args) -> int:
         if args.json:
             atomic_write_json(args.json, stats)
         return 0
+    if args.data_verb == "verify":
+        from redlight.data.shards import verify_dataset
+
+        checked = verify_dataset(args.dir)
+        for split, counts in checked.items():
+            print(f"{split}: {counts['files']} files, {counts['bytes'] / 2**20:.1f} MiB: sizes and SHA-256 as listed")
+        return 0
+    if args.data_verb == "upgrade":
+        from redlight.data.upgrade import upgrade_dataset
+
+        summary = upgrade_dataset(args.src, args.out, _codec(args))
+        print(json.dumps(summary, indent=2))
+        return 0
     if args.data_verb == "convert-scenarionet":
         from redlight.data.ego_track import TrackConditioning
         from redlight.data.scenarionet import convert_directory
@@ -111,7 +149,8 @@ def _run_data(args) -> int:
         summary = convert_123d(args.src, args.out, camera=None if args.no_images else args.camera,
                                image_size=tuple(args.image_size), frame_stride=args.frame_stride,
                                val_fraction=args.val_fraction, test_fraction=args.test_fraction, seed=args.seed,
-                               conditioning=TrackConditioning(smooth=args.smooth), maps=args.maps)
+                               conditioning=TrackConditioning(smooth=args.smooth), maps=args.maps,
+                               codec=_codec(args))
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "export-123d":
         from redlight.data.synthetic.export_123d import export_world
@@ -159,7 +198,7 @@ def _run_calibrate(args) -> int:
 
 def _evaluate_parser(sub) -> None:
     ev = sub.add_parser("evaluate", help="score a predictions npz on a split (tables + JSON with CIs)")
-    ev.add_argument("--data", required=True, help="dataset directory")
+    ev.add_argument("--data", required=True, help="dataset: a directory or a URI (s3://, gs://, file://)")
     ev.add_argument("--split", default="val")
     ev.add_argument("--predictions", help="predictions npz (sample_id, future_delta, aux outputs)")
     ev.add_argument("--compare", nargs=2, metavar=("A", "B"), help="paired bootstrap of B - A")

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from redlight.data.schema import FUTURE_STEPS
-from redlight.data.shards import SplitData
+from redlight.data.split import SplitData
 from redlight.data.stats import split_batch
 from redlight.data.targets import check_target_rules, recorded_target_rules
 from redlight.errors import RedlightError

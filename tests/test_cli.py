@@ -226,7 +226,7 @@ def test_csv_and_tensorboard_loggers_are_one_config_away(logger, pattern, tiny_d
 @pytest.mark.slow
 def test_a_checkpoint_loads_back_into_the_same_model(tiny_dataset, tmp_path):
     from redlight.data.schema import collate
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
     from redlight.model.rule_tokens import AuxTaskConfig
     from redlight.model.vla import VLAConfig
 

@@ -8,7 +8,7 @@ import yaml
 
 from redlight.calibrate import calibrated_weight
 from redlight.commands import run_project_verb
-from redlight.data.shards import SplitData
+from redlight.data.split import SplitData
 from redlight.evaluate import PredictionsError, evaluate, load_predictions
 
 
@@ -39,7 +39,7 @@ def test_calibration_rule_and_file(tiny_dataset, tmp_path, capsys):
     assert set(cfg) == {"dccl", "accl", "rule", "lateral"} and 1.0 <= cfg["dccl"]["w_hard_brake"] <= 15.0
     assert "rule/green_launch" in text and "lateral/sustained_curvature" in text
     # The rule weighter's weights come from its own firing frequency on the training split.
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
     from redlight.data.stats import split_batch
     from redlight.reweighting import trigger_masks
 

@@ -19,7 +19,9 @@ from redlight.closed_loop import (
 )
 from redlight.dagger.labeller import ExpertLabeller
 from redlight.dagger.rounds import DaggerConfig, run_dagger
-from redlight.data.shards import SplitData, read_manifest
+from redlight.data.schema import SCHEMA_VERSION
+from redlight.data.shards import read_manifest
+from redlight.data.split import SplitData
 from redlight.data.synthetic.expert import controller_states, expert_plan
 from redlight.data.synthetic.world import PHASE_GREEN
 from redlight.errors import ConfigError, ConfigKeyError
@@ -127,7 +129,7 @@ def test_a_camera_policy_on_a_camera_less_world_names_both_keys(tiny_camera_less
 def test_real_logs_are_refused_there_is_no_expert_to_ask(tmp_path):
     data = tmp_path / "real"
     data.mkdir()
-    (data / "manifest.json").write_text(json.dumps({"schema_version": 2, "splits": {},
+    (data / "manifest.json").write_text(json.dumps({"schema_version": SCHEMA_VERSION, "splits": {},
                                                     "generator": {"name": "redlight.scenarionet"}}))
     ckpt = write_checkpoint(tmp_path / "model.ckpt")
     config = write_config(tmp_path / "config.yaml", data, wandb=False)

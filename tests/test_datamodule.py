@@ -3,7 +3,8 @@ import pytest
 import torch
 
 from redlight.data.datamodule import DrivingDataModule, EvalShardSampler, SyntheticDataModule, nested_fraction_indices
-from redlight.data.shards import SplitData, read_manifest
+from redlight.data.shards import read_manifest
+from redlight.data.split import SplitData
 from redlight.data.synthetic.generate import split_assignment
 from redlight.data.synthetic.world import WorldConfig
 

@@ -118,7 +118,7 @@ def test_target_rules_are_recorded_and_a_disagreement_names_both_values(tiny_dat
 
     preds = tmp_path / "p.npz"
     from redlight.callbacks import save_predictions
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
 
     data = SplitData(tiny_dataset, "val")
     save_predictions(preds, list(data.sample_ids), {"future_delta": data.columns["future_delta"]})

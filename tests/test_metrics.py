@@ -7,7 +7,7 @@ import torch
 from ddp_helpers import run_on_ranks
 
 from redlight.data.schema import collate, concat_batches
-from redlight.data.shards import SplitData
+from redlight.data.split import SplitData
 from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals, paired_bootstrap
 from redlight.metrics.collection import metric_template, stage_collections
 from redlight.metrics.displacement import DisplacementMetrics

@@ -5,7 +5,7 @@ import torch
 from transformers import AutoConfig, AutoModel
 
 from redlight.data.schema import collate
-from redlight.data.shards import SplitData
+from redlight.data.split import SplitData
 from redlight.errors import ConfigError
 from redlight.model.backbone import LoraSettings, TowerConfig, build_tower
 from redlight.model.encoders import VisionConfig

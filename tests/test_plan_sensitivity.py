@@ -99,7 +99,7 @@ def test_without_perturbed_predictions_n_is_zero():
 
 def test_the_module_runs_both_rollouts_on_the_sampled_rows_only(tiny_dataset):
     from redlight.data.datamodule import collate
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
     from redlight.module import RedLightModule
 
     data = SplitData(tiny_dataset, "val")

@@ -67,14 +67,15 @@ def test_data_without_swapped_frames_reports_n_zero_and_never_fails():
 
 def test_the_module_reruns_only_counterfactual_rows_and_swaps_perception_for_the_oracle(tiny_dataset):
     from redlight.data.schema import collate
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
     from redlight.model.oracle import OracleConfig
     from redlight.model.vla import VLAConfig
     from redlight.module import RedLightModule
 
     data = SplitData(tiny_dataset, "val")
-    with_cf = [i for i in range(len(data)) if data.images_swapped[i] is not None][:8]
-    without = [i for i in range(len(data)) if data.images_swapped[i] is None][:8]
+    has = data.has_swapped()
+    with_cf = [i for i in range(len(data)) if has[i]][:8]
+    without = [i for i in range(len(data)) if not has[i]][:8]
     batch = collate([data.sample(i) for i in sorted(with_cf + without)])
     assert batch["has_swapped"].any() and not batch["has_swapped"].all()
     torch.manual_seed(0)

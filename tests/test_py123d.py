@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from redlight.cli import lightning_cli
+from redlight.data.codecs import FrameCodec
 from redlight.data.datamodule import DrivingDataModule
 from redlight.data.py123d_logs import (
     CAMERA_TOLERANCE_S,
@@ -23,7 +24,8 @@ from redlight.data.py123d_logs import (
     nearest_frames,
     read_log,
 )
-from redlight.data.shards import SplitData, read_manifest
+from redlight.data.shards import read_manifest
+from redlight.data.split import SplitData
 from redlight.data.synthetic.export_123d import (
     camera_intrinsics,
     export_sequence,
@@ -52,7 +54,9 @@ def exported(tmp_path_factory):
     seqs = {i: simulate_sequence(0, i, NOISE_FREE) for i in INDICES}
     for i, seq in seqs.items():
         export_sequence(seq, root / "src", log_name(0, i), SPLIT, NOISE_FREE)
-    summary = convert_directory(root / "src", root / "out", frame_stride=1, val_fraction=0.25, test_fraction=0.25)
+    # Lossless frames: the round trip compares pixels exactly (the JPEG default has its own test).
+    summary = convert_directory(root / "src", root / "out", frame_stride=1, val_fraction=0.25, test_fraction=0.25,
+                                codec=FrameCodec("raw"))
     return root, seqs, summary
 
 
@@ -186,6 +190,14 @@ def test_resize_and_image_size_refusal(exported, tmp_path):
     small = convert_directory(root / "src", tmp_path / "small", image_size=(32, 64), frame_stride=20)
     data = SplitData(tmp_path / "small", "train")
     assert data.sample(0)["images"].shape == (5, 3, 32, 64) and small["camera_coverage"]["image_size"] == [32, 64]
+    # The default codec is JPEG q95: lossy, within a few grey levels of the lossless conversion's pixels.
+    assert read_manifest(tmp_path / "small")["format"]["frames"] == {"codec": "jpeg", "quality": 95,
+                                                                     "subsampling": "4:2:0"}
+    convert_directory(root / "src", tmp_path / "lossless", image_size=(32, 64), frame_stride=20,
+                      codec=FrameCodec("raw"))
+    exact = SplitData(tmp_path / "lossless", "train")
+    err = [np.abs(data.sample(i)["images"].astype(float) - exact.sample(i)["images"]).mean() for i in range(len(data))]
+    assert len(data) == len(exact) and 0 < max(err) < 4.0
     with pytest.raises(ConfigError, match=r"image_size=\[480, 960\].*32x64"):
         DrivingDataModule(path=str(tmp_path / "small"), image_size=[480, 960]).split("train")
     DrivingDataModule(path=str(tmp_path / "small"), image_size=[32, 64]).split("train")  # the right size passes

@@ -146,7 +146,7 @@ def test_the_report_opens_with_paired_verdicts_names_missing_runs_and_draws_the_
 
 
 def test_weight_shares_partition_the_frames_and_the_weight(tiny_dataset):
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
     from redlight.data.stats import split_batch
     from redlight.report.explain import weight_coverage
     from redlight.reweighting import ReweightingConfig, behavior_weights

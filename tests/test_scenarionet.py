@@ -13,7 +13,7 @@ import pytest
 from redlight.data.ego_track import TrackConditioning, condition_track
 from redlight.data.scenarionet import ScenarioError, convert_directory, convert_scenario, load_scenario
 from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED, validate_sample
-from redlight.data.shards import SplitData
+from redlight.data.split import SplitData
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "scenarionet-womd"
 ROOT = Path(__file__).resolve().parents[1]

@@ -132,7 +132,7 @@ def test_no_non_image_input_carries_the_light_colour():
 
 
 def test_model_inputs_ignore_targets(tiny_dataset):
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
     from redlight.model.vla import VLA
 
     torch.manual_seed(0)
@@ -264,7 +264,7 @@ def test_swapped_frames_differ_from_the_originals_only_in_lamp_pixels():
 
 
 def test_only_validation_and_test_get_counterfactual_frames_and_stats_report_them(tmp_path):
-    from redlight.data.shards import SplitData
+    from redlight.data.split import SplitData
     from redlight.data.stats import dataset_statistics, format_statistics
 
     root = generate_dataset(tmp_path / "d", sequences=16, seed=5, workers=1, progress=False)

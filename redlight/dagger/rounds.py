@@ -25,8 +25,7 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from redlight.atomic import atomic_write_json
-from redlight.data.shards import file_sha256
+from redlight.atomic import atomic_write_json, file_sha256
 from redlight.errors import ConfigError, InputNotFoundError
 
 ROUND_FILE = "round.json"
@@ -166,6 +165,7 @@ def collect(module, dataset: Path, cfg: DaggerConfig, round_index: int, policy: 
     from redlight.closed_loop.runner import run_closed_loop
     from redlight.closed_loop.scenario import load_scenarios
     from redlight.dagger.labeller import ExpertLabeller
+    from redlight.data.codecs import RENDERED
     from redlight.data.shards import read_manifest, write_manifest, write_split
 
     first = (round_index - 1) * cfg.scenarios
@@ -180,13 +180,13 @@ def collect(module, dataset: Path, cfg: DaggerConfig, round_index: int, policy: 
                              ClosedLoopConfig(replan_s=cfg.replan_s, batch_size=cfg.batch_size, lateral=cfg.lateral),
                              keep_frames=0, recorder=labeller)
     wall = time.perf_counter() - wall
-    entry = write_split(out, "train", labeller.samples)
+    entry = write_split(out, "train", labeller.samples, codec=RENDERED)
     source = read_manifest(dataset).get("generator") or {}
     write_manifest(out, {"train": entry}, {
         "name": "redlight.dagger", "policy": str(policy), "round": round_index, "source_dataset": str(dataset),
         "world_version": source.get("world_version"), "lateral": cfg.lateral, "replan_s": cfg.replan_s,
         "rest_at_red": cfg.rest_at_red,
-        "scenarios": [sc.scenario_id for sc in scenarios]})
+        "scenarios": [sc.scenario_id for sc in scenarios]}, RENDERED)
     drove = {k: result.summary[k]["value"] for k in ("driving_score", "failure_rate", "red_violation_rate",
                                                      "collision_rate")}
     return {"frames": labeller.frames, "sim_seconds": result.sim_seconds, "collect_wall_seconds": wall,

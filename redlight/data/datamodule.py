@@ -25,8 +25,10 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
 
+from redlight.data.decode import decode_batch_frames
 from redlight.data.schema import collate
-from redlight.data.shards import SplitData
+from redlight.data.split import DEFAULT_CACHE_BYTES, VERIFY_MODES, SplitData
+from redlight.data.storage import Location, is_uri
 from redlight.data.synthetic.generate import (
     DEFAULT_SEQUENCES,
     DEFAULT_TEST_FRACTION,
@@ -42,21 +44,24 @@ SEED_MODULUS = 2**40
 
 
 class FrameDataset(Dataset):
-    """Map-style view of a split restricted to ``indices`` (rows of the split)."""
+    """Map-style view of a split restricted to ``indices`` (rows of the split). Frames decode here, in the
+    DataLoader's workers, unless ``decode`` is False (they then travel encoded, for ``decode_device``)."""
 
-    def __init__(self, data: SplitData, indices: np.ndarray | None = None, drop_images: bool = False):
+    def __init__(self, data: SplitData, indices: np.ndarray | None = None, drop_images: bool = False,
+                 decode: bool = True):
         self.data = data
         self.indices = np.arange(len(data)) if indices is None else np.asarray(indices)
         self.drop_images = drop_images
+        self.decode = decode
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def __getitem__(self, i: int) -> dict:
-        sample = self.data.sample(int(self.indices[i]))
         if self.drop_images:
-            sample.pop("images", None)
-            sample.pop("images_swapped", None)
+            sample = self.data.sample(int(self.indices[i]), frames=False)
+        else:
+            sample = self.data.sample(int(self.indices[i]), decode=self.decode)
         return sample
 
 
@@ -120,10 +125,11 @@ def nested_fraction_indices(sequence_index: dict[str, list[int]], fraction: floa
 
 
 class DrivingDataModule(L.LightningDataModule):
-    """Reads any redlight dataset directory (synthetic or converted real logs).
+    """Reads any redlight dataset (synthetic or converted real logs), local or in object storage, streamed.
 
     Args:
-        path: dataset directory holding ``manifest.json``.
+        path: the dataset holding ``manifest.json``: a local folder or a URI (``s3://bucket/prefix``,
+            ``gs://...``, ``file://...``; docs/data.md, "Datasets in object storage").
         batch_size: samples per batch and per device.
         num_workers: DataLoader worker processes.
         train_fraction: keep a nested, seeded subset of training sequences (0.25 ⊂ 0.5 ⊂ 0.75 ⊂ 1.0).
@@ -147,6 +153,13 @@ class DrivingDataModule(L.LightningDataModule):
             training ``batch_size``). Every metric is a per-frame column, so it changes numbers only by the
             float rounding of batched kernels (measured: within 1e-7 relative); on the tiny CPU model 256
             instead of 32 saves 0-10% of a rollout (docs/benchmarks.md; the sweeps use 256).
+        cache_mib: each loading process's cache of read row groups (MiB): a split that fits is read once, a
+            larger one streams through it (memory stays bounded whatever the split's size).
+        verify: what opening a split checks: ``size`` (every file the manifest lists, with its size; Parquet
+            page checksums on every read), ``full`` (also each file's SHA-256, reading the split once) or ``none``.
+        decode_device: None: frames decode in the DataLoader's workers (pillow). ``cuda`` (or ``cuda:N``):
+            they travel encoded and decode on the device after the batch moves there (torchvision's nvJPEG;
+            JPEG datasets only, torchvision needed); ``cpu``: the same path decoding with pillow (any codec).
     """
 
     def __init__(
@@ -165,8 +178,18 @@ class DrivingDataModule(L.LightningDataModule):
         extra_train: list[str] | None = None,
         image_size: list[int] | None = None,
         eval_batch_size: int | None = None,
+        cache_mib: float = DEFAULT_CACHE_BYTES // 2**20,
+        verify: str = "size",
+        decode_device: str | None = None,
     ):
         super().__init__()
+        if verify not in VERIFY_MODES:
+            raise ConfigError(f"data.init_args.verify={verify!r}: expected one of {', '.join(VERIFY_MODES)}")
+        if not cache_mib > 0:
+            raise ConfigError(f"data.init_args.cache_mib={cache_mib}: expected a positive number of MiB")
+        if decode_device is not None and not (decode_device == "cpu" or decode_device.startswith("cuda")):
+            raise ConfigError(f"data.init_args.decode_device={decode_device!r}: expected null, 'cpu' or 'cuda[:N]'")
+        self.cache_mib, self.verify, self.decode_device = float(cache_mib), verify, decode_device
         if eval_batch_size is not None and eval_batch_size < 1:
             raise ConfigError(f"data.init_args.eval_batch_size={eval_batch_size}: expected a positive integer")
         self.eval_batch_size = eval_batch_size
@@ -185,8 +208,13 @@ class DrivingDataModule(L.LightningDataModule):
         self.val_max_frames = val_max_frames
         self._splits: dict[str, SplitData] = {}
 
-    def dataset_path(self) -> Path:
-        return Path(self.path)
+    def dataset_path(self) -> Path | Location:
+        """The dataset: a local ``Path``, or a ``Location`` for a URI (both take ``/`` and ``str``)."""
+        return Location.of(self.path) if is_uri(self.path) else Path(self.path)
+
+    def open_split(self, path, name: str) -> SplitData:
+        """A split of ``path`` read with this datamodule's cache and checks."""
+        return SplitData(path, name, verify=self.verify, cache_bytes=int(self.cache_mib * 2**20))
 
     def target_rules(self):
         """The target rules recorded in the dataset's manifest (``TargetConfig``), or None if not recorded."""
@@ -197,7 +225,7 @@ class DrivingDataModule(L.LightningDataModule):
 
     def split(self, name: str) -> SplitData:
         if name not in self._splits:
-            data = SplitData(self.dataset_path(), name)
+            data = self.open_split(self.dataset_path(), name)
             if self.image_size is not None and data.has_images and not self.camera_less:
                 size = [int(v) for v in data.image_shape[-2:]]
                 if size != self.image_size:
@@ -255,11 +283,30 @@ class DrivingDataModule(L.LightningDataModule):
         indices = None
         if self.train_fraction < 1.0:
             indices = nested_fraction_indices(data.sequence_index(), self.train_fraction, self.fraction_seed)
-        own = FrameDataset(data, indices, drop_images=self.camera_less)
+        own = self._frames(data, indices)
         if not self.extra_train:
             return own
-        return ConcatDataset([own] + [FrameDataset(SplitData(Path(p), "train"), drop_images=self.camera_less)
-                                      for p in self.extra_train])
+        return ConcatDataset([own] + [self._frames(self.open_split(p, "train")) for p in self.extra_train])
+
+    def _frames(self, data: SplitData, indices: np.ndarray | None = None) -> FrameDataset:
+        cuda = (self.decode_device or "").startswith("cuda")
+        if cuda and data.has_images and data.codec.name != "jpeg" and not self.camera_less:
+            raise ConfigError(f"data.init_args.decode_device={self.decode_device!r} decodes JPEG frames, but "
+                              f"{data.root} stores {data.codec.name}: leave decode_device null")
+        return FrameDataset(data, indices, drop_images=self.camera_less, decode=self.decode_device is None)
+
+    def on_after_batch_transfer(self, batch, dataloader_idx: int):
+        """Frames that travelled encoded (``decode_device``) decode here, on the batch's device."""
+        if self.decode_device is not None:
+            data = self._camera_split()
+            batch = decode_batch_frames(batch, self.decode_device, data.image_shape, data.codec)
+        return batch
+
+    def _camera_split(self) -> SplitData:
+        for data in self._splits.values():
+            if data.image_shape is not None:
+                return data
+        raise ConfigError(f"{self.dataset_path()}: no split with camera frames is open")
 
     def train_dataloader(self) -> DataLoader:
         dataset = self.train_dataset()
@@ -271,7 +318,7 @@ class DrivingDataModule(L.LightningDataModule):
     def _eval_loader(self, split: str, max_frames: int | None = None) -> DataLoader:
         data = self.split(split)
         indices = np.arange(len(data) if max_frames is None else min(max_frames, len(data)))
-        dataset = FrameDataset(data, indices, drop_images=self.camera_less)
+        dataset = self._frames(data, indices)
         rank, world = self._world()
         return self._loader(dataset, sampler=EvalShardSampler(len(dataset), rank, world))
 
@@ -317,11 +364,14 @@ class SyntheticDataModule(DrivingDataModule):
         val_max_frames: int | None = None,
         extra_train: list[str] | None = None,
         eval_batch_size: int | None = None,
+        cache_mib: float = DEFAULT_CACHE_BYTES // 2**20,
+        verify: str = "size",
     ):
         super().__init__(
             path=cache_dir, batch_size=batch_size, num_workers=num_workers, train_fraction=train_fraction,
             fraction_seed=fraction_seed, shuffle_seed=shuffle_seed, camera_less=camera_less,
             val_max_frames=val_max_frames, extra_train=extra_train, eval_batch_size=eval_batch_size,
+            cache_mib=cache_mib, verify=verify,
         )
         self.cache_dir, self.sequences, self.seed, self.world = cache_dir, sequences, seed, copy.deepcopy(world)
         self.val_fraction, self.test_fraction = val_fraction, test_fraction

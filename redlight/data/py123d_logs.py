@@ -39,11 +39,13 @@ from pathlib import Path
 
 import numpy as np
 
+from redlight.data.codecs import FrameCodec
 from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track, repair_timestamps, resample
 from redlight.data.lane_graph import Lanes, arc_position, to_ego_frame
 from redlight.data.log_frames import ego_frame, frame_steps, split_logs
 from redlight.data.schema import IMAGE_FRAMES, TL_GREEN, TL_NONE, TL_RED, make_sample
 from redlight.data.shards import clear_incomplete, write_manifest, write_split
+from redlight.data.storage import Location
 from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
 from redlight.errors import ConfigError, InputNotFoundError, RedlightError
 from redlight.kinematics import DT
@@ -459,15 +461,9 @@ def find_logs(src: Path, maps: Path | None = None) -> tuple[list[Path], Path | N
     return logs, Path(maps) if maps is not None else (src / "maps" if (src / "maps").is_dir() else None)
 
 
-SHARD_BYTES = 256 * 2**20
-"""Raw image bytes a shard holds at most (2,048 frames at 64x128, 37 at the paper's 480x960)."""
-
-
-def shard_size(image_size: tuple[int, int] | None) -> int:
-    """Frames per shard: at most 2,048, and at most ``SHARD_BYTES`` of raw images (5 frames a sample)."""
-    if image_size is None:
-        return 2048
-    return int(min(2048, max(16, SHARD_BYTES // (IMAGE_FRAMES * 3 * image_size[0] * image_size[1]))))
+SHARD_SAMPLES = 2048
+"""Samples per shard. The writer streams a shard's frames to its frames file as they come, so the memory a
+shard takes is its numeric rows (about 1.3 kB a sample), whatever the image size."""
 
 
 SUMMARY_FIELDS = ("future_delta", "future_mask", "v0", "tl_state", "stop_line_present", "stop_line_rho", "route")
@@ -478,8 +474,10 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
                       image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, frame_stride: int = 10,
                       val_fraction: float = 0.2, test_fraction: float = 0.2, seed: int = 0,
                       targets: TargetConfig = TargetConfig(),
-                      conditioning: TrackConditioning = TrackConditioning(), maps: str | Path | None = None) -> dict:
-    """Convert every 123D log under ``src`` into a dataset at ``out`` (``camera`` None: camera-less). Logs go to
+                      conditioning: TrackConditioning = TrackConditioning(), maps: str | Path | None = None,
+                      codec: FrameCodec | None = None) -> dict:
+    """Convert every 123D log under ``src`` into a dataset at ``out`` (a folder or a URI; ``camera`` None:
+    camera-less), its frames stored with ``codec`` (JPEG q95 by default). Logs go to
     splits by the ScenarioNet adapter's seeded rule, and each split is written as its logs convert (one log's
     frames in memory at a time). Returns the summary: counts, frames skipped for a missing camera frame, the
     camera coverage, unknown light statuses by name, the logs whose rules are unknown (by reason) and their
@@ -490,7 +488,7 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
     """
     from redlight.data.quality import as_tensors, noisy_trigger_warnings, track_quality, trigger_rates
 
-    src, out = Path(src), Path(out)
+    src, out, codec = Path(src), Location.of(out), codec or FrameCodec("jpeg")
     if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
         raise ConfigError(f"--image-size {image_size}: expected two positive integers H W")
     logs, maps_root = find_logs(src, None if maps is None else Path(maps))
@@ -527,14 +525,14 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
                 light.append({k: sample[k] for k in (*SUMMARY_FIELDS, "sequence_id")})
                 yield sample
 
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir()
     clear_incomplete(out)
     splits = {}
     for split, indices in split_logs(len(logs), seed, val_fraction, test_fraction).items():
         if not indices:
             continue
         before = len(light)
-        entry = write_split(out, split, frames_of(indices), shard_size=shard_size(image_size if camera else None))
+        entry = write_split(out, split, frames_of(indices), shard_size=SHARD_SAMPLES, codec=codec)
         if len(light) > before:
             splits[split] = entry
     if not light:
@@ -546,7 +544,7 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
     write_manifest(out, splits, {"name": "redlight.py123d", "src": str(src), "frame_stride": frame_stride,
                                  "logs": kept, "seed": seed, "targets": asdict(targets),
                                  "conditioning": asdict(conditioning), "camera_coverage": coverage,
-                                 "cameras": cameras, "image_size": coverage["image_size"]})
+                                 "cameras": cameras, "image_size": coverage["image_size"]}, codec)
     rates = trigger_rates(as_tensors(light))
     quality = track_quality(reports, conditioning)
     return {"logs": len(logs), "converted": len(kept), "logs_without_frames": counts["logs_without_frames"],

@@ -47,6 +47,7 @@ from redlight.data.schema import (
     make_sample,
 )
 from redlight.data.shards import clear_incomplete, write_manifest, write_split
+from redlight.data.storage import Location
 from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
 from redlight.errors import InputNotFoundError, RedlightError
 from redlight.kinematics import DT
@@ -247,7 +248,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
     (with the glitches repaired), the trigger rates after conditioning (over all sources, and per source as
     ``trigger_rates_after``) and per source before it (``trigger_rates_before``: the same scenarios with
     ``--smooth none``), and any noisy-trigger warnings."""
-    src, out = Path(src), Path(out)
+    src, out = Path(src), Location.of(out)
     if not src.is_dir():
         raise InputNotFoundError(f"--src {src}: no such directory")
     files = sorted(p for p in src.rglob("*.pkl") if p.name not in DATABASE_INDEX_FILES)
@@ -279,7 +280,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
     if not per_file:
         raise ScenarioError(f"{src}: no scenario gives a frame (too short: {len(skipped['too short'])}, no valid "
                             f"ego steps: {len(skipped['no valid steps'])})")
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir()
     clear_incomplete(out)
     assignment = split_logs(len(per_file), seed, val_fraction, test_fraction)
     splits = {}

@@ -13,10 +13,11 @@ import torch
 
 from redlight.errors import ConfigError, ConfigKeyError, RedlightError
 
-SCHEMA_VERSION = 2
-"""2: ``ego_history`` is measured from the past only (``redlight.data.history``; before, the synthetic world's
-last row carried the expert's next command), ``decision_frame`` marks extra val/test frames and
-``recovery_frame`` perturbed training frames."""
+SCHEMA_VERSION = 3
+"""3: the on-disk format v3 (``data/shards.py``: each camera frame stored once, in an image codec; the
+samples themselves are those of 2). 2: ``ego_history`` is measured from the past only
+(``redlight.data.history``; before, the synthetic world's last row carried the expert's next command),
+``decision_frame`` marks extra val/test frames and ``recovery_frame`` perturbed training frames."""
 HISTORY_STEPS = 16
 FUTURE_STEPS = 50
 IMAGE_FRAMES = 5
@@ -171,6 +172,11 @@ def collate(samples: list[dict]) -> dict:
     if not samples:
         raise ConfigError("collate: empty list of samples")
     batch: dict = {name: [s[name] for s in samples] for name in ID_FIELDS}
+    if all("images_encoded" in s for s in samples):  # frames to decode on the device (``decode.py``)
+        batch["images_encoded"] = [s["images_encoded"] for s in samples]
+        if any("images_swapped_encoded" in s for s in samples):
+            batch["images_swapped_encoded"] = [s.get("images_swapped_encoded", s["images_encoded"]) for s in samples]
+            batch["has_swapped"] = torch.tensor(["images_swapped_encoded" in s for s in samples])
     if any("images_swapped" in s for s in samples) and all("images" in s for s in samples):
         batch["images_swapped"] = torch.from_numpy(np.stack([np.asarray(s.get("images_swapped", s["images"]))
                                                              for s in samples]))

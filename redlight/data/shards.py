@@ -1,86 +1,95 @@
-"""The on-disk format: Parquet shards per split plus a JSON manifest.
+"""The on-disk format (version 3): writing it, and its manifest.
 
-Layout of a dataset directory::
+Layout of a dataset (a local folder or an object-storage prefix, ``redlight.data.storage``)::
 
-    DIR/manifest.json                 schema version, generator config and seed, per-split shards and ids
-    DIR/<split>/shard-00000.parquet   one row per frame
+    DIR/manifest.json                  schema version, frame codec, generator config, per-split shards and ids
+    DIR/<split>/shard-00000.parquet    one row per sample: the low-dimensional fields, and frame keys
+    DIR/<split>/frames-00000.parquet   one row per distinct camera frame of those samples: (sequence_id, frame) -> image
 
-Numeric fields are Arrow fixed-size lists (flattened; shapes in the schema below), scalars are primitive
-columns, and ``images`` is a binary column of zlib-compressed uint8 bytes (measured: 73x smaller than raw on
-the synthetic world, 0.14 ms to decode a 5-frame sample). Any Arrow reader (pyarrow, pandas, polars, DuckDB)
-reads the shards without this package. Writes are atomic: each shard and the manifest go to a temporary file
-and are renamed into place, and the manifest, written last, lists each shard's size and SHA-256, so a reader
-never accepts a shard from an interrupted run.
+A sample's camera history is five frames, and neighbouring samples of one sequence share most of them; v3
+stores each distinct frame once, encoded with the dataset's codec (``redlight.data.codecs``: rendered
+frames are ``raw`` pixels left to the frames file's zstd pages, real cameras' are JPEG), and the sample row
+references its frames by key:
+
+- ``image_frames`` (5 int32, oldest first): the frames' numbers within the sample's sequence, so
+  ``(sequence_id, image_frames[k])`` is the key of a row of the split's frames tables;
+- ``swapped_frames`` (5 int32 or null): the same for the counterfactual (light-swapped) frames;
+- ``image_rows`` / ``swapped_rows``: the rows of those frames in the shard's own frames file (how the reader
+  finds them without a join; it checks that the row holds the key).
+
+Frames are deduplicated by content within a shard (a frame several samples show is written once). Numeric
+fields are Arrow fixed-size lists (flattened; shapes in ``schema.FIELDS``), scalars primitive columns. Any
+Arrow reader (pyarrow, pandas, polars, DuckDB) joins a sample to its frames without this package
+(docs/data.md shows how).
+
+Writes are atomic: each file appears whole or not at all (``storage.Location.atomic_output``), and the
+manifest, written last, lists every file's size and SHA-256, so a reader never accepts a dataset or a shard
+from an interrupted run. Reading is ``redlight.data.split.SplitData``.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import zlib
 from collections.abc import Iterable
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from redlight.atomic import atomic_path, atomic_write_bytes, atomic_write_json  # noqa: F401 (re-exported)
-from redlight.data.schema import FIELDS, FIELDS_BY_NAME, SCHEMA_VERSION, validate_sample
+from redlight.data.codecs import FrameCodec
+from redlight.data.schema import FIELDS, IMAGE_FRAMES, SCHEMA_VERSION, validate_sample
+from redlight.data.storage import Location
 from redlight.errors import RedlightError
 
 MANIFEST = "manifest.json"
 SPLITS = ("train", "val", "test")
-IMAGE_ENCODING = "zlib"
+SAMPLE_ROW_GROUP = 256
+"""Samples per Parquet row group: the unit a streaming reader decodes (about 0.3 MB of numeric columns)."""
+FRAME_ROW_GROUP = 16
+"""Frames per row group of a frames file: a sample's five frames usually lie in one or two (2-3 MB of JPEG at
+480x960, 50-100 kB of PNG at 64x128)."""
+FRAME_KEY_COLUMNS = {"images": ("image_frames", "image_rows"), "images_swapped": ("swapped_frames", "swapped_rows")}
 
 
 class DatasetError(RedlightError, RuntimeError):
-    """A dataset directory, manifest or shard is missing, corrupt or of another schema version."""
+    """A dataset, manifest, shard or frame is missing, corrupt or of another schema version."""
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+class _HashingSink(io.RawIOBase):
+    """Forwards writes to a pyarrow stream while counting and hashing them: a file's size and SHA-256 for the
+    manifest without reading it back (from object storage, that would download it again)."""
+
+    def __init__(self, stream):
+        self.stream, self.sha, self.count = stream, hashlib.sha256(), 0
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        data = bytes(data)
+        if self.stream is None:  # aborted: the file is being discarded
+            return len(data)
+        self.stream.write(data)
+        self.sha.update(data)
+        self.count += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.count
 
 
-def _numeric_shape(name: str) -> tuple[int, ...]:
-    return tuple(int(d) for d in FIELDS_BY_NAME[name].shape)
-
-
-def samples_to_table(samples: list[dict]) -> pa.Table:
-    """Validate samples and pack them into an Arrow table (one row per frame)."""
-    for s in samples:
-        validate_sample(s)
+def _numeric_columns(samples: list[dict]) -> dict[str, pa.Array]:
+    """The low-dimensional contract fields of ``samples`` as Arrow arrays (fixed-size lists for arrays)."""
     columns: dict[str, pa.Array] = {
         "sample_id": pa.array([s["sample_id"] for s in samples], pa.string()),
         "sequence_id": pa.array([s["sequence_id"] for s in samples], pa.string()),
     }
-    metadata = {"schema_version": str(SCHEMA_VERSION)}
     for f in FIELDS:
-        if f.name == "images_swapped":
-            if any("images_swapped" in s for s in samples):
-                shape = next(s["images_swapped"].shape for s in samples if "images_swapped" in s)
-                if any(s["images_swapped"].shape != shape for s in samples if "images_swapped" in s):
-                    raise DatasetError("all swapped images in a shard must share one shape")
-                columns["images_swapped"] = pa.array(
-                    [zlib.compress(s["images_swapped"].tobytes(), 6) if "images_swapped" in s else None
-                     for s in samples], pa.binary())
-                metadata["images_swapped_shape"] = json.dumps(list(shape))
-            continue
-        if f.name == "images":
-            if not all("images" in s for s in samples):
-                if any("images" in s for s in samples):
-                    raise DatasetError("either every sample in a shard has images or none does")
-                continue
-            shape = samples[0]["images"].shape
-            if any(s["images"].shape != shape for s in samples):
-                raise DatasetError("all images in a shard must share one shape")
-            columns["images"] = pa.array([zlib.compress(s["images"].tobytes(), 6) for s in samples], pa.binary())
-            metadata["images_shape"] = json.dumps(list(shape))
-            metadata["images_encoding"] = IMAGE_ENCODING
+        if f.name in FRAME_KEY_COLUMNS:
             continue
         if f.optional and not all(f.name in s for s in samples):
             if not any(f.name in s for s in samples):
@@ -94,46 +103,192 @@ def samples_to_table(samples: list[dict]) -> pa.Table:
         else:
             flat = pa.array(values.reshape(-1), arrow_type)
             columns[f.name] = pa.FixedSizeListArray.from_arrays(flat, int(np.prod(values.shape[1:])))
-    table = pa.table(columns)
-    return table.replace_schema_metadata({k.encode(): v.encode() for k, v in metadata.items()})
+    return columns
 
 
-def write_shard(path: Path, samples: list[dict]) -> dict:
-    """Write one shard atomically; return its manifest entry (file name, rows, bytes, sha256)."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        pq.write_table(samples_to_table(samples), tmp, compression="zstd", write_page_checksum=True,
-                       row_group_size=1024)
-    return {"file": path.name, "rows": len(samples), "bytes": path.stat().st_size, "sha256": file_sha256(path)}
+def _key_array(rows: list[list[int] | None]) -> pa.Array:
+    """(n, 5) frame numbers or rows, null where a sample has none, as a fixed-size list<int32>[5]."""
+    flat = pa.array([v for r in rows for v in (r if r is not None else [0] * IMAGE_FRAMES)], pa.int32())
+    mask = pa.array([r is None for r in rows])
+    return pa.FixedSizeListArray.from_arrays(flat, IMAGE_FRAMES, mask=mask)
 
 
-def write_manifest(root: Path, splits: dict[str, dict], generator: dict | None) -> None:
+FRAMES_SCHEMA = pa.schema([("sequence_id", pa.string()), ("frame", pa.int32()), ("image", pa.binary())])
+
+
+class ShardWriter:
+    """One shard of a split: its frames file is streamed as frames arrive (a row group every
+    ``FRAME_ROW_GROUP`` frames), its samples are written when the shard closes."""
+
+    def __init__(self, folder: Location, index: int, codec: FrameCodec, frame_numbers: dict[str, int]):
+        self.samples_at = folder / f"shard-{index:05d}.parquet"
+        self.frames_at = folder / f"frames-{index:05d}.parquet"
+        self.codec, self.frame_numbers = codec, frame_numbers
+        self.rows: list[dict] = []
+        self.keys: dict[str, list] = {name: [] for name in FRAME_KEY_COLUMNS}
+        self.seen: dict[tuple[str, bytes], tuple[int, int]] = {}  # (sequence, digest) -> (frame number, row)
+        self.pending: list[tuple[str, int, bytes]] = []
+        self.frames = 0
+        self.shape: tuple[int, ...] | None = None
+        self._stack = ExitStack()
+        self._frames_writer = None
+        self._frames_sink = None
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def add(self, sample: dict) -> None:
+        validate_sample(sample)
+        for name in FRAME_KEY_COLUMNS:
+            images = sample.get(name)
+            if images is None:
+                self.keys[name].append(None)
+                continue
+            if self.shape is None:
+                self.shape = tuple(images.shape)
+            elif tuple(images.shape) != self.shape:
+                raise DatasetError(f"sample {sample['sample_id']!r}: {name} of shape {tuple(images.shape)}, but "
+                                   f"this split's frames are {self.shape}")
+            self.keys[name].append([self._frame(sample["sequence_id"], frame) for frame in images])
+        self.rows.append({k: v for k, v in sample.items() if k not in FRAME_KEY_COLUMNS})
+
+    def _frame(self, sequence_id: str, frame: np.ndarray) -> tuple[int, int]:
+        """(frame number in its sequence, row in this frames file) of one (3, H, W) frame, stored once."""
+        digest = hashlib.blake2b(np.ascontiguousarray(frame).data, digest_size=16).digest()
+        hit = self.seen.get((sequence_id, digest))
+        if hit is not None:
+            return hit
+        number = self.frame_numbers.get(sequence_id, 0)
+        self.frame_numbers[sequence_id] = number + 1
+        hit = self.seen[(sequence_id, digest)] = (number, self.frames)
+        self.frames += 1
+        self.pending.append((sequence_id, number, self.codec.encode(frame)))
+        if len(self.pending) >= FRAME_ROW_GROUP:
+            self._flush_frames()
+        return hit
+
+    def _flush_frames(self) -> None:
+        if not self.pending:
+            return
+        if self._frames_writer is None:
+            stream = self._stack.enter_context(self.frames_at.atomic_output())
+            self._frames_sink = _HashingSink(stream)
+            # Encoded images do not compress further; raw frames compress well together (zstd 9: a third of
+            # level 3's bytes on rendered frames, and no slower to read).
+            compression = self.codec.page_compression
+            self._frames_writer = pq.ParquetWriter(
+                self._frames_sink, FRAMES_SCHEMA, compression={"sequence_id": "zstd", "frame": "zstd",
+                                                               "image": compression},
+                compression_level={"sequence_id": 3, "frame": 3, **({"image": 9} if compression == "zstd" else {})},
+                write_page_checksum=True)
+        seq, number, data = zip(*self.pending)
+        self._frames_writer.write_table(pa.table([pa.array(seq, pa.string()), pa.array(number, pa.int32()),
+                                                  pa.array(data, pa.binary())], schema=FRAMES_SCHEMA))
+        self.pending = []
+
+    def close(self) -> dict:
+        """Write the frames file, then the samples file; return the shard's manifest entry."""
+        with self._stack:
+            self._flush_frames()
+            frames_entry = None
+            if self._frames_writer is not None:
+                self._frames_writer.close()
+                frames_entry = {"file": self.frames_at.name, "rows": self.frames,
+                                "bytes": self._frames_sink.count, "sha256": self._frames_sink.sha.hexdigest()}
+        table = self._samples_table()
+        with self.samples_at.atomic_output() as stream:
+            sink = _HashingSink(stream)
+            pq.write_table(table, sink, compression="zstd", write_page_checksum=True, row_group_size=SAMPLE_ROW_GROUP)
+        return {"file": self.samples_at.name, "rows": len(self.rows), "bytes": sink.count,
+                "sha256": sink.sha.hexdigest(), "frames": frames_entry, "columns": table.column_names}
+
+    def abort(self) -> None:
+        """Drop a shard that will not be completed (its partial frames file is never made visible)."""
+        if self._frames_writer is not None and self._frames_sink.stream is not None:
+            self._frames_sink.stream = None
+            self._frames_writer.close()
+        error = RuntimeError("shard aborted")
+        self._stack.__exit__(type(error), error, None)
+
+    def _samples_table(self) -> pa.Table:
+        columns = _numeric_columns(self.rows)
+        metadata = {"schema_version": str(SCHEMA_VERSION)}
+        for name, (number_col, row_col) in FRAME_KEY_COLUMNS.items():
+            keys = self.keys[name]
+            if all(k is None for k in keys):
+                continue
+            if name == "images" and any(k is None for k in keys):
+                raise DatasetError("either every sample in a shard has images or none does")
+            columns[number_col] = _key_array([None if k is None else [n for n, _ in k] for k in keys])
+            columns[row_col] = _key_array([None if k is None else [r for _, r in k] for k in keys])
+        if self.shape is not None:
+            metadata["images_shape"] = json.dumps(list(self.shape))
+        table = pa.table(columns)
+        return table.replace_schema_metadata({k.encode(): v.encode() for k, v in metadata.items()})
+
+
+def write_split(root: str | Path | Location, split: str, samples: Iterable[dict], shard_size: int = 2048,
+                codec: FrameCodec | None = None) -> dict:
+    """Write a split from an iterable of samples (any order; one sample in memory at a time plus a shard's
+    numeric rows); returns its manifest entry. ``codec``: how camera frames are encoded (PNG by default)."""
+    codec = codec or FrameCodec()
+    folder = Location.of(root) / split
+    shards, sequence_ids, seen, samples_written, frames = [], [], set(), 0, 0
+    frame_numbers: dict[str, int] = {}
+    shape = None
+    writer = ShardWriter(folder, 0, codec, frame_numbers)
+    try:
+        for s in samples:
+            writer.add(s)
+            samples_written += 1
+            if s["sequence_id"] not in seen:
+                seen.add(s["sequence_id"])
+                sequence_ids.append(s["sequence_id"])
+            if len(writer) >= shard_size:
+                shards.append(writer.close())
+                frames += writer.frames
+                shape = shape or writer.shape
+                writer = ShardWriter(folder, len(shards), codec, frame_numbers)
+        if len(writer):
+            shards.append(writer.close())
+            frames += writer.frames
+            shape = shape or writer.shape
+        else:
+            writer.abort()
+    except BaseException:
+        writer.abort()
+        raise
+    return {"shards": shards, "sequence_ids": sequence_ids, "frames": samples_written,
+            "sequences": len(sequence_ids), "camera_frames": frames,
+            "image_shape": None if shape is None else list(shape)}
+
+
+def write_manifest(root: str | Path | Location, splits: dict[str, dict], generator: dict | None,
+                   codec: FrameCodec | None = None) -> None:
     """Write DIR/manifest.json last: its presence marks the dataset complete."""
-    atomic_write_json(
-        Path(root) / MANIFEST,
-        {"schema_version": SCHEMA_VERSION, "generator": generator, "splits": splits},
-    )
+    (Location.of(root) / MANIFEST).write_json({
+        "schema_version": SCHEMA_VERSION, "format": {"frames": (codec or FrameCodec()).manifest()},
+        "generator": generator, "splits": splits})
 
 
-def clear_incomplete(root: Path) -> None:
+def clear_incomplete(root: str | Path | Location) -> None:
     """Remove a stale manifest and leftover temporary files before (re)writing a dataset in place."""
-    root = Path(root)
-    (root / MANIFEST).unlink(missing_ok=True)
-    for tmp in root.glob("**/.*.tmp*"):
-        tmp.unlink(missing_ok=True)
+    root = Location.of(root)
+    (root / MANIFEST).delete()
+    root.delete_temporaries()
 
 
-def read_manifest(root: Path) -> dict:
-    """Load and check DIR/manifest.json. Raises DatasetError naming the path on any problem."""
-    root = Path(root)
-    if not root.is_dir():
-        raise DatasetError(f"dataset directory {str(root)!r} does not exist")
+def read_manifest(root: str | Path | Location) -> dict:
+    """Load and check DIR/manifest.json. Raises DatasetError naming the location on any problem."""
+    root = Location.of(root)
     path = root / MANIFEST
     if not path.is_file():
+        if not root.is_dir():
+            raise DatasetError(f"dataset directory {str(root)!r} does not exist")
         raise DatasetError(f"{path}: no manifest; the directory is not a complete redlight dataset "
                            "(an interrupted write leaves none; rerun the command that made it)")
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(path.read_bytes())
     except json.JSONDecodeError as err:
         raise DatasetError(f"{path}: corrupt manifest ({err})") from err
     version = manifest.get("schema_version")
@@ -141,6 +296,10 @@ def read_manifest(root: Path) -> dict:
         generator = manifest.get("generator") or {}
         made_by = (f"made by world version {generator['world_version']} (schema {version})"
                    if "world_version" in generator else f"schema version {version}")
+        if version == 2:
+            raise DatasetError(f"{path}: {made_by}, format v2 (raw frames under zlib, five per sample); this "
+                               f"redlight reads schema version {SCHEMA_VERSION}. Convert it with `redlight data "
+                               f"upgrade {root} NEW_DIR` (same samples, frames stored once), or regenerate it")
         why = (" Before schema 2 the last ego_history row of a synthetic frame carried the expert's next "
                "command; the sample contract now measures the history from the past only, and datasets of the "
                "two definitions must not be mixed." if isinstance(version, int) and version < 2 else "")
@@ -149,113 +308,30 @@ def read_manifest(root: Path) -> dict:
     return manifest
 
 
-class SplitData:
-    """One split held in memory as numpy columns, with images kept compressed and decoded per sample.
-
-    Random access (``sample(i)``) and any index subset make it suitable for DDP samplers and workers.
-    """
-
-    def __init__(self, root: Path, split: str, verify: bool = True):
-        root = Path(root)
-        manifest = read_manifest(root)
-        if split not in manifest["splits"]:
-            raise DatasetError(f"{root / MANIFEST}: no split {split!r}; has {sorted(manifest['splits'])}")
-        self.root, self.split, self.manifest = root, split, manifest
-        tables = []
-        for entry in manifest["splits"][split]["shards"]:
-            path = root / split / entry["file"]
-            if not path.is_file():
-                raise DatasetError(f"{path}: shard listed in the manifest is missing")
-            if verify and (path.stat().st_size != entry["bytes"] or file_sha256(path) != entry["sha256"]):
-                raise DatasetError(f"{path}: shard is corrupt or truncated (size or SHA-256 differs from the manifest)")
-            try:
-                tables.append(pq.read_table(path, page_checksum_verification=True))
-            except (pa.ArrowException, OSError) as err:
-                raise DatasetError(f"{path}: unreadable shard ({err})") from err
-        if not tables:
-            raise DatasetError(f"{root / MANIFEST}: split {split!r} has no shards")
-        # Shards of one split may differ in whether they hold any counterfactual frame: missing -> nulls.
-        table = pa.concat_tables(tables, promote_options="default")
-        meta = {k.decode(): v.decode() for k, v in (tables[0].schema.metadata or {}).items()}
-        self.sample_ids = np.asarray(table.column("sample_id").to_pylist(), dtype=object)
-        self.sequence_ids = np.asarray(table.column("sequence_id").to_pylist(), dtype=object)
-        self.columns: dict[str, np.ndarray] = {}
-        for f in FIELDS:
-            if f.name in ("images", "images_swapped") or f.name not in table.column_names:
-                continue
-            col = table.column(f.name).combine_chunks()
-            if col.null_count and f.default is None:
-                continue  # some shards were written without a field that has no default: unknown for the split
-            if col.null_count:  # shards written without the field: its default
-                col = col.fill_null(pa.scalar(f.default, pa.from_numpy_dtype(f.dtype)))
-            if f.shape:
-                values = col.values.to_numpy(zero_copy_only=False)
-                self.columns[f.name] = values.astype(f.dtype).reshape(len(col), *_numeric_shape(f.name))
-            else:
-                self.columns[f.name] = col.to_numpy(zero_copy_only=False).astype(f.dtype)
-        self.images: list[bytes] | None = None
-        if "images" in table.column_names:
-            self.images = table.column("images").to_pylist()
-            self.image_shape = tuple(json.loads(meta["images_shape"]))
-        self.images_swapped: list[bytes | None] | None = None
-        if "images_swapped" in table.column_names:
-            self.images_swapped = table.column("images_swapped").to_pylist()
-        self._check_rows(root, split, manifest)
-
-    def _check_rows(self, root, split, manifest):
-        expected = sum(e["rows"] for e in manifest["splits"][split]["shards"])
-        if len(self.sample_ids) != expected:
-            raise DatasetError(f"{root / split}: {len(self.sample_ids)} rows, manifest says {expected}")
-
-    def __len__(self) -> int:
-        return len(self.sample_ids)
-
-    @property
-    def has_images(self) -> bool:
-        return self.images is not None
-
-    def sample(self, i: int) -> dict:
-        """Frame i as a contract sample (numpy arrays, ids as str)."""
-        out = {"sample_id": str(self.sample_ids[i]), "sequence_id": str(self.sequence_ids[i])}
-        for name, col in self.columns.items():
-            out[name] = col[i]
-        if self.images is not None:
-            raw = zlib.decompress(self.images[i])
-            out["images"] = np.frombuffer(raw, np.uint8).reshape(self.image_shape)
-            if self.images_swapped is not None and self.images_swapped[i] is not None:
-                raw = zlib.decompress(self.images_swapped[i])
-                out["images_swapped"] = np.frombuffer(raw, np.uint8).reshape(self.image_shape)
-        return out
-
-    @property
-    def swapped_frames(self) -> int:
-        """How many frames carry counterfactual (light-swapped) images."""
-        return 0 if self.images_swapped is None else sum(v is not None for v in self.images_swapped)
-
-    def sequence_index(self) -> dict[str, list[int]]:
-        """Row indices of each sequence."""
-        index: dict[str, list[int]] = {}
-        for i, sid in enumerate(self.sequence_ids):
-            index.setdefault(str(sid), []).append(i)
-        return index
+def verify_dataset(root: str | Path | Location) -> dict[str, int]:
+    """Check every file of a dataset against the manifest's size and SHA-256 (reads everything once).
+    Returns files and bytes checked per split. Raises DatasetError naming the first file that differs."""
+    root = Location.of(root)
+    manifest = read_manifest(root)
+    out = {}
+    for split, entry in manifest["splits"].items():
+        files, size = 0, 0
+        for shard in entry["shards"]:
+            for record in (shard, shard.get("frames")):
+                if record:
+                    check_file(root / split / record["file"], record, full=True)
+                    files, size = files + 1, size + record["bytes"]
+        out[split] = {"files": files, "bytes": size}
+    return out
 
 
-def write_split(root: Path, split: str, samples: Iterable[dict], shard_size: int = 2048) -> dict:
-    """Write a split from an iterable of samples; returns its manifest entry."""
-    shards, buffer, sequence_ids, frames = [], [], [], 0
-
-    def flush():
-        nonlocal buffer
-        if buffer:
-            shards.append(write_shard(Path(root) / split / f"shard-{len(shards):05d}.parquet", buffer))
-            buffer = []
-
-    for s in samples:
-        buffer.append(s)
-        frames += 1
-        if not sequence_ids or sequence_ids[-1] != s["sequence_id"]:
-            sequence_ids.append(s["sequence_id"])
-        if len(buffer) >= shard_size:
-            flush()
-    flush()
-    return {"shards": shards, "sequence_ids": sequence_ids, "frames": frames, "sequences": len(sequence_ids)}
+def check_file(path: Location, record: dict, full: bool) -> None:
+    """A listed file exists with the manifest's size (and, ``full``, its SHA-256); else DatasetError."""
+    info = path.info()
+    if info.type.name != "File":
+        raise DatasetError(f"{path}: file listed in the manifest is missing")
+    if int(info.size) != int(record["bytes"]):
+        raise DatasetError(f"{path}: shard is corrupt or truncated ({info.size} bytes, the manifest says "
+                           f"{record['bytes']})")
+    if full and path.sha256() != record["sha256"]:
+        raise DatasetError(f"{path}: shard is corrupt (its SHA-256 differs from the manifest's)")

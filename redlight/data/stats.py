@@ -9,7 +9,8 @@ import torch
 
 from redlight.data.quality import format_quality, frame_quality, noisy_trigger_warnings, trigger_rates
 from redlight.data.schema import concat_batches
-from redlight.data.shards import SplitData, read_manifest
+from redlight.data.shards import read_manifest
+from redlight.data.split import SplitData
 from redlight.data.targets import capped_stop_line
 from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.coverage import coverage
@@ -20,8 +21,8 @@ from redlight.reweighting import trigger_masks
 def split_batch(data: SplitData) -> dict:
     """A whole split as one batch of tensors (no images), for vectorised statistics."""
     batch = {k: torch.from_numpy(v) for k, v in data.columns.items()}
-    if data.images_swapped is not None:
-        batch["has_swapped"] = torch.tensor([v is not None for v in data.images_swapped])
+    if data.has_swapped_column:
+        batch["has_swapped"] = torch.from_numpy(data.has_swapped())
     batch["sample_id"] = list(data.sample_ids)
     batch["sequence_id"] = list(data.sequence_ids)
     return batch

@@ -136,7 +136,7 @@ def explanations(runs, dataset: Path | None, config: ReweightingConfig | None) -
     md = ["## Explanations", ""]
     md += state_table(runs)
     if dataset is not None and config is not None and (dataset / "manifest.json").is_file():
-        from redlight.data.shards import SplitData
+        from redlight.data.split import SplitData
         from redlight.data.stats import split_batch
 
         coverage = weight_coverage(split_batch(SplitData(dataset, "train", verify=False)), config)

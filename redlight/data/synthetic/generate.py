@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from redlight.data.codecs import RENDERED
 from redlight.data.schema import IMAGE_FRAMES, SCHEMA_VERSION, TL_NONE
 from redlight.data.shards import SPLITS, clear_incomplete, write_manifest, write_split
 from redlight.data.synthetic.decision_frames import decision_frames
@@ -177,7 +178,7 @@ def generate_dataset(
                     counts["visible"] += seen["visible"]
                     yield from samples
 
-            splits[split] = write_split(out, split, frames())
+            splits[split] = write_split(out, split, frames(), codec=RENDERED)
     finally:
         if pool:
             pool.terminate()
@@ -193,5 +194,5 @@ def generate_dataset(
         # Frames with a resolved ego-relevant light within 60 m, and those whose signal head is in view.
         "lamp_visibility": visibility,
     }
-    write_manifest(out, splits, generator)
+    write_manifest(out, splits, generator, RENDERED)
     return out
