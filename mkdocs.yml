@@ -25,6 +25,7 @@ validation:
 nav:
   - Home: index.md
   - Data and the world: data.md
+  - Datasets at scale: storage.md
   - The method and training: method.md
   - Metrics: metrics.md
   - The decoder and the lamp: decoder.md

@@ -79,37 +79,50 @@ def storage(tmp: Path, codec) -> dict:
 
 
 def decode_rate(tmp: Path) -> dict:
+    """Samples/s of one core decoding in random order: in this process, and in one DataLoader worker (batch 8,
+    collated there, as training reads), v3 JPEG against v2 zlib."""
+    from torch.utils.data import DataLoader
+
+    from redlight.data.datamodule import FrameDataset
+    from redlight.data.schema import collate
     from redlight.data.split import SplitData
 
     v3 = SplitData(tmp / "v3-4", "train", cache_bytes=8 * 2**20)
     v2 = V2Split([tmp / "v2-4" / "train" / "shard-00000.parquet"])
-    order = np.random.default_rng(0).permutation(len(v3))
+    order = np.random.default_rng(0).permutation(len(v3)).tolist()
     rates = {}
     for name, get in (("v3_jpeg", lambda i: v3.sample(int(i))), ("v2_zlib", lambda i: v2[int(i)])):
         get(order[0])
         t = time.perf_counter()
         for i in order:
             get(i)
-        rates[name] = len(order) / (time.perf_counter() - t)
+        rates[f"{name}_in_process"] = len(order) / (time.perf_counter() - t)
+    for name, dataset in (("v3_jpeg", FrameDataset(v3)), ("v2_zlib", v2)):
+        loader = DataLoader(dataset, sampler=order, batch_size=8, num_workers=1, collate_fn=collate)
+        t = time.perf_counter()
+        n = sum(len(b["sample_id"]) for b in loader)
+        rates[f"{name}_one_worker"] = n / (time.perf_counter() - t)
     return {"samples_per_s_one_core": {k: round(v, 1) for k, v in rates.items()},
-            "v3_over_v2": round(rates["v3_jpeg"] / rates["v2_zlib"], 3)}
+            "v3_over_v2_one_worker": round(rates["v3_jpeg_one_worker"] / rates["v2_zlib_one_worker"], 3)}
 
 
 RSS_SCRIPT = """
-import resource, sys
+import sys
 sys.path.insert(0, {bench!r})
 from torch.utils.data import DataLoader
 kind, path = sys.argv[1], sys.argv[2]
 if kind == "v3":
     from redlight.data.datamodule import DrivingDataModule
-    loader = DrivingDataModule(path, batch_size=8, num_workers=0, cache_mib=32).train_dataloader()
+    loader = DrivingDataModule(path, batch_size=8, num_workers=0, cache_mib=16).train_dataloader()
 else:
     from pathlib import Path
     from legacy_v2 import V2Split
     from redlight.data.schema import collate
     loader = DataLoader(V2Split(sorted(Path(path).glob("*.parquet"))), batch_size=8, collate_fn=collate)
 n = sum(len(b["sample_id"]) for b in loader)
-print(n, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+# VmHWM, not ru_maxrss: Linux keeps ru_maxrss across exec, so a child would report its parent's peak.
+hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM")][0].split()[1]
+print(n, int(hwm) / 1024.0)
 """
 
 
@@ -126,9 +139,15 @@ def _rss_split(tmp: Path, factor: int, codec, small: list[dict]) -> None:
     root = tmp / f"rss-{factor}"
     entry = write_split(root, "train", samples(), codec=codec, shard_size=64)
     write_manifest(root, {"train": entry}, None, codec)
-    # v2's reader holds every row it has, whatever they hold: the small split's rows, ``factor`` times.
+    # v2's reader holds every row it has, whatever they hold: the small split's shard, ``factor`` times.
+    first = tmp / "rss-v2-1" / "shard-00000.parquet"
+    if not first.is_file():
+        write_v2_shard(first, small)
     for copy in range(factor):
-        write_v2_shard(tmp / f"rss-v2-{factor}" / f"shard-{copy:05d}.parquet", small)
+        target = tmp / f"rss-v2-{factor}" / f"shard-{copy:05d}.parquet"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if target != first:
+            shutil.copyfile(first, target)
 
 
 def peak_rss(tmp: Path, codec) -> dict:
@@ -147,7 +166,7 @@ def peak_rss(tmp: Path, codec) -> dict:
     manifest = json.loads((tmp / "rss-8" / "manifest.json").read_text())
     out["v3_x8_encoded_mib"] = round(sum(s["bytes"] + s["frames"]["bytes"]
                                          for s in manifest["splits"]["train"]["shards"]) / 2**20, 1)
-    out["loader_cache_mib"] = 32
+    out["loader_cache_mib"] = 16
     return out
 
 
@@ -235,20 +254,29 @@ def step_ratio(tmp: Path, steps: int = 30, rounds: int = 3) -> dict:
             "steps_per_round": steps, "rounds": rounds}
 
 
-def main(quick: bool = False) -> dict:
+PARTS = ("storage", "decode", "peak_rss", "first_batch", "train_step")
+
+
+def main(parts: tuple[str, ...] = PARTS) -> dict:
+    """Run the chosen parts (decode and first_batch read the stride-4 split that storage writes)."""
     from redlight.data.codecs import FrameCodec
 
     codec = FrameCodec("jpeg", 95, "4:2:0")
     tmp = Path(tempfile.mkdtemp())
     try:
-        result = {"image_size": [HEIGHT, WIDTH], "codec": codec.manifest(), "storage": storage(tmp, codec),
-                  "decode": decode_rate(tmp)}
-        if not quick:
+        result = {"image_size": [HEIGHT, WIDTH], "codec": codec.manifest()}
+        if {"storage", "decode", "first_batch"} & set(parts):
+            result["storage"] = storage(tmp, codec)
+        if "decode" in parts:
+            result["decode"] = decode_rate(tmp)
+        if "peak_rss" in parts:
             result["peak_rss"] = peak_rss(tmp, codec)
+        if "first_batch" in parts:
             result["first_batch"] = first_batch(tmp)
+        if "train_step" in parts:
             result["train_step"] = step_ratio(tmp)
         result["cpu"] = _cpu()
-        return write_result("storage", result)
+        return write_result("storage" if set(parts) == set(PARTS) else "storage_" + "_".join(parts), result)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -265,5 +293,5 @@ def _cpu() -> str:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
-    parser.add_argument("--quick", action="store_true", help="storage and decode only")
-    main(parser.parse_args().quick)
+    parser.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS), help="what to measure")
+    main(tuple(parser.parse_args().parts))

@@ -35,20 +35,20 @@ def photographs(height: int = HEIGHT, width: int = WIDTH) -> list[np.ndarray]:
     return out
 
 
-def drive(photo_index: int, steps, height: int = HEIGHT, width: int = WIDTH, step_px: int = 3) -> dict[int, np.ndarray]:
-    """Frames of a camera moving forward into one photograph, at the given 0.1 s steps: each step zooms
-    ``step_px`` pixels further in (a crop resized back to (H, W)), so no two steps give the same frame.
-    Returns {step: (3, H, W) uint8}."""
+def drive(photo_index: int, steps, height: int = HEIGHT, width: int = WIDTH, step_px: int = 1) -> dict[int, np.ndarray]:
+    """Frames of a camera panning across one photograph, at the given 0.1 s steps: the photograph resized to
+    1.5 x (H, W), and each step's frame the (H, W) window ``step_px`` pixels further right and half that down,
+    so no two steps give the same frame and every frame has the detail of the resized photograph (steps up to
+    W / 2 / step_px; further ones repeat). Returns {step: (3, H, W) uint8}."""
     from PIL import Image
 
     with Image.open(os.path.join(_folder(), PHOTOGRAPHS[photo_index % len(PHOTOGRAPHS)])) as image:
-        base = image.convert("RGB").resize((width * 2, height * 2), Image.BILINEAR)
+        base = np.asarray(image.convert("RGB").resize((width * 3 // 2, height * 3 // 2), Image.BILINEAR))
     out = {}
     for k in sorted(set(int(s) for s in steps)):
-        dx = (k * step_px) % (width // 2)
-        dy = dx * height // width
-        crop = base.crop((dx, dy, 2 * width - dx, 2 * height - dy)).resize((width, height), Image.BILINEAR)
-        out[k] = np.asarray(crop).transpose(2, 0, 1).copy()
+        x = (k * step_px) % (width // 2)
+        y = x * height // width
+        out[k] = base[y : y + height, x : x + width].transpose(2, 0, 1).copy()
     return out
 
 

@@ -92,17 +92,24 @@ class FrameCodec:
             image.save(out, format="JPEG", quality=int(self.quality), subsampling=SUBSAMPLING[self.subsampling])
         return out.getvalue()
 
-    def decode(self, data: bytes, height: int, width: int) -> np.ndarray:
-        """bytes -> (3, H, W) uint8. Raises FrameDecodeError for bytes that are not one (H, W) RGB frame."""
+    def decode(self, data: bytes, height: int, width: int, out: np.ndarray | None = None) -> np.ndarray:
+        """bytes -> (3, H, W) uint8, written into ``out`` when given (a sample's five frames decode into one
+        array, not five that are then stacked). Raises FrameDecodeError for bytes that are not one (H, W) RGB
+        frame."""
         if self.name == "raw":
             if len(data) != 3 * height * width:
                 raise FrameDecodeError(f"{len(data)} bytes, expected 3x{height}x{width}")
-            return np.frombuffer(data, np.uint8).reshape(3, height, width)
-        return decode_frame(data, height, width)
+            frame = np.frombuffer(data, np.uint8).reshape(3, height, width)
+            if out is None:
+                return frame
+            out[...] = frame
+            return out
+        return decode_frame(data, height, width, out)
 
 
-def decode_frame(data: bytes, height: int, width: int) -> np.ndarray:
-    """Decode one PNG or JPEG frame (the format is read from its bytes) into (3, H, W) uint8."""
+def decode_frame(data: bytes, height: int, width: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Decode one PNG or JPEG frame (the format is read from its bytes) into (3, H, W) uint8 (``out`` if
+    given)."""
     from PIL import Image
 
     try:
@@ -117,7 +124,10 @@ def decode_frame(data: bytes, height: int, width: int) -> np.ndarray:
         raise FrameDecodeError(f"{type(err).__name__}: {err}") from err
     if array.shape[:2] != (height, width):
         raise FrameDecodeError(f"decoded {array.shape[0]}x{array.shape[1]}, expected {height}x{width}")
-    return np.ascontiguousarray(array.transpose(2, 0, 1))
+    if out is None:
+        return np.ascontiguousarray(array.transpose(2, 0, 1))
+    out[...] = array.transpose(2, 0, 1)
+    return out
 
 
 RENDERED = FrameCodec("raw")

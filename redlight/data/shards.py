@@ -50,8 +50,10 @@ SPLITS = ("train", "val", "test")
 SAMPLE_ROW_GROUP = 256
 """Samples per Parquet row group: the unit a streaming reader decodes (about 0.3 MB of numeric columns)."""
 FRAME_ROW_GROUP = 16
-"""Frames per row group of a frames file: a sample's five frames usually lie in one or two (2-3 MB of JPEG at
-480x960, 50-100 kB of PNG at 64x128)."""
+"""Frames per row group of a frames file at most, and ``FRAME_GROUP_BYTES`` of encoded frames at most: a
+streaming reader reads a whole row group to get one frame, so a 480x960 JPEG frame (about 140 kB) gets a row
+group of its own, while small rendered frames share one (their zstd pages compress neighbours together)."""
+FRAME_GROUP_BYTES = 256 * 2**10
 FRAME_KEY_COLUMNS = {"images": ("image_frames", "image_rows"), "images_swapped": ("swapped_frames", "swapped_rows")}
 
 
@@ -128,6 +130,7 @@ class ShardWriter:
         self.keys: dict[str, list] = {name: [] for name in FRAME_KEY_COLUMNS}
         self.seen: dict[tuple[str, bytes], tuple[int, int]] = {}  # (sequence, digest) -> (frame number, row)
         self.pending: list[tuple[str, int, bytes]] = []
+        self.pending_bytes = 0
         self.frames = 0
         self.shape: tuple[int, ...] | None = None
         self._stack = ExitStack()
@@ -162,8 +165,10 @@ class ShardWriter:
         self.frame_numbers[sequence_id] = number + 1
         hit = self.seen[(sequence_id, digest)] = (number, self.frames)
         self.frames += 1
-        self.pending.append((sequence_id, number, self.codec.encode(frame)))
-        if len(self.pending) >= FRAME_ROW_GROUP:
+        encoded = self.codec.encode(frame)
+        self.pending.append((sequence_id, number, encoded))
+        self.pending_bytes += len(encoded)
+        if len(self.pending) >= FRAME_ROW_GROUP or self.pending_bytes >= FRAME_GROUP_BYTES:
             self._flush_frames()
         return hit
 
@@ -184,7 +189,7 @@ class ShardWriter:
         seq, number, data = zip(*self.pending)
         self._frames_writer.write_table(pa.table([pa.array(seq, pa.string()), pa.array(number, pa.int32()),
                                                   pa.array(data, pa.binary())], schema=FRAMES_SCHEMA))
-        self.pending = []
+        self.pending, self.pending_bytes = [], 0
 
     def close(self) -> dict:
         """Write the frames file, then the samples file; return the shard's manifest entry."""

@@ -37,6 +37,33 @@ DEFAULT_CACHE_BYTES = 512 * 2**20
 VERIFY_MODES = ("size", "full", "none")
 
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+"""glibc's ``mallopt`` parameters."""
+WORKER_MALLOC_BYTES = 256 * 2**20
+_TUNED: set[int] = set()
+
+
+def tune_allocator() -> None:
+    """In a DataLoader worker, let glibc keep freed memory up to ``WORKER_MALLOC_BYTES`` instead of returning it
+    to the system at once: every decoded 480x960 frame is a few MB allocated and freed, and glibc's defaults
+    hand such blocks back and fault them in again, which made JPEG decoding 1.5 times slower per core
+    (docs/storage.md). Workers only; the training process keeps its allocator as it is. A no-op without glibc."""
+    import ctypes
+
+    from torch.utils.data import get_worker_info
+
+    pid = os.getpid()
+    if pid in _TUNED or get_worker_info() is None:
+        return
+    _TUNED.add(pid)
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(M_MMAP_THRESHOLD, WORKER_MALLOC_BYTES // 4)
+        libc.mallopt(M_TRIM_THRESHOLD, WORKER_MALLOC_BYTES)
+    except (OSError, AttributeError):
+        pass
+
+
 class ByteLRU:
     """A least-recently-used map bounded by the summed sizes of its values (bytes, as the caller counts)."""
 
@@ -247,14 +274,15 @@ class SplitData:
 
     def _decode(self, encoded: list[bytes], sample_id: str, name: str) -> np.ndarray:
         _, _, height, width = self.image_shape
-        frames = []
+        tune_allocator()
+        frames = np.empty((len(encoded), 3, height, width), np.uint8)
         for slot, data in enumerate(encoded):
             try:
-                frames.append(self.codec.decode(data, height, width))
+                self.codec.decode(data, height, width, out=frames[slot])
             except FrameDecodeError as err:
                 raise DatasetError(f"{self.root / self.split}: sample {sample_id!r}, {name}[{slot}]: corrupt or "
                                    f"truncated frame ({err})") from err
-        return np.stack(frames)
+        return frames
 
     # -- whole-split views (numeric columns only) -------------------------------------------------------------
     def _read_column(self, names: list[str]) -> dict[str, np.ndarray]:
