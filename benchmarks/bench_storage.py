@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import ROOT, bench_dataset, write_result
+from common import ROOT, write_result
 from legacy_v2 import V2Split, write_v2_shard
 from photographs import HEIGHT, WIDTH, drive, photographs, psnr
 
@@ -56,11 +56,11 @@ def photo_samples(stride: int, sequences: int, per_sequence: int = PER_SEQUENCE,
 
 
 def write_v3(root: Path, samples, codec) -> int:
-    from redlight.data.shards import write_manifest, write_split
+    from redlight.data.shards import stored_bytes, write_manifest, write_split
 
     entry = write_split(root, "train", samples, codec=codec)
     write_manifest(root, {"train": entry}, None, codec)
-    return sum(s["bytes"] + (s["frames"] or {}).get("bytes", 0) for s in entry["shards"])
+    return stored_bytes(entry)
 
 
 def storage(tmp: Path, codec) -> dict:
@@ -163,9 +163,10 @@ def peak_rss(tmp: Path, codec) -> dict:
             out[f"{kind}_x{factor}"] = {"samples": int(n), "peak_rss_mib": round(float(rss), 1)}
     for kind in ("v3", "v2"):
         out[f"{kind}_x8_over_x1"] = round(out[f"{kind}_x8"]["peak_rss_mib"] / out[f"{kind}_x1"]["peak_rss_mib"], 3)
+    from redlight.data.shards import stored_bytes
+
     manifest = json.loads((tmp / "rss-8" / "manifest.json").read_text())
-    out["v3_x8_encoded_mib"] = round(sum(s["bytes"] + s["frames"]["bytes"]
-                                         for s in manifest["splits"]["train"]["shards"]) / 2**20, 1)
+    out["v3_x8_encoded_mib"] = round(stored_bytes(manifest["splits"]["train"]) / 2**20, 1)
     out["loader_cache_mib"] = 16
     return out
 
@@ -208,9 +209,11 @@ def first_batch(tmp: Path) -> dict:
         server.stop()
 
 
-def step_ratio(tmp: Path, steps: int = 30, rounds: int = 3) -> dict:
-    """The tiny Full model's training step fed by the main job's loader (batch 32, one worker), v3 against v2
-    on the same samples (the bench dataset's train split)."""
+def step_ratio(tmp: Path, steps: int = 600, rounds: int = 1) -> dict:
+    """The tiny Full model's training step fed by the main job's loader (batch 32, one worker, the default
+    cache), v3 against v2 on the same samples: the main job's own training split (generated into its cache,
+    ``data/synthetic``, if missing) and its 600 steps, so the v3 cache's first reads (the split's row groups,
+    once each) count as they do in the job."""
     import torch
     from bench_train import _step_fn
     from torch.utils.data import DataLoader
@@ -219,7 +222,11 @@ def step_ratio(tmp: Path, steps: int = 30, rounds: int = 3) -> dict:
     from redlight.data.schema import collate
     from redlight.data.split import SplitData
 
-    path = bench_dataset()
+    from redlight.data.datamodule import SyntheticDataModule
+
+    synthetic = SyntheticDataModule(cache_dir=str(ROOT / "data" / "synthetic"))
+    synthetic.prepare_data()
+    path = synthetic.dataset_path()
     data = SplitData(path, "train")
     v2_path = tmp / "step-v2" / "shard-00000.parquet"
     write_v2_shard(v2_path, [data.sample(i) for i in range(len(data))])

@@ -47,7 +47,10 @@ elif kind == "hf_datasets":
     samples = samples.with_format("numpy", columns=["image_rows"])
     def get(i):
         rows = samples[int(i)]["image_rows"]
-        return np.stack([codec.decode(frames[int(r)]["image"], H, W) for r in rows])
+        out = np.empty((5, 3, H, W), np.uint8)  # as SplitData decodes: into one array
+        for k, r in enumerate(rows):
+            codec.decode(frames[int(r)]["image"], H, W, out=out[k])
+        return out
 elif kind == "litdata":
     import litdata
     from litdata.streaming.item_loader import ParquetLoader
@@ -63,7 +66,10 @@ elif kind == "litdata":
     frames = litdata.StreamingDataset(os.path.join(work, "frames"), item_loader=ParquetLoader())
     def get(i):
         rows = samples[int(i)]["image_rows"]
-        return np.stack([codec.decode(frames[int(r)]["image"], H, W) for r in rows])
+        out = np.empty((5, 3, H, W), np.uint8)  # as SplitData decodes: into one array
+        for k, r in enumerate(rows):
+            codec.decode(frames[int(r)]["image"], H, W, out=out[k])
+        return out
 first = get(order[0])
 t_first = time.perf_counter() - t0
 t = time.perf_counter()

@@ -49,10 +49,11 @@ def peak_rss_mib() -> float:
 
 def bench_dataset(sequences: int = 120, seed: int = 99) -> Path:
     """A small synthetic dataset cached under benchmarks/.cache (generated once)."""
+    from redlight.data.schema import SCHEMA_VERSION
     from redlight.data.synthetic.generate import generate_dataset
     from redlight.data.synthetic.world import WORLD_VERSION
 
-    path = ROOT / "benchmarks" / ".cache" / f"synth-{sequences}-{seed}-v{WORLD_VERSION}"
+    path = ROOT / "benchmarks" / ".cache" / f"synth-{sequences}-{seed}-v{WORLD_VERSION}-s{SCHEMA_VERSION}"
     if not (path / "manifest.json").is_file():
         generate_dataset(path, sequences=sequences, seed=seed, workers=2, progress=False, val_fraction=0.25,
                          test_fraction=0.25)

@@ -101,7 +101,7 @@ def evaluate(data_dir: str | Path, split: str, predictions: str | Path, cfg: Met
 def _scored(data_dir, split, predictions, cfg):
     data = SplitData(data_dir, split)
     check_target_rules({"metrics.targets": cfg.targets}, recorded_target_rules(data.manifest),
-                       str(Path(data_dir) / "manifest.json"))
+                       str(data.root / "manifest.json"))
     preds = load_predictions(predictions, data)
     batch = split_batch(data)
     collection = metric_template(cfg).clone(prefix=f"{split}/")

@@ -112,6 +112,14 @@ def test_a_remote_shard_whose_checksum_differs_is_named(tiny_dataset, s3):
         SplitData(uri, "val")
 
 
+def test_a_remote_write_that_fails_leaves_no_object(s3):
+    target = Location.of(f"{s3}/half.bin")
+    with pytest.raises(RuntimeError), target.atomic_output() as out:
+        out.write(b"partial")
+        raise RuntimeError("interrupted")
+    assert not target.is_file() and Location.of(s3).listdir() == []
+
+
 def test_a_missing_bucket_or_key_names_the_uri(s3):
     with pytest.raises(DatasetError, match="s3://no-such-bucket-x/data.*does not exist"):
         read_manifest("s3://no-such-bucket-x/data")

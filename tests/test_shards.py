@@ -207,6 +207,12 @@ def test_a_v2_dataset_is_refused_with_the_upgrade_command_and_upgrades_to_the_sa
     for i, s in enumerate(samples):
         assert_same_samples(data.sample(i), s)
     assert read_manifest(tmp_path / "v3")["generator"]["upgraded_from"]["schema_version"] == 2
+    with pytest.raises(DatasetError, match="give another OUT"):
+        upgrade_dataset(tmp_path / "v2", tmp_path / "v2")
+    shard = tmp_path / "v2" / "train" / "shard-00000.parquet"
+    shard.write_bytes(shard.read_bytes()[:-1] + b"\0")
+    with pytest.raises(DatasetError, match="shard-00000.parquet: shard is corrupt"):
+        upgrade_dataset(tmp_path / "v2", tmp_path / "v3b")
 
 
 def test_missing_directory_and_missing_split(tmp_path):
@@ -288,3 +294,10 @@ def test_byte_lru_keeps_the_most_recent_within_its_capacity():
     assert cache.get("b") is None and cache.get("a") == 1 and cache.get("c") == 3 and cache.used == 8
     cache.put("huge", 4, 50)  # alone over capacity: kept (it is needed now), everything else goes
     assert list(cache.items) == ["huge"]
+
+
+def test_frames_of_another_size_in_a_later_shard_are_refused_naming_it(tmp_path):
+    small, large = small_samples(1), [s for s in make_samples(0, 5, WorldConfig())]
+    with pytest.raises(DatasetError, match=r"shard-00001.parquet: sample .* of shape \(5, 3, 64, 128\), but this "
+                                           r"split's frames are \(5, 3, 32, 64\)"):
+        write(tmp_path, small + large, shard_size=len(small))

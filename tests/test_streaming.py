@@ -11,6 +11,7 @@ from torch.utils.data import DataLoader
 
 from redlight.data.datamodule import DrivingDataModule, FrameDataset, StepIndexedBatchSampler
 from redlight.data.schema import collate
+from redlight.data.shards import stored_bytes
 from redlight.data.split import SplitData
 from redlight.module import RedLightModule
 
@@ -50,8 +51,7 @@ def train(path, root, cache_mib, ckpt=None, kill_at=None):
 
 
 def split_bytes(path, split="train") -> int:
-    shards = SplitData(path, split).manifest["splits"][split]["shards"]
-    return sum(s["bytes"] + s["frames"]["bytes"] for s in shards)
+    return stored_bytes(SplitData(path, split).manifest["splits"][split])
 
 
 @pytest.mark.slow
@@ -84,3 +84,24 @@ def test_streamed_ddp_ranks_are_disjoint_and_cover_each_global_batch(tiny_datase
     for slot, (a, b) in enumerate(zip(*ranks)):
         assert not set(a) & set(b)
         assert a + b == list(ids[whole.batch(0, slot)])  # rank r holds the r-th half of the global batch
+
+
+def test_frames_decoded_after_the_transfer_equal_those_decoded_in_the_workers(tiny_dataset):
+    workers = DrivingDataModule(str(tiny_dataset), batch_size=8, num_workers=1, eval_batch_size=8)
+    later = DrivingDataModule(str(tiny_dataset), batch_size=8, num_workers=0, eval_batch_size=8, decode_device="cpu")
+    for a, b in ((next(iter(workers.train_dataloader())), next(iter(later.train_dataloader()))),
+                 (next(iter(workers.val_dataloader())), next(iter(later.val_dataloader())))):
+        assert "images_encoded" in b and "images" not in b
+        b = later.on_after_batch_transfer(b, 0)
+        assert b.keys() == a.keys()
+        assert all(np.array_equal(a[k], b[k]) for k in ("images", "ego_history", "has_swapped") if k in a)
+        assert "images_swapped" not in a or np.array_equal(a["images_swapped"], b["images_swapped"])
+
+
+def test_decoding_on_the_gpu_is_refused_for_lossless_frames_naming_the_key(tiny_dataset):
+    from redlight.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="decode_device='cuda' decodes JPEG frames, but .* stores raw"):
+        DrivingDataModule(str(tiny_dataset), decode_device="cuda").train_dataloader()
+    with pytest.raises(ConfigError, match="data.init_args.decode_device='gpu'"):
+        DrivingDataModule(str(tiny_dataset), decode_device="gpu")

@@ -6,11 +6,11 @@ A dataset has one codec, recorded in its manifest (``format.frames``):
   them, are those of the raw frames; any image tool opens it;
 - ``raw``: lossless too, the frame's (3, H, W) bytes as they are, left to the frames file's zstd pages, which
   compress neighbouring frames of a sequence together: on the synthetic world's rendered frames 217 bytes a
-  64x128 frame against PNG's 580, and no per-frame decode at all (docs/data.md), so the synthetic world's
+  64x128 frame against PNG's 580, and no per-frame decode at all (docs/storage.md), so the synthetic world's
   default, where the tiny model's step must not wait on its loader;
 - ``jpeg``: for real cameras, ``quality`` 1-100 (95 by default) and chroma ``subsampling`` (4:2:0 by default,
   as cameras' own JPEGs; 4:4:4 keeps colour edges sharper for about 30% more bytes), through pillow's
-  libjpeg-turbo. On photographs at 480x960, q95 4:2:0 gives 41.6 dB PSNR on average (docs/data.md).
+  libjpeg-turbo. On photographs at 480x960, q95 4:2:0 gives 41.6 dB PSNR on average (docs/storage.md).
 
 Frames are (3, H, W) uint8 in the contract (channels first); the codecs take and give that layout. Decoding
 happens where a sample is read (``SplitData.sample``), so in the DataLoader's workers; a JPEG dataset may

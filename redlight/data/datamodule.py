@@ -129,7 +129,7 @@ class DrivingDataModule(L.LightningDataModule):
 
     Args:
         path: the dataset holding ``manifest.json``: a local folder or a URI (``s3://bucket/prefix``,
-            ``gs://...``, ``file://...``; docs/data.md, "Datasets in object storage").
+            ``gs://...``, ``file://...``; docs/storage.md, "Datasets in object storage").
         batch_size: samples per batch and per device.
         num_workers: DataLoader worker processes.
         train_fraction: keep a nested, seeded subset of training sequences (0.25 ⊂ 0.5 ⊂ 0.75 ⊂ 1.0).

@@ -20,7 +20,7 @@ references its frames by key:
 Frames are deduplicated by content within a shard (a frame several samples show is written once). Numeric
 fields are Arrow fixed-size lists (flattened; shapes in ``schema.FIELDS``), scalars primitive columns. Any
 Arrow reader (pyarrow, pandas, polars, DuckDB) joins a sample to its frames without this package
-(docs/data.md shows how).
+(docs/storage.md shows how).
 
 Writes are atomic: each file appears whole or not at all (``storage.Location.atomic_output``), and the
 manifest, written last, lists every file's size and SHA-256, so a reader never accepts a dataset or a shard
@@ -50,9 +50,10 @@ SPLITS = ("train", "val", "test")
 SAMPLE_ROW_GROUP = 256
 """Samples per Parquet row group: the unit a streaming reader decodes (about 0.3 MB of numeric columns)."""
 FRAME_ROW_GROUP = 16
-"""Frames per row group of a frames file at most, and ``FRAME_GROUP_BYTES`` of encoded frames at most: a
-streaming reader reads a whole row group to get one frame, so a 480x960 JPEG frame (about 140 kB) gets a row
-group of its own, while small rendered frames share one (their zstd pages compress neighbours together)."""
+"""Frames per row group of a frames file at most, and about ``FRAME_GROUP_BYTES`` of encoded frames (a group
+closes with the frame that reaches it): a streaming reader reads a whole row group to get one frame, so 480x960
+JPEG frames (about 140 kB) go two to a row group, while small rendered frames share one by 10 or 16 (their zstd
+pages compress neighbours together)."""
 FRAME_GROUP_BYTES = 256 * 2**10
 FRAME_KEY_COLUMNS = {"images": ("image_frames", "image_rows"), "images_swapped": ("swapped_frames", "swapped_rows")}
 
@@ -84,7 +85,17 @@ class _HashingSink(io.RawIOBase):
         return self.count
 
 
-def _numeric_columns(samples: list[dict]) -> dict[str, pa.Array]:
+def shard_files(entry: dict) -> list[dict]:
+    """The manifest records of a shard's files: its samples file, and its frames file where it has one."""
+    return [entry] + ([entry["frames"]] if entry.get("frames") else [])
+
+
+def stored_bytes(split_entry: dict) -> int:
+    """Bytes of every file of a split, as its manifest entry lists them."""
+    return sum(record["bytes"] for shard in split_entry["shards"] for record in shard_files(shard))
+
+
+def _numeric_columns(samples: list[dict], where: str = "a shard") -> dict[str, pa.Array]:
     """The low-dimensional contract fields of ``samples`` as Arrow arrays (fixed-size lists for arrays)."""
     columns: dict[str, pa.Array] = {
         "sample_id": pa.array([s["sample_id"] for s in samples], pa.string()),
@@ -97,7 +108,7 @@ def _numeric_columns(samples: list[dict]) -> dict[str, pa.Array]:
             if not any(f.name in s for s in samples):
                 continue
             if f.default is None:
-                raise DatasetError(f"either every sample in a shard has {f.name} or none does")
+                raise DatasetError(f"{where}: either every sample has {f.name} or none does")
         values = np.stack([np.asarray(s.get(f.name, f.default), dtype=f.dtype) for s in samples])
         arrow_type = pa.from_numpy_dtype(f.dtype)
         if values.ndim == 1:
@@ -120,9 +131,11 @@ FRAMES_SCHEMA = pa.schema([("sequence_id", pa.string()), ("frame", pa.int32()), 
 
 class ShardWriter:
     """One shard of a split: its frames file is streamed as frames arrive (a row group every
-    ``FRAME_ROW_GROUP`` frames), its samples are written when the shard closes."""
+    ``FRAME_ROW_GROUP`` frames or ``FRAME_GROUP_BYTES``), its samples are written when the shard closes.
+    ``shape``: the (5, 3, H, W) every sample's frames must have (the split's, once its first shard saw one)."""
 
-    def __init__(self, folder: Location, index: int, codec: FrameCodec, frame_numbers: dict[str, int]):
+    def __init__(self, folder: Location, index: int, codec: FrameCodec, frame_numbers: dict[str, int],
+                 shape: tuple[int, ...] | None = None):
         self.samples_at = folder / f"shard-{index:05d}.parquet"
         self.frames_at = folder / f"frames-{index:05d}.parquet"
         self.codec, self.frame_numbers = codec, frame_numbers
@@ -132,7 +145,7 @@ class ShardWriter:
         self.pending: list[tuple[str, int, bytes]] = []
         self.pending_bytes = 0
         self.frames = 0
-        self.shape: tuple[int, ...] | None = None
+        self.shape = shape
         self._stack = ExitStack()
         self._frames_writer = None
         self._frames_sink = None
@@ -150,8 +163,8 @@ class ShardWriter:
             if self.shape is None:
                 self.shape = tuple(images.shape)
             elif tuple(images.shape) != self.shape:
-                raise DatasetError(f"sample {sample['sample_id']!r}: {name} of shape {tuple(images.shape)}, but "
-                                   f"this split's frames are {self.shape}")
+                raise DatasetError(f"{self.samples_at}: sample {sample['sample_id']!r}: {name} of shape "
+                                   f"{tuple(images.shape)}, but this split's frames are {self.shape}")
             self.keys[name].append([self._frame(sample["sequence_id"], frame) for frame in images])
         self.rows.append({k: v for k, v in sample.items() if k not in FRAME_KEY_COLUMNS})
 
@@ -216,14 +229,14 @@ class ShardWriter:
         self._stack.__exit__(type(error), error, None)
 
     def _samples_table(self) -> pa.Table:
-        columns = _numeric_columns(self.rows)
+        columns = _numeric_columns(self.rows, str(self.samples_at))
         metadata = {"schema_version": str(SCHEMA_VERSION)}
         for name, (number_col, row_col) in FRAME_KEY_COLUMNS.items():
             keys = self.keys[name]
             if all(k is None for k in keys):
                 continue
             if name == "images" and any(k is None for k in keys):
-                raise DatasetError("either every sample in a shard has images or none does")
+                raise DatasetError(f"{self.samples_at}: either every sample has images or none does")
             columns[number_col] = _key_array([None if k is None else [n for n, _ in k] for k in keys])
             columns[row_col] = _key_array([None if k is None else [r for _, r in k] for k in keys])
         if self.shape is not None:
@@ -235,7 +248,7 @@ class ShardWriter:
 def write_split(root: str | Path | Location, split: str, samples: Iterable[dict], shard_size: int = 2048,
                 codec: FrameCodec | None = None) -> dict:
     """Write a split from an iterable of samples (any order; one sample in memory at a time plus a shard's
-    numeric rows); returns its manifest entry. ``codec``: how camera frames are encoded (PNG by default)."""
+    numeric rows); returns its manifest entry. ``codec``: how camera frames are encoded (``raw`` by default)."""
     codec = codec or FrameCodec()
     folder = Location.of(root) / split
     shards, sequence_ids, seen, samples_written, frames = [], [], set(), 0, 0
@@ -253,7 +266,7 @@ def write_split(root: str | Path | Location, split: str, samples: Iterable[dict]
                 shards.append(writer.close())
                 frames += writer.frames
                 shape = shape or writer.shape
-                writer = ShardWriter(folder, len(shards), codec, frame_numbers)
+                writer = ShardWriter(folder, len(shards), codec, frame_numbers, shape)
         if len(writer):
             shards.append(writer.close())
             frames += writer.frames
@@ -322,10 +335,9 @@ def verify_dataset(root: str | Path | Location) -> dict[str, int]:
     for split, entry in manifest["splits"].items():
         files, size = 0, 0
         for shard in entry["shards"]:
-            for record in (shard, shard.get("frames")):
-                if record:
-                    check_file(root / split / record["file"], record, full=True)
-                    files, size = files + 1, size + record["bytes"]
+            for record in shard_files(shard):
+                check_file(root / split / record["file"], record, full=True)
+                files, size = files + 1, size + record["bytes"]
         out[split] = {"files": files, "bytes": size}
     return out
 

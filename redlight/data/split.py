@@ -29,11 +29,13 @@ import pyarrow.parquet as pq
 
 from redlight.data.codecs import FrameCodec, FrameDecodeError
 from redlight.data.schema import FIELDS, FIELDS_BY_NAME
-from redlight.data.shards import FRAME_KEY_COLUMNS, MANIFEST, DatasetError, check_file, read_manifest
+from redlight.data.shards import FRAME_KEY_COLUMNS, MANIFEST, DatasetError, check_file, read_manifest, shard_files
 from redlight.data.storage import Location, StorageError
 
-DEFAULT_CACHE_BYTES = 512 * 2**20
-"""Per process. The main job's whole training split (64x128 PNG frames) fits; a fleet's streams."""
+DEFAULT_CACHE_BYTES = 2 * 2**30
+"""Per process. The main job's whole training split fits (50,953 raw 64x128 frames, 1.25 GB decoded, and its
+numeric rows), so it is read once; with 512 MiB its tiny-model step was 1.10x v2's (docs/storage.md). A
+fleet's split streams through it."""
 VERIFY_MODES = ("size", "full", "none")
 
 
@@ -148,9 +150,8 @@ class SplitData:
         folder = root / split
         if verify != "none":
             for shard in entry["shards"]:
-                for record in (shard, shard.get("frames")):
-                    if record:
-                        check_file(folder / record["file"], record, full=verify == "full")
+                for record in shard_files(shard):
+                    check_file(folder / record["file"], record, full=verify == "full")
         self.shards = [_Shard(folder, s) for s in entry["shards"]]
         self.starts = list(np.cumsum([0] + [s.rows for s in self.shards[:-1]]))
         self.length = int(sum(s.rows for s in self.shards))
@@ -195,9 +196,10 @@ class SplitData:
 
     # -- one sample ---------------------------------------------------------------------------------------------
     def locate(self, i: int) -> tuple[int, int]:
-        """(shard, row within it) of row i of the split."""
-        if not 0 <= i < self.length:
+        """(shard, row within it) of row i of the split (negative i counts from the end)."""
+        if not -self.length <= i < self.length:
             raise IndexError(f"{self.root / self.split}: row {i} of {self.length}")
+        i %= self.length
         k = bisect.bisect_right(self.starts, i) - 1
         return k, i - int(self.starts[k])
 
@@ -211,8 +213,7 @@ class SplitData:
             except (pa.ArrowException, OSError) as err:
                 raise DatasetError(f"{self.shards[k].samples_at}: unreadable shard, row group {g} ({err})") from err
             group = _table_columns(table, self.fields)
-            self.cache.put(key, group, sum(v.nbytes if isinstance(v, np.ndarray) else 64 * len(v)
-                                           for v in group.values()))
+            self.cache.put(key, group, sum(_nbytes(v) for v in group.values()))
         return group
 
     def _frame_group(self, k: int, g: int) -> tuple[pa.Array, np.ndarray, np.ndarray]:
@@ -233,17 +234,13 @@ class SplitData:
         """(shard, its index, the cached numeric row group holding row i, i's place in it)."""
         k, r = self.locate(i)
         shard = self.shards[k]
-        shard.files()
+        shard.files()  # opened in this process: its row groups' first rows are known
         g = bisect.bisect_right(shard.sample_group_starts, r) - 1
         return shard, k, self._sample_group(k, g), r - shard.sample_group_starts[g]
 
-    def encoded_frames(self, i: int, name: str = "images") -> list[bytes] | None:
-        """The encoded bytes of sample i's five frames (``images`` or ``images_swapped``), or None."""
-        return self._encoded(*self._row(i), name)
-
     def _encoded(self, shard: _Shard, k: int, group: dict, j: int, name: str) -> list[bytes] | None:
         numbers, rows = (group.get(c) for c in FRAME_KEY_COLUMNS[name])
-        if rows is None or rows[j] is None:
+        if rows is None or rows[j, 0] < 0:
             return None
         sid, out = group["sequence_id"][j], []
         for number, row in zip(numbers[j], rows[j]):
@@ -289,13 +286,8 @@ class SplitData:
         parts: dict[str, list] = {n: [] for n in names}
         for shard in self.shards:
             samples_file, _ = shard.files()
-            have = [n for n in names if n in samples_file.schema_arrow.names]
-            try:
-                table = samples_file.read(columns=have)
-            except (pa.ArrowException, OSError) as err:
-                raise DatasetError(f"{shard.samples_at}: unreadable shard ({err})") from err
-            cols = _table_columns(table, [f for f in self.fields if f.name in names], default_missing=True,
-                                  rows=shard.rows)
+            table = _read(shard, [n for n in names if n in samples_file.schema_arrow.names])
+            cols = _table_columns(table, [f for f in self.fields if f.name in names], rows=shard.rows)
             for n in names:
                 parts[n].append(cols[n])
         return {n: np.concatenate(v) for n, v in parts.items()}
@@ -318,7 +310,7 @@ class SplitData:
     def _ids(self, name: str) -> np.ndarray:
         cached = self.__dict__.get(f"_{name}")
         if cached is None:
-            cached = np.concatenate([shard.files()[0].read(columns=[name]).column(name).to_numpy(False)
+            cached = np.concatenate([_read(shard, [name]).column(name).to_numpy(False)
                                      for shard in self.shards]).astype(object)
             self.__dict__[f"_{name}"] = cached
         return cached
@@ -333,7 +325,7 @@ class SplitData:
             if "swapped_frames" not in samples_file.schema_arrow.names:
                 parts.append(np.zeros(shard.rows, dtype=bool))
                 continue
-            col = samples_file.read(columns=["swapped_frames"]).column("swapped_frames")
+            col = _read(shard, ["swapped_frames"]).column("swapped_frames")
             parts.append(~np.asarray(col.is_null().to_numpy(zero_copy_only=False), dtype=bool))
         return np.concatenate(parts)
 
@@ -350,9 +342,25 @@ class SplitData:
         return index
 
 
-def _table_columns(table: pa.Table, fields, default_missing: bool = True, rows: int | None = None) -> dict:
+def _read(shard: _Shard, columns: list[str]) -> pa.Table:
+    """Some columns of a shard's samples file, whole; DatasetError naming it when unreadable."""
+    try:
+        return shard.files()[0].read(columns=columns)
+    except (pa.ArrowException, OSError) as err:
+        raise DatasetError(f"{shard.samples_at}: unreadable shard ({err})") from err
+
+
+def _nbytes(value) -> int:
+    """What a cached column holds: its buffer, plus the strings of an object array of ids."""
+    if isinstance(value, np.ndarray) and value.dtype == object:
+        return value.nbytes + sum(len(v) + 49 for v in value)
+    return value.nbytes
+
+
+def _table_columns(table: pa.Table, fields, rows: int | None = None) -> dict:
     """numpy columns of a samples table: ids (object arrays), the contract fields in ``fields`` (shaped, with
-    the field's default where the table lacks it), and the frame key columns (lists of 5-tuples or None)."""
+    the field's default where the table lacks it), and the frame key columns ((n, 5) int32, -1 where a sample
+    has none)."""
     n = table.num_rows if rows is None else rows
     out: dict = {}
     for name in ("sample_id", "sequence_id"):
@@ -360,8 +368,7 @@ def _table_columns(table: pa.Table, fields, default_missing: bool = True, rows: 
             out[name] = table.column(name).to_numpy(zero_copy_only=False)
     for f in fields:
         if f.name not in table.column_names:
-            if default_missing:
-                out[f.name] = np.broadcast_to(np.asarray(f.default, dtype=f.dtype), (n, *_shape(f.name))).copy()
+            out[f.name] = np.broadcast_to(np.asarray(f.default, dtype=f.dtype), (n, *_shape(f.name))).copy()
             continue
         col = table.column(f.name).combine_chunks()
         if f.shape:
@@ -372,7 +379,12 @@ def _table_columns(table: pa.Table, fields, default_missing: bool = True, rows: 
     for columns in FRAME_KEY_COLUMNS.values():
         for name in columns:
             if name in table.column_names:
-                out[name] = table.column(name).to_pylist()
+                col = table.column(name).combine_chunks()
+                size = col.type.list_size  # .values keeps the slots of null lists, which .flatten() drops
+                keys = col.values.slice(col.offset * size, len(col) * size).to_numpy(zero_copy_only=False)
+                keys = keys.astype(np.int32).reshape(len(col), size)
+                keys[~np.asarray(col.is_valid().to_numpy(zero_copy_only=False), dtype=bool)] = -1
+                out[name] = keys
     return out
 
 

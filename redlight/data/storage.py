@@ -16,8 +16,10 @@ opens the filesystem lazily in each process: the DataLoader's workers fork after
 and a forked S3 client is not safe to reuse.
 
 Writes are atomic: a local file goes to a temporary name beside it and is renamed into place; an object store
-makes an object visible only once its upload completes, so a remote file is written to its final key directly.
-Either way a reader sees the whole file or none of it.
+makes an object visible only once its upload completes, so a remote file is written to its final key directly
+(a process killed mid-upload leaves no object). A write that fails with an exception deletes its key, since
+pyarrow's output streams can only complete an upload, not abandon it; until then the partial object is listed
+by no manifest, and readers trust only what the manifest, written last, lists.
 """
 
 from __future__ import annotations
@@ -26,16 +28,16 @@ import hashlib
 import json
 import os
 import posixpath
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import urlsplit
+from urllib.parse import unquote, urlsplit
 
 import pyarrow as pa
 import pyarrow.fs as pafs
 
+from redlight.atomic import atomic_path
 from redlight.errors import RedlightError
 
 PYARROW_SCHEMES = ("s3", "gs", "gcs", "file", "hdfs", "viewfs")
@@ -76,14 +78,17 @@ def _resolve(uri: str) -> tuple[pafs.FileSystem, str]:
     if not is_uri(uri):
         return pafs.LocalFileSystem(), os.path.abspath(uri)
     parts = urlsplit(uri)
+    if parts.scheme.lower() == "file":
+        if parts.netloc not in ("", "localhost"):
+            raise StorageError(f"{uri}: a file:// URI names no host other than localhost")
+        return pafs.LocalFileSystem(), unquote(parts.path)
     key = (os.getpid(), parts.scheme.lower(), parts.netloc, parts.query)
     root_uri = f"{parts.scheme}://{parts.netloc}" + (f"?{parts.query}" if parts.query else "")
     if key not in _FILESYSTEMS:
-        _FILESYSTEMS[key] = _open_filesystem(uri if parts.scheme.lower() == "file" else root_uri)
+        _FILESYSTEMS[key] = _open_filesystem(root_uri)
     fs, root = _FILESYSTEMS[key]
-    if parts.scheme.lower() == "file":
-        return fs, parts.path
-    return fs, posixpath.join(root.rstrip("/"), parts.path.lstrip("/")) if parts.path.strip("/") else root.rstrip("/")
+    path = unquote(parts.path).strip("/")
+    return fs, posixpath.join(root.rstrip("/"), path) if path else root.rstrip("/")
 
 
 @dataclass(frozen=True)
@@ -111,7 +116,8 @@ class Location:
 
     @property
     def name(self) -> str:
-        return posixpath.basename(self.uri.partition("?")[0].rstrip("/"))
+        path = self.uri.partition("?")[0] if is_uri(self.uri) else self.uri
+        return posixpath.basename(path.rstrip("/"))
 
     @property
     def is_local(self) -> bool:
@@ -143,9 +149,6 @@ class Location:
         # An object store has no directories: a prefix exists when something lies under it.
         return not self.is_local and info.type == pafs.FileType.NotFound and bool(self.listdir())
 
-    def size(self) -> int:
-        return int(self.info().size)
-
     def listdir(self) -> list[str]:
         """Names directly under this folder ([] if none)."""
         fs, path = self.resolve()
@@ -170,9 +173,6 @@ class Location:
         with self.open_input() as fh:
             return fh.read()
 
-    def read_json(self):
-        return json.loads(self.read_bytes())
-
     def sha256(self) -> str:
         h = hashlib.sha256()
         with self.open_input() as fh:
@@ -193,18 +193,8 @@ class Location:
         """A pyarrow output stream; the file appears whole, on success only."""
         fs, path = self.resolve()
         if self.is_local:
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=os.path.dirname(path))
-            os.close(fd)
-            try:
-                with pa.OSFile(tmp, "wb") as out:
-                    yield out
-                with open(tmp, "rb+") as fh:
-                    os.fsync(fh.fileno())
-                os.replace(tmp, path)
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
+            with atomic_path(path) as tmp, pa.OSFile(str(tmp), "wb") as out:
+                yield out
             return
         try:
             stream = fs.open_output_stream(path)
@@ -213,7 +203,7 @@ class Location:
         try:
             yield stream
         except BaseException:
-            _abort(stream)
+            _abandon(stream, fs, path)
             raise
         try:
             stream.close()
@@ -243,9 +233,11 @@ class Location:
                 tmp.unlink(missing_ok=True)
 
 
-def _abort(stream) -> None:
-    abort = getattr(stream, "abort", None)
+def _abandon(stream, fs: pafs.FileSystem, path: str) -> None:
+    """Give up a failed remote write: close the stream (pyarrow's only way to end an upload) and delete
+    whatever that made visible."""
     try:
-        abort() if abort else stream.close()
+        stream.close()
+        fs.delete_file(path)
     except Exception:  # noqa: BLE001 (already failing: keep the original error)
         pass

@@ -325,7 +325,7 @@ def _dataset_and_weighting(runs: list[RunRecord]):
     except (RedlightError, ValueError, TypeError, KeyError):  # a config this code cannot parse: no coverage
         return None, None
     path = datamodule.dataset_path() if hasattr(datamodule, "dataset_path") else Path(datamodule.path)
-    return Path(path), as_config(ReweightingConfig, br.get("model.loss.reweighting", {}))
+    return path, as_config(ReweightingConfig, br.get("model.loss.reweighting", {}))
 
 
 def _condition(run: RunRecord) -> str:

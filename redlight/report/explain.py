@@ -12,11 +12,11 @@ from __future__ import annotations
 import math
 import re
 import statistics
-from pathlib import Path
 
 import torch
 
 from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED
+from redlight.data.storage import Location
 from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.rules import EGO_STATES
 from redlight.reweighting import ReweightingConfig, behavior_weights, trigger_masks
@@ -130,12 +130,12 @@ def why_lines(coverage: dict) -> list[str]:
     return out + ([""] if out else [])
 
 
-def explanations(runs, dataset: Path | None, config: ReweightingConfig | None) -> list[str]:
+def explanations(runs, dataset, config: ReweightingConfig | None) -> list[str]:
     """The explanations section: the state breakdown always, the coverage and the readings when the sweep's
     dataset is on disk and some run trains with BR."""
     md = ["## Explanations", ""]
     md += state_table(runs)
-    if dataset is not None and config is not None and (dataset / "manifest.json").is_file():
+    if dataset is not None and config is not None and Location.of(dataset / "manifest.json").is_file():
         from redlight.data.split import SplitData
         from redlight.data.stats import split_batch
 
