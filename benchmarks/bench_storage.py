@@ -218,11 +218,9 @@ def step_ratio(tmp: Path, steps: int = 600, rounds: int = 1) -> dict:
     from bench_train import _step_fn
     from torch.utils.data import DataLoader
 
-    from redlight.data.datamodule import DrivingDataModule
+    from redlight.data.datamodule import DrivingDataModule, SyntheticDataModule
     from redlight.data.schema import collate
     from redlight.data.split import SplitData
-
-    from redlight.data.datamodule import SyntheticDataModule
 
     synthetic = SyntheticDataModule(cache_dir=str(ROOT / "data" / "synthetic"))
     synthetic.prepare_data()

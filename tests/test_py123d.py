@@ -379,3 +379,38 @@ def test_a_camera_out_of_phase_with_the_ego_moves_the_grid(tmp_path):
     sample = result.samples[0]
     assert [int(img[0, 0, 0]) for img in sample["images"]] == [0, 4, 8, 12, 16]
     np.testing.assert_allclose(sample["ego_history"][:, 0], 5.0, atol=1e-6)
+
+
+def test_stored_frames_in_the_datasets_codec_pass_through_unchanged(exported, tmp_path):
+    """The exported logs store PNG frames at 64x128: a PNG dataset of that size copies their bytes."""
+    import pyarrow.parquet as pq
+
+    root, _, _ = exported
+    summary = convert_directory(root / "src", tmp_path / "png", frame_stride=20, codec=FrameCodec("png"))
+    convert_directory(root / "src", tmp_path / "raw", frame_stride=20, codec=FrameCodec("raw"))
+    coverage = summary["camera_coverage"]
+    assert coverage["camera_frames_passed_through"] == 5 * coverage["with_images"] > 0
+    png, raw = SplitData(tmp_path / "png", "train"), SplitData(tmp_path / "raw", "train")
+    assert len(png) == len(raw) and all(np.array_equal(png.sample(i)["images"], raw.sample(i)["images"])
+                                        for i in range(len(png)))
+    frames = pq.read_table(tmp_path / "png" / "train" / "frames-00000.parquet").column("image").to_pylist()
+    stored = {b for sync in (root / "src").rglob("sync.arrow") for f in sync.parent.glob("*.arrow")
+              for b in _binary_cells(f)}
+    assert frames and set(frames) <= stored  # every frame is a byte string the log itself holds
+    # A smaller target size cannot pass through: decoded, resized and encoded.
+    small = convert_directory(root / "src", tmp_path / "small", image_size=(32, 64), frame_stride=20,
+                              codec=FrameCodec("png"))
+    assert small["camera_coverage"]["camera_frames_passed_through"] == 0
+
+
+def _binary_cells(path):
+    import pyarrow as pa
+
+    with pa.memory_map(str(path)) as source:
+        table = pa.ipc.open_file(source).read_all() if _is_arrow_file(path) else pa.ipc.open_stream(source).read_all()
+    return [v for c in table.columns if pa.types.is_binary(c.type) for v in c.to_pylist() if v]
+
+
+def _is_arrow_file(path) -> bool:
+    with open(path, "rb") as fh:
+        return fh.read(6) == b"ARROW1"

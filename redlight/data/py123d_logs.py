@@ -162,6 +162,7 @@ class LogContent:
     scene: object = None
     camera_id: object = None
     has_lights: bool = True
+    log_dir: Path | None = None
 
     @property
     def unknown_rules(self) -> str | None:
@@ -280,7 +281,7 @@ def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | No
     light_ts = np.array([d.timestamp.time_us for d in detections], dtype=np.int64)
     lights = [[(str(d.lane_id), d.status.name) for d in frame] for frame in detections]
     content = LogContent(log_dir.name, str(scene.dataset), ts_us, pose[:, :2], pose[:, 2], vel, lanes, stop_lines,
-                         stop_points, light_ts, lights, scene=scene,
+                         stop_points, light_ts, lights, scene=scene, log_dir=log_dir,
                          has_lights="traffic_light_detections" in scene.get_all_modality_metadatas())
     if camera is not None:
         content.camera_id = _camera_id(scene, camera, log_dir)
@@ -303,6 +304,37 @@ def nearest_frames(frame_ts_us: np.ndarray, wanted_us: np.ndarray, tolerance_s: 
     return np.where(ok, pick, -1)
 
 
+STORED_SIGNATURES = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
+"""How a stored camera frame's bytes begin, per codec."""
+
+
+class StoredFrames:
+    """A log's camera frames as py123d stored them (its ``jpeg_binary`` or ``png_binary`` camera codecs), so a
+    frame already in the dataset's codec at the wanted size is copied, not decoded and encoded again (a
+    second JPEG encoding would lose quality a second time). None for a frame stored otherwise (a file path,
+    an MP4 frame index) or in another format."""
+
+    def __init__(self, content: LogContent, codec: FrameCodec):
+        from py123d.api.scene.arrow.modalities.sync_utils import get_modality_table
+        from py123d.datatypes import ModalityType, get_modality_key
+
+        self.content, self.signature = content, STORED_SIGNATURES.get(codec.name)
+        self.key = get_modality_key(ModalityType.CAMERA, content.camera_id)
+        self.table = get_modality_table(content.log_dir, self.key) if self.signature else None
+        column = f"{self.key}.timestamp_us"
+        self.stamps = (None if self.table is None or column not in self.table.column_names
+                       else self.table[column].to_numpy())
+
+    def at(self, stamp_us: int) -> bytes | None:
+        if self.stamps is None or f"{self.key}.data" not in self.table.column_names:
+            return None
+        row = int(np.searchsorted(self.stamps, stamp_us))
+        if row >= len(self.stamps) or int(self.stamps[row]) != stamp_us:
+            return None
+        data = self.table[f"{self.key}.data"][row].as_py()
+        return data if isinstance(data, bytes) and data.startswith(self.signature) else None
+
+
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(H, W, 3) uint8 -> (3, h, w) uint8 at ``size`` = (h, w): bilinear, and untouched at the native size."""
     if image.shape[:2] != tuple(size):
@@ -321,6 +353,7 @@ class LogResult:
     unknown_statuses: Counter
     frames: int = 0
     missing_camera: int = 0
+    passed_through: int = 0
     rules_unknown: int = 0
     detections_off_map: int = 0
 
@@ -397,9 +430,10 @@ def on_camera_phase(content: LogContent, with_camera: bool):
 
 def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[int, int] | None = DEFAULT_IMAGE_SIZE,
                 targets: TargetConfig = TargetConfig(),
-                conditioning: TrackConditioning = TrackConditioning()) -> LogResult:
+                conditioning: TrackConditioning = TrackConditioning(), codec: FrameCodec | None = None) -> LogResult:
     """Contract samples of one log, every ``frame_stride`` steps of the 0.1 s grid (``image_size`` None:
-    camera-less)."""
+    camera-less). With ``codec`` (the dataset's), a frame the log stores in that codec at ``image_size`` is
+    handed on encoded (the sample's ``images_encoded``: five bytes objects) instead of decoded."""
     with_camera = image_size is not None and content.camera_ts_us is not None
     origin_us, ts_us, xy, yaw, vel_in, phased = on_camera_phase(content, with_camera)
     ts = (ts_us - origin_us) / 1e6
@@ -409,11 +443,13 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
     sequence_id = f"{content.dataset}-{content.name}"
     result = LogResult([], report, Counter())
     images = with_camera
-    cache: dict[int, np.ndarray] = {}
+    cache: dict[int, np.ndarray | bytes] = {}
+    native = with_camera and (content.camera.get("height"), content.camera.get("width")) == tuple(image_size)
+    stored = StoredFrames(content, codec) if native and codec is not None else None
     for t0 in frame_steps(valid, frame_stride):
         result.frames += 1
         time_us = origin_us + int(round(t0 * DT * 1e6))
-        fields = {}
+        fields, passed = {}, None
         if images:
             wanted = time_us - np.arange(IMAGE_FRAMES - 1, -1, -1) * int(round(IMAGE_STRIDE_S * 1e6))
             picks = nearest_frames(content.camera_ts_us, wanted, CAMERA_TOLERANCE_S)
@@ -424,27 +460,49 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
                 del cache[old]
             for i in picks:
                 if int(i) not in cache:
-                    from py123d.datatypes import Timestamp
-
-                    stamp = int(content.camera_ts_us[i])
-                    cam = content.scene.get_camera_at_timestamp(Timestamp.from_us(stamp), content.camera_id,
-                                                                criteria="exact")
-                    if cam is None or cam.image is None:
-                        raise Log123dError(f"{content.name}: camera {content.camera.get('name')!r} has no image at "
-                                           f"{stamp} us")
-                    cache[int(i)] = resize_image(np.asarray(cam.image, dtype=np.uint8), image_size)
-            fields["images"] = np.stack([cache[int(i)] for i in picks])
+                    cache[int(i)] = _camera_frame(content, int(content.camera_ts_us[i]), image_size, stored)
+            frames = [cache[int(i)] for i in picks]
+            if all(isinstance(f, bytes) for f in frames):
+                passed = frames
+                result.passed_through += len(frames)
+            else:
+                fields["images"] = np.stack([_decoded(f, image_size) for f in frames])
         frame = ego_frame(pos, heading, vel, valid, t0, content.lanes, path_length=LIGHT_RANGE_M + 20.0)
         observations = _observations(content, frame, time_us, result)
         lines = _lines(content, frame)
         if content.unknown_rules is not None:
             fields["rules_known"] = False
             result.rules_unknown += 1
-        result.samples.append(make_sample(
+        sample = make_sample(
             f"{sequence_id}-t{t0:04d}", sequence_id, ego_history=frame.ego_history, future_delta=frame.future_delta,
             future_mask=frame.future_mask, route=frame.route, goal=frame.goal,
-            **perception_targets(observations, lines, targets), **fields))
+            **perception_targets(observations, lines, targets), **fields)
+        if images and "images" not in fields:
+            sample["images_encoded"] = passed
+        result.samples.append(sample)
     return result
+
+
+def _camera_frame(content: LogContent, stamp: int, image_size, stored: StoredFrames | None) -> np.ndarray | bytes:
+    """One camera frame: its stored bytes where they can be handed on, else (3, h, w) uint8 at ``image_size``."""
+    data = stored.at(stamp) if stored is not None else None
+    if data is not None:
+        return data
+    from py123d.datatypes import Timestamp
+
+    cam = content.scene.get_camera_at_timestamp(Timestamp.from_us(stamp), content.camera_id, criteria="exact")
+    if cam is None or cam.image is None:
+        raise Log123dError(f"{content.name}: camera {content.camera.get('name')!r} has no image at {stamp} us")
+    return resize_image(np.asarray(cam.image, dtype=np.uint8), image_size)
+
+
+def _decoded(frame: np.ndarray | bytes, image_size) -> np.ndarray:
+    """A frame as pixels: stored bytes are decoded (a sample whose five frames are not all stored bytes)."""
+    if isinstance(frame, bytes):
+        from redlight.data.codecs import decode_frame
+
+        return decode_frame(frame, *image_size)
+    return frame
 
 
 def find_logs(src: Path, maps: Path | None = None) -> tuple[list[Path], Path | None]:
@@ -498,7 +556,7 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
     def convert(log_dir: Path) -> list[dict]:
         try:
             content = read_log(log_dir, maps_root, camera)
-            result = convert_log(content, frame_stride, image_size if camera else None, targets, conditioning)
+            result = convert_log(content, frame_stride, image_size if camera else None, targets, conditioning, codec)
         except Log123dError:
             raise
         except Exception as err:  # noqa: BLE001 (py123d's own errors on a bad log: name the log)
@@ -509,7 +567,7 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
             rules_unknown.setdefault(content.unknown_rules, []).append(content.name)
         unknown.update(result.unknown_statuses)
         counts.update(frames=result.frames, missing_camera=result.missing_camera, rules_unknown=result.rules_unknown,
-                      detections_off_map=result.detections_off_map)
+                      detections_off_map=result.detections_off_map, passed_through=result.passed_through)
         reports.append((content.dataset, result.track))
         if result.samples:
             kept.append(content.name)
@@ -540,7 +598,8 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
                            f"{counts['missing_camera']} without all {IMAGE_FRAMES} camera frames)")
     coverage = {"camera": camera, "image_size": list(image_size) if camera else None,
                 "tolerance_s": CAMERA_TOLERANCE_S, "frames": counts["frames"],
-                "with_images": len(light) if camera else 0, "skipped_missing_camera": counts["missing_camera"]}
+                "with_images": len(light) if camera else 0, "skipped_missing_camera": counts["missing_camera"],
+                "camera_frames_passed_through": counts["passed_through"]}
     write_manifest(out, splits, {"name": "redlight.py123d", "src": str(src), "frame_stride": frame_stride,
                                  "logs": kept, "seed": seed, "targets": asdict(targets),
                                  "conditioning": asdict(conditioning), "camera_coverage": coverage,

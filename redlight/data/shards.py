@@ -154,9 +154,15 @@ class ShardWriter:
         return len(self.rows)
 
     def add(self, sample: dict) -> None:
+        """Add one contract sample. Its frames are ``images`` (and ``images_swapped``) arrays, or
+        ``images_encoded``: five frames already in this split's codec (a converter's stored camera frames),
+        written as they are."""
         validate_sample(sample)
         for name in FRAME_KEY_COLUMNS:
             images = sample.get(name)
+            if images is None and name == "images" and "images_encoded" in sample:
+                self.keys[name].append([self._encoded_frame(sample, data) for data in sample["images_encoded"]])
+                continue
             if images is None:
                 self.keys[name].append(None)
                 continue
@@ -166,11 +172,32 @@ class ShardWriter:
                 raise DatasetError(f"{self.samples_at}: sample {sample['sample_id']!r}: {name} of shape "
                                    f"{tuple(images.shape)}, but this split's frames are {self.shape}")
             self.keys[name].append([self._frame(sample["sequence_id"], frame) for frame in images])
-        self.rows.append({k: v for k, v in sample.items() if k not in FRAME_KEY_COLUMNS})
+        self.rows.append({k: v for k, v in sample.items() if k not in FRAME_KEY_COLUMNS and k != "images_encoded"})
 
     def _frame(self, sequence_id: str, frame: np.ndarray) -> tuple[int, int]:
         """(frame number in its sequence, row in this frames file) of one (3, H, W) frame, stored once."""
         digest = hashlib.blake2b(np.ascontiguousarray(frame).data, digest_size=16).digest()
+        return self._store(sequence_id, digest, lambda: self.codec.encode(frame))
+
+    def _encoded_frame(self, sample: dict, data: bytes) -> tuple[int, int]:
+        """The same for a frame already encoded: checked to be an RGB image of this codec and size."""
+        from PIL import Image
+
+        try:
+            with Image.open(io.BytesIO(data)) as image:
+                fmt, mode, (width, height) = image.format, image.mode, image.size
+        except Exception as err:  # noqa: BLE001 (pillow's many errors on bad bytes)
+            raise DatasetError(f"{self.samples_at}: sample {sample['sample_id']!r}: an encoded frame that is no "
+                               f"image ({type(err).__name__}: {err})") from err
+        shape = (IMAGE_FRAMES, 3, height, width)
+        if fmt != self.codec.name.upper() or mode != "RGB" or (self.shape or shape) != shape:
+            raise DatasetError(f"{self.samples_at}: sample {sample['sample_id']!r}: an encoded {fmt} {mode} frame "
+                               f"of {height}x{width}, but this split stores {self.codec.name} RGB frames of "
+                               f"{(self.shape or shape)[2]}x{(self.shape or shape)[3]}")
+        self.shape = shape
+        return self._store(sample["sequence_id"], hashlib.blake2b(data, digest_size=16).digest(), lambda: data)
+
+    def _store(self, sequence_id: str, digest: bytes, encode) -> tuple[int, int]:
         hit = self.seen.get((sequence_id, digest))
         if hit is not None:
             return hit
@@ -178,7 +205,7 @@ class ShardWriter:
         self.frame_numbers[sequence_id] = number + 1
         hit = self.seen[(sequence_id, digest)] = (number, self.frames)
         self.frames += 1
-        encoded = self.codec.encode(frame)
+        encoded = encode()
         self.pending.append((sequence_id, number, encoded))
         self.pending_bytes += len(encoded)
         if len(self.pending) >= FRAME_ROW_GROUP or self.pending_bytes >= FRAME_GROUP_BYTES:

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from redlight.atomic import file_sha256
 from redlight.data.codecs import FrameCodec
 from redlight.data.schema import FIELDS
-from redlight.atomic import file_sha256
 from redlight.data.shards import MANIFEST, DatasetError, clear_incomplete, stored_bytes, write_manifest, write_split
 from redlight.data.storage import Location
 
