@@ -5,6 +5,7 @@ read or write it there, and give what they give on local disk."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -171,3 +172,18 @@ def _same_dataset(remote, local) -> None:
     for split in a["splits"]:
         assert a["splits"][split]["shards"] == b["splits"][split]["shards"]
         assert len(SplitData(remote, split, verify="full")) == a["splits"][split]["frames"]
+
+
+def test_evaluate_scores_predictions_on_a_remote_split_as_on_local_disk(tiny_dataset, s3, tmp_path):
+    from redlight.evaluate import evaluate
+    from redlight.metrics.bootstrap import BootstrapConfig
+
+    uri = upload(tiny_dataset, f"{s3}/tiny")
+    data = SplitData(tiny_dataset, "val")
+    rng = np.random.default_rng(0)
+    delta = data.columns["future_delta"] + rng.normal(0, 0.05, data.columns["future_delta"].shape).astype(np.float32)
+    np.savez(tmp_path / "p.npz", sample_id=np.asarray(data.sample_ids, dtype=str), future_delta=delta)
+    boot = BootstrapConfig(resamples=50, seed=0)
+    local, remote = (evaluate(p, "val", tmp_path / "p.npz", bootstrap=boot) for p in (tiny_dataset, uri))
+    # NaN (an empty slice) is not equal to itself; the JSON of the two results must be the same text.
+    assert json.dumps(remote, sort_keys=True) == json.dumps(local, sort_keys=True) and len(local) > 10
