@@ -28,6 +28,12 @@ from redlight.data.codecs import FrameCodec
 codec = FrameCodec("jpeg")
 H, W = 480, 960
 order = np.random.default_rng(0).permutation(int(sys.argv[4]))
+def joined(samples, frames, i):
+    # sample i's five frames through its image_rows, decoded as SplitData decodes: into one array
+    out = np.empty((5, 3, H, W), np.uint8)
+    for k, r in enumerate(samples[int(i)]["image_rows"]):
+        codec.decode(frames[int(r)]["image"], H, W, out=out[k])
+    return out
 import redlight.data.split  # every library's imports before the clock starts
 if kind == "hf_datasets":
     import datasets
@@ -45,12 +51,7 @@ elif kind == "hf_datasets":
     samples = datasets.Dataset.from_parquet(os.path.join(split, "shard-*.parquet"), cache_dir=work)
     frames = datasets.Dataset.from_parquet(os.path.join(split, "frames-*.parquet"), cache_dir=work)
     samples = samples.with_format("numpy", columns=["image_rows"])
-    def get(i):
-        rows = samples[int(i)]["image_rows"]
-        out = np.empty((5, 3, H, W), np.uint8)  # as SplitData decodes: into one array
-        for k, r in enumerate(rows):
-            codec.decode(frames[int(r)]["image"], H, W, out=out[k])
-        return out
+    get = lambda i: joined(samples, frames, i)
 elif kind == "litdata":
     import litdata
     from litdata.streaming.item_loader import ParquetLoader
@@ -64,12 +65,7 @@ elif kind == "litdata":
         litdata.index_parquet_dataset(folder)
     samples = litdata.StreamingDataset(os.path.join(work, "shard"), item_loader=ParquetLoader())
     frames = litdata.StreamingDataset(os.path.join(work, "frames"), item_loader=ParquetLoader())
-    def get(i):
-        rows = samples[int(i)]["image_rows"]
-        out = np.empty((5, 3, H, W), np.uint8)  # as SplitData decodes: into one array
-        for k, r in enumerate(rows):
-            codec.decode(frames[int(r)]["image"], H, W, out=out[k])
-        return out
+    get = lambda i: joined(samples, frames, i)
 first = get(order[0])
 t_first = time.perf_counter() - t0
 t = time.perf_counter()

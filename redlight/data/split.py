@@ -203,32 +203,32 @@ class SplitData:
         k = bisect.bisect_right(self.starts, i) - 1
         return k, i - int(self.starts[k])
 
-    def _sample_group(self, k: int, g: int) -> dict:
-        key = ("samples", k, g)
+    def _group(self, kind: str, k: int, g: int):
+        """Row group g of shard k's samples (``kind`` 0) or frames (1) file, converted and cached."""
+        key = (kind, k, g)
         group = self.cache.get(key)
         if group is None:
-            samples_file, _ = self.shards[k].files()
+            shard = self.shards[k]
             try:
-                table = samples_file.read_row_group(g)
+                table = shard.files()[kind].read_row_group(g, use_threads=False)
             except (pa.ArrowException, OSError) as err:
-                raise DatasetError(f"{self.shards[k].samples_at}: unreadable shard, row group {g} ({err})") from err
-            group = _table_columns(table, self.fields)
-            self.cache.put(key, group, sum(_nbytes(v) for v in group.values()))
+                where = shard.frames_at if kind else shard.samples_at
+                raise DatasetError(f"{where}: unreadable shard, row group {g} ({err})") from err
+            if kind == 0:
+                group = _table_columns(table, self.fields)
+                size = sum(_nbytes(v) for v in group.values())
+            else:
+                group = (table.column("image").combine_chunks(), table.column("sequence_id").to_numpy(False),
+                         table.column("frame").to_numpy(False))
+                size = group[0].nbytes + _nbytes(group[1]) + group[2].nbytes
+            self.cache.put(key, group, size)
         return group
 
+    def _sample_group(self, k: int, g: int) -> dict:
+        return self._group(0, k, g)
+
     def _frame_group(self, k: int, g: int) -> tuple[pa.Array, np.ndarray, np.ndarray]:
-        key = ("frames", k, g)
-        group = self.cache.get(key)
-        if group is None:
-            _, frames_file = self.shards[k].files()
-            try:
-                table = frames_file.read_row_group(g)
-            except (pa.ArrowException, OSError) as err:
-                raise DatasetError(f"{self.shards[k].frames_at}: unreadable frames, row group {g} ({err})") from err
-            group = (table.column("image").combine_chunks(), table.column("sequence_id").to_numpy(False),
-                     table.column("frame").to_numpy(False))
-            self.cache.put(key, group, group[0].nbytes + 64 * len(group[1]))
-        return group
+        return self._group(1, k, g)
 
     def _row(self, i: int) -> tuple[_Shard, int, dict, int]:
         """(shard, its index, the cached numeric row group holding row i, i's place in it)."""
