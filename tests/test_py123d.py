@@ -386,17 +386,20 @@ def test_stored_frames_in_the_datasets_codec_pass_through_unchanged(exported, tm
     import pyarrow.parquet as pq
 
     root, _, _ = exported
-    summary = convert_directory(root / "src", tmp_path / "png", frame_stride=20, codec=FrameCodec("png"))
-    convert_directory(root / "src", tmp_path / "raw", frame_stride=20, codec=FrameCodec("raw"))
-    coverage = summary["camera_coverage"]
-    assert coverage["camera_frames_passed_through"] == 5 * coverage["with_images"] > 0
+    # Stride 4 (0.4 s): neighbouring samples share four of their five frames; the count is of distinct frames.
+    summary = convert_directory(root / "src", tmp_path / "png", frame_stride=4, codec=FrameCodec("png"))
+    convert_directory(root / "src", tmp_path / "raw", frame_stride=4, codec=FrameCodec("raw"))
+    # (The writer then stores identical frames once: a stopped ego's camera repeats itself.)
+    stored = sum(e["camera_frames"] for e in read_manifest(tmp_path / "png")["splits"].values())
+    passed = summary["camera_coverage"]["camera_frames_passed_through"]
+    assert 0 < stored <= passed < 5 * sum(summary["frames"].values())
     png, raw = SplitData(tmp_path / "png", "train"), SplitData(tmp_path / "raw", "train")
     assert len(png) == len(raw) and all(np.array_equal(png.sample(i)["images"], raw.sample(i)["images"])
                                         for i in range(len(png)))
     frames = pq.read_table(tmp_path / "png" / "train" / "frames-00000.parquet").column("image").to_pylist()
-    stored = {b for sync in (root / "src").rglob("sync.arrow") for f in sync.parent.glob("*.arrow")
-              for b in _binary_cells(f)}
-    assert frames and set(frames) <= stored  # every frame is a byte string the log itself holds
+    held = {b for sync in (root / "src").rglob("sync.arrow") for f in sync.parent.glob("*.arrow")
+            for b in _binary_cells(f)}
+    assert frames and set(frames) <= held  # every frame is a byte string the log itself holds
     # A smaller target size cannot pass through: decoded, resized and encoded.
     small = convert_directory(root / "src", tmp_path / "small", image_size=(32, 64), frame_stride=20,
                               codec=FrameCodec("png"))

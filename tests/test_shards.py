@@ -301,3 +301,29 @@ def test_frames_of_another_size_in_a_later_shard_are_refused_naming_it(tmp_path)
     with pytest.raises(DatasetError, match=r"shard-00001.parquet: sample .* of shape \(5, 3, 64, 128\), but this "
                                            r"split's frames are \(5, 3, 32, 64\)"):
         write(tmp_path, small + large, shard_size=len(small))
+
+
+def test_encoded_frames_are_written_as_they_are_only_when_they_fit_the_split(tmp_path):
+    import io
+
+    from PIL import Image
+
+    samples = small_samples(1)[:3]
+
+    def png(frame):
+        out = io.BytesIO()
+        Image.fromarray(frame.transpose(1, 2, 0)).save(out, format="PNG")
+        return out.getvalue()
+
+    encoded = [dict(s, images_encoded=[png(f) for f in s.pop("images")]) for s in samples]
+    write(tmp_path / "ok", encoded, codec=FrameCodec("png"))
+    frames = pq.read_table(tmp_path / "ok" / "train" / "frames-00000.parquet").column("image").to_pylist()
+    assert set(frames) <= {b for s in encoded for b in s["images_encoded"]}  # the bytes themselves
+    with pytest.raises(DatasetError, match=r"an encoded PNG RGB frame of 32x64, but this split stores jpeg"):
+        write(tmp_path / "jpeg", encoded, codec=FrameCodec("jpeg"))
+    short = [dict(encoded[0], images_encoded=encoded[0]["images_encoded"][:4])]
+    with pytest.raises(DatasetError, match="4 encoded frames, expected 5"):
+        write(tmp_path / "short", short, codec=FrameCodec("png"))
+    garbage = [dict(encoded[0], images_encoded=[b"not an image"] * 5)]
+    with pytest.raises(DatasetError, match="an encoded frame that is no image"):
+        write(tmp_path / "garbage", garbage, codec=FrameCodec("png"))

@@ -28,6 +28,8 @@ def test_file_uris_resolve_to_local_paths_with_percent_decoding(tmp_path):
     assert (folder / "x.json").is_file() and Location.of(f"file://localhost{folder}/x.json").is_file()
     with pytest.raises(StorageError, match="no host other than localhost"):
         Location.of("file://elsewhere/tmp/x").resolve()
+    with pytest.raises(StorageError, match="takes no '\\?' or '#' part"):
+        Location.of("file:///tmp/x?y").resolve()
 
 
 def test_a_local_write_that_fails_leaves_neither_the_file_nor_a_temporary(tmp_path):

@@ -32,6 +32,7 @@ map under ``maps/``, as py123d finds it):
 
 from __future__ import annotations
 
+import io
 import math
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -314,11 +315,12 @@ class StoredFrames:
     second JPEG encoding would lose quality a second time). None for a frame stored otherwise (a file path,
     an MP4 frame index) or in another format."""
 
-    def __init__(self, content: LogContent, codec: FrameCodec):
+    def __init__(self, content: LogContent, codec: FrameCodec, image_size: tuple[int, int]):
         from py123d.api.scene.arrow.modalities.sync_utils import get_modality_table
         from py123d.datatypes import ModalityType, get_modality_key
 
         self.content, self.signature = content, STORED_SIGNATURES.get(codec.name)
+        self.format, self.size = codec.name.upper(), (int(image_size[1]), int(image_size[0]))
         self.key = get_modality_key(ModalityType.CAMERA, content.camera_id)
         self.table = get_modality_table(content.log_dir, self.key) if self.signature else None
         column = f"{self.key}.timestamp_us"
@@ -332,7 +334,18 @@ class StoredFrames:
         if row >= len(self.stamps) or int(self.stamps[row]) != stamp_us:
             return None
         data = self.table[f"{self.key}.data"][row].as_py()
-        return data if isinstance(data, bytes) and data.startswith(self.signature) else None
+        if not isinstance(data, bytes) or not data.startswith(self.signature):
+            return None
+        if self.format == "JPEG" and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+            return None  # truncated: decode it the usual way, which names the frame if it fails
+        from PIL import Image
+
+        try:
+            with Image.open(io.BytesIO(data)) as image:
+                header = (image.format, image.mode, image.size)
+        except Exception:  # noqa: BLE001 (unreadable stored bytes: decode the usual way)
+            return None
+        return data if header == (self.format, "RGB", self.size) else None
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -445,7 +458,8 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
     images = with_camera
     cache: dict[int, np.ndarray | bytes] = {}
     native = with_camera and (content.camera.get("height"), content.camera.get("width")) == tuple(image_size)
-    stored = StoredFrames(content, codec) if native and codec is not None else None
+    stored = StoredFrames(content, codec, image_size) if native and codec is not None else None
+    passed_frames: set[int] = set()
     for t0 in frame_steps(valid, frame_stride):
         result.frames += 1
         time_us = origin_us + int(round(t0 * DT * 1e6))
@@ -464,7 +478,7 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
             frames = [cache[int(i)] for i in picks]
             if all(isinstance(f, bytes) for f in frames):
                 passed = frames
-                result.passed_through += len(frames)
+                passed_frames.update(int(i) for i in picks)
             else:
                 fields["images"] = np.stack([_decoded(f, image_size) for f in frames])
         frame = ego_frame(pos, heading, vel, valid, t0, content.lanes, path_length=LIGHT_RANGE_M + 20.0)
@@ -480,6 +494,7 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
         if images and "images" not in fields:
             sample["images_encoded"] = passed
         result.samples.append(sample)
+    result.passed_through = len(passed_frames)  # distinct camera frames, as the manifest's camera_frames
     return result
 
 

@@ -158,6 +158,12 @@ class ShardWriter:
         ``images_encoded``: five frames already in this split's codec (a converter's stored camera frames),
         written as they are."""
         validate_sample(sample)
+        if "images_swapped_encoded" in sample:
+            raise DatasetError(f"{self.samples_at}: sample {sample['sample_id']!r}: encoded swapped frames are not "
+                               "written as they are; give images_swapped as pixels")
+        if "images_encoded" in sample and len(sample["images_encoded"]) != IMAGE_FRAMES:
+            raise DatasetError(f"{self.samples_at}: sample {sample['sample_id']!r}: {len(sample['images_encoded'])} "
+                               f"encoded frames, expected {IMAGE_FRAMES}")
         for name in FRAME_KEY_COLUMNS:
             images = sample.get(name)
             if images is None and name == "images" and "images_encoded" in sample:

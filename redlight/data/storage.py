@@ -81,6 +81,8 @@ def _resolve(uri: str) -> tuple[pafs.FileSystem, str]:
     if parts.scheme.lower() == "file":
         if parts.netloc not in ("", "localhost"):
             raise StorageError(f"{uri}: a file:// URI names no host other than localhost")
+        if parts.query or parts.fragment:
+            raise StorageError(f"{uri}: a file:// URI takes no '?' or '#' part (percent-encode them in the path)")
         return pafs.LocalFileSystem(), unquote(parts.path)
     key = (os.getpid(), parts.scheme.lower(), parts.netloc, parts.query)
     root_uri = f"{parts.scheme}://{parts.netloc}" + (f"?{parts.query}" if parts.query else "")
@@ -239,5 +241,8 @@ def _abandon(stream, fs: pafs.FileSystem, path: str) -> None:
     try:
         stream.close()
         fs.delete_file(path)
-    except Exception:  # noqa: BLE001 (already failing: keep the original error)
-        pass
+    except Exception as err:  # noqa: BLE001 (already failing: keep the original error, but say what is left)
+        import warnings
+
+        warnings.warn(f"{path}: a failed write left a partial object that could not be deleted ({err}); no "
+                      "manifest lists it", RuntimeWarning, stacklevel=3)

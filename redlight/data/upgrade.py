@@ -40,9 +40,7 @@ def read_v2_samples(root: Path, split: str, entry: dict):
         try:
             table = pq.read_table(path)
             yield from _v2_rows(path, table, keep)
-        except (OSError, zlib.error, ValueError) as err:
-            if isinstance(err, DatasetError):
-                raise
+        except (OSError, zlib.error, ValueError, KeyError, TypeError) as err:
             raise DatasetError(f"{path}: unreadable v2 shard ({type(err).__name__}: {err})") from err
 
 
