@@ -327,3 +327,16 @@ def test_encoded_frames_are_written_as_they_are_only_when_they_fit_the_split(tmp
     garbage = [dict(encoded[0], images_encoded=[b"not an image"] * 5)]
     with pytest.raises(DatasetError, match="an encoded frame that is no image"):
         write(tmp_path / "garbage", garbage, codec=FrameCodec("png"))
+
+
+def test_data_stats_reports_what_the_dataset_stores(tmp_path):
+    from redlight.data.stats import dataset_statistics, format_statistics
+
+    samples = small_samples(2)
+    entry = write(tmp_path, samples, shard_size=10**6)
+    storage = dataset_statistics(tmp_path)["all"]["storage"]
+    on_disk = sum(p.stat().st_size for p in (tmp_path / "train").glob("*.parquet"))
+    assert storage["bytes"] == on_disk and storage["files"] == 2 and storage["samples"] == len(samples)
+    assert storage["camera_frames"] == entry["camera_frames"] and storage["codec"]["codec"] == "raw"
+    assert f"train {len(samples)} samples, {entry['camera_frames']} camera frames" in format_statistics(
+        dataset_statistics(tmp_path))

@@ -9,7 +9,7 @@ import torch
 
 from redlight.data.quality import format_quality, frame_quality, noisy_trigger_warnings, trigger_rates
 from redlight.data.schema import concat_batches
-from redlight.data.shards import read_manifest
+from redlight.data.shards import read_manifest, shard_files, stored_bytes
 from redlight.data.split import SplitData
 from redlight.data.targets import capped_stop_line
 from redlight.metrics.functional.config import MetricConfig
@@ -86,6 +86,10 @@ def dataset_statistics(root: str | Path, cfg: MetricConfig = MetricConfig()) -> 
         batches.append(batch)
         out[split] = split_statistics(batch, cfg)
         out[split]["swapped_frames"] = data.swapped_frames
+        entry = manifest["splits"][split]
+        out[split]["storage"] = {"samples": int(entry["frames"]), "bytes": stored_bytes(entry),
+                                 "camera_frames": int(entry.get("camera_frames") or 0),
+                                 "files": sum(len(shard_files(shard)) for shard in entry["shards"])}
         known = data.columns.get("rules_known")
         out[split]["frames_rules_unknown"] = 0 if known is None else int((~known.astype(bool)).sum())
         quality = out[split]["quality"] = frame_quality(batch)
@@ -99,6 +103,9 @@ def dataset_statistics(root: str | Path, cfg: MetricConfig = MetricConfig()) -> 
     if coverage:
         out["all"]["camera_coverage"] = dict(coverage)
     out["all"]["swapped_frames"] = sum(out[s]["swapped_frames"] for s in manifest["splits"])
+    out["all"]["storage"] = {k: sum(out[s]["storage"][k] for s in manifest["splits"])
+                             for k in ("samples", "camera_frames", "bytes", "files")}
+    out["all"]["storage"]["codec"] = (manifest.get("format") or {}).get("frames")
     if visibility:
         out["all"]["lamp_visibility"] = {k: sum(v[k] for v in visibility.values()) for k in ("frames", "visible")}
     return out
@@ -160,6 +167,15 @@ def format_statistics(stats: dict) -> str:
     if stats.get("all", {}).get("frames_rules_unknown"):
         lines += ["", "Frames converted without a map (light relevance and stop lines unknown, no aux target): "
                   + ", ".join(f"{s} {stats[s]['frames_rules_unknown']}" for s in splits)]
+    storage = stats.get("all", {}).get("storage")
+    if storage:
+        codec = storage.get("codec") or {}
+        per = [s for s in splits if "storage" in stats[s] and s != "all"]
+        lines += ["", f"Storage (format v3, frames as {codec.get('codec', '?')}"
+                  + (f" q{codec['quality']} {codec['subsampling']}" if codec.get("quality") else "") + "): "
+                  + ", ".join(f"{s} {stats[s]['storage']['samples']} samples, "
+                              f"{stats[s]['storage']['camera_frames']} camera frames, "
+                              f"{stats[s]['storage']['bytes'] / 2**20:.1f} MiB" for s in per)]
     lines += ["", "Counterfactual (light-swapped) frames for the probe: "
               + ", ".join(f"{s} {stats[s].get('swapped_frames', 0)}" for s in splits)]
     lines += ["", "Rule-metric eligible frames", "| metric | " + " | ".join(splits) + " |",
