@@ -5,6 +5,7 @@ import bench_convert
 import bench_convert_123d
 import bench_data
 import bench_decoder
+import bench_lane_index
 import bench_metrics
 import bench_report
 import bench_reweighting
@@ -17,6 +18,7 @@ if __name__ == "__main__":
     bench_storage.main()
     bench_convert.main()
     bench_convert_123d.main()
+    bench_lane_index.main()
     bench_reweighting.main()
     bench_train.main()
     bench_decoder.main()

@@ -56,6 +56,22 @@ class Lanes:
         self.polylines = {str(k): np.asarray(v, dtype=np.float64)[:, :2] for k, v in polylines.items()
                           if len(v) >= 2}
         self.exits = {str(k): [str(e) for e in exits.get(k, [])] for k in polylines}
+        self._cells: dict[tuple[int, int], list[int]] | None = None
+
+    def _near(self, xy: np.ndarray) -> list[str]:
+        """The lanes with a point within LANE_MATCH_M of ``xy``, and perhaps a few more, in map order: a grid of
+        LANE_MATCH_M cells over every lane point, built once, so a lookup reads the 3 x 3 cells around ``xy``
+        whatever the map's size, where a scan over a city's lanes grew with it."""
+        if self._cells is None:
+            cells: dict[tuple[int, int], set[int]] = {}
+            for order, poly in enumerate(self.polylines.values()):
+                for key in set(map(tuple, np.floor(poly / LANE_MATCH_M).astype(np.int64).tolist())):
+                    cells.setdefault(key, set()).add(order)
+            self._cells = {k: sorted(v) for k, v in cells.items()}
+            self._ids = list(self.polylines)
+        cx, cy = (int(v) for v in np.floor(np.asarray(xy[:2], dtype=np.float64) / LANE_MATCH_M))
+        found = {o for dx in (-1, 0, 1) for dy in (-1, 0, 1) for o in self._cells.get((cx + dx, cy + dy), ())}
+        return [self._ids[o] for o in sorted(found)]
 
     @classmethod
     def from_scenarionet(cls, map_features: dict) -> Lanes:
@@ -73,7 +89,8 @@ class Lanes:
         """(lane id, point index) of the nearest lane point within LANE_MATCH_M whose direction matches
         ``heading`` (rad) within LANE_MATCH_DEG (``any_heading``: in any direction)."""
         best, best_d = None, LANE_MATCH_M
-        for fid, poly in self.polylines.items():
+        for fid in self._near(xy):  # the lanes in reach, in map order: the scan's result and its ties
+            poly = self.polylines[fid]
             d = np.linalg.norm(poly - xy, axis=1)
             i = int(d.argmin())
             if d[i] >= best_d:

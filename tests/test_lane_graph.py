@@ -1,0 +1,59 @@
+"""The lane lookup's spatial index: the same lane and point as a scan over every lane, on any map."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from redlight.data.lane_graph import LANE_MATCH_DEG, LANE_MATCH_M, Lanes
+
+
+def scan(lanes: Lanes, xy, heading, any_heading=False):
+    """What ``Lanes.locate`` answered before its index: every lane's nearest point, in map order."""
+    best, best_d = None, LANE_MATCH_M
+    for fid, poly in lanes.polylines.items():
+        d = np.linalg.norm(poly - xy, axis=1)
+        i = int(d.argmin())
+        if d[i] >= best_d:
+            continue
+        j = min(i + 1, len(poly) - 1)
+        direction = poly[j] - poly[max(j - 1, 0)]
+        lane = math.atan2(direction[1], direction[0])
+        diff = abs(math.degrees(math.atan2(math.sin(lane - heading), math.cos(lane - heading))))
+        if any_heading or diff <= LANE_MATCH_DEG:
+            best, best_d = (fid, i), d[i]
+    return best
+
+
+def city(n_lanes: int, rng) -> Lanes:
+    """Random lanes: straight and curved polylines with points 0.5-7 m apart (sparser than a cell, too), some
+    overlapping (ties), some reversed."""
+    polylines = {}
+    for k in range(n_lanes):
+        start, heading = rng.uniform(-150, 150, 2), rng.uniform(-math.pi, math.pi)
+        steps = rng.uniform(0.5, 7.0, rng.integers(2, 30)).cumsum()
+        bend = rng.uniform(-0.02, 0.02)
+        angles = heading + bend * steps
+        polylines[f"lane-{k}"] = start + np.stack([steps * np.cos(angles), steps * np.sin(angles)], axis=-1)
+    polylines["twin"] = polylines["lane-0"].copy()  # an exact duplicate: the first in map order must win
+    return Lanes(polylines, {})
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_index_answers_what_a_scan_of_every_lane_answers(seed):
+    rng = np.random.default_rng(seed)
+    lanes = city(300, rng)
+    points = np.concatenate(list(lanes.polylines.values()))
+    matched = 0
+    for _ in range(600):
+        xy = points[rng.integers(len(points))] + rng.normal(0, 2.5, 2)
+        heading = rng.uniform(-math.pi, math.pi)
+        for any_heading in (False, True):
+            got = lanes.locate(xy, heading, any_heading)
+            assert got == scan(lanes, xy, heading, any_heading), (xy, heading, any_heading)
+            matched += got is not None
+    assert matched > 300  # the queries land near lanes, not only in empty space
+    far = lanes.locate(np.array([1e4, 1e4]), 0.0, any_heading=True)
+    assert far is None and scan(lanes, np.array([1e4, 1e4]), 0.0, True) is None
