@@ -381,7 +381,8 @@ def _table_columns(table: pa.Table, fields, rows: int | None = None) -> dict:
             if name in table.column_names:
                 col = table.column(name).combine_chunks()
                 size = col.type.list_size  # .values keeps the slots of null lists, which .flatten() drops
-                keys = col.values.slice(col.offset * size, len(col) * size).to_numpy(zero_copy_only=False)
+                keys = col.values.slice(col.offset * size, len(col) * size).fill_null(-1)  # Parquet nulls them
+                keys = keys.to_numpy(zero_copy_only=False)
                 keys = keys.astype(np.int32).reshape(len(col), size)
                 keys[~np.asarray(col.is_valid().to_numpy(zero_copy_only=False), dtype=bool)] = -1
                 out[name] = keys
