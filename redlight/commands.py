@@ -45,6 +45,9 @@ def _data_parser(sub) -> None:
     conv.add_argument("--smooth", choices=("auto", "none", "rts"), default="auto",
                       help="ego-track smoothing: auto = only tracks that fail the plausibility rule (more than 2%% of "
                            "steps with |a| > 8 m/s² or |jerk| > 50 m/s³); none; rts = always (RTS smoother)")
+    conv.add_argument("--rear-axle-offset", type=float, default=None, metavar="METRES",
+                      help="metres from the ego's rear axle forward to its box centre (default: py123d's vehicle "
+                           "parameter for the scenario's metadata.dataset; needed for a dataset without one)")
     c123 = dsub.add_parser("convert-123d", help="convert 123D logs (py123d: nuPlan, nuScenes, Waymo, AV2, CARLA, ...) "
                                              "with their front camera into the on-disk format")
     c123.add_argument("--src", required=True, help="a 123D data root (logs/ and maps/) or any folder of 123D logs")
@@ -140,7 +143,8 @@ def _run_data(args) -> int:
 
         summary = convert_directory(args.src, args.out, val_fraction=args.val_fraction,
                                     test_fraction=args.test_fraction, seed=args.seed,
-                                    frame_stride=args.frame_stride, conditioning=TrackConditioning(smooth=args.smooth))
+                                    frame_stride=args.frame_stride, conditioning=TrackConditioning(smooth=args.smooth),
+                                    rear_axle_offset=args.rear_axle_offset)
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "convert-123d":
         from redlight.data.ego_track import TrackConditioning

@@ -7,6 +7,7 @@ import os
 import pytest
 import torch.distributed as dist
 
+from redlight.data import ego_reference
 from redlight.data.synthetic.generate import generate_dataset
 from redlight.data.synthetic.world import WorldConfig
 
@@ -23,6 +24,13 @@ def hermetic_environment(monkeypatch):
         dist.destroy_process_group()
     os.environ.clear()
     os.environ.update(saved)
+
+
+# Hand-built ScenarioNet fixtures (datasets "fixture", "fork") log their rear axle as the box centre: an offset of
+# 0 m, so their positions are the samples' ego origin as the tests compute it by hand. Set for the whole session
+# (module- and session-scoped fixtures convert them too); a CLI run in a subprocess passes --rear-axle-offset 0.
+for _name in ("fixture", "fork"):
+    ego_reference.VEHICLE_OFFSETS.setdefault(_name, ("test vehicle", 0.0))
 
 
 TINY_SEQUENCES = 48

@@ -68,7 +68,7 @@ def test_jittered_tracks_come_back_to_the_clean_trigger_rates(clean, true_stamps
     fixed = [s for sc in jittered for s in convert_scenario(sc, "j")]  # --smooth auto
     raw_rates, fixed_rates = rates_of(raw), rates_of(fixed)
     n = len(clean_samples)
-    assert len(fixed) == n
+    assert n - len(INDICES) <= len(fixed) <= n  # a resampled grid may end a step earlier: a frame per sequence
     if not true_stamps:  # untreated, the jitter reads as behaviour (main's failure)
         assert raw_rates["accl/hard_accel"] > 0.3 and raw_rates["dccl/hard_brake"] > 0.3
     for name in ("dccl/sustained_decel", "dccl/hard_brake", "dccl/general_slowing", "accl/launch_from_rest",
@@ -83,8 +83,7 @@ def test_jittered_tracks_come_back_to_the_clean_trigger_rates(clean, true_stamps
                                     ("fixed", world_scenario(i, 0.015, true_stamps), TrackConditioning())):
             track = scenario["tracks"]["ego"]["state"]
             conv[name] = condition_track(scenario["metadata"]["ts"], track["position"][:, :2].astype(float),
-                                         track["heading"].astype(float), track["velocity"].astype(float),
-                                         track["valid"], cfg)
+                                         track["heading"].astype(float), track["valid"], cfg)
         m = min(len(conv["clean"][0]), len(conv["fixed"][0]))
         errors.append(np.linalg.norm(conv["fixed"][0][:m] - conv["clean"][0][:m], axis=1))
     rms = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
@@ -138,9 +137,9 @@ def test_nuplan_layout_metadrive_light_states(state, expected):
     assert first["tl_ego_relevant_raw"]
 
 
-def test_arrow_variants_apply_only_when_the_route_turns():
+def test_arrow_variants_govern_the_lane_they_are_on():
     samples = convert_scenario(_straight("nuplan", _light(["TRAFFIC_LIGHT_ARROW_RED"] * 91)), "nuplan.pkl")
-    assert samples[0]["tl_state"] == TL_NONE  # straight ahead: a turn arrow does not control it
+    assert samples[0]["tl_state"] == TL_RED  # the arrow's lane is the ego's: it controls it
 
 
 @pytest.mark.parametrize("dataset", ["nuscenes", "av2"])

@@ -1,5 +1,5 @@
-"""Real-log ego tracks that survive glitches: isolated position jumps, a glitch in the last 0.5 s, a zero
-last-step velocity and frozen poses, injected into clean synthetic-world tracks whose answer is known; main's
+"""Real-log ego tracks that survive glitches: isolated position jumps, a glitch in the last 0.5 s and frozen
+poses, injected into clean synthetic-world tracks whose answer is known; main's
 conditioning smoothed each jump into steps of hard braking."""
 
 import numpy as np
@@ -12,10 +12,12 @@ from redlight.data.scenarionet import convert_scenario
 
 TRIGGERS = ("dccl/sustained_decel", "dccl/hard_brake", "dccl/general_slowing", "accl/launch_from_rest",
             "accl/hard_accel", "accl/speed_up")
-MAIN_WOMD_DIGEST = "fdb97fb5da8da47a863a6f62fe4ac5eb7e18f8a09741154c45b8436feb6c6cbf"
-"""sha256 of the 99 samples main (aa509a4) converts from the shared WOMD scenes: every field (sorted keys)
-except what schema 2 changed, the history's acceleration columns (now ``redlight.data.history``'s backward
-differences) and the two new flags."""
+MAIN_WOMD_DIGEST = "1aeaddff453ecd341c200f08c07703a8ceadb589be478954d9460009f550cd2e"
+"""sha256 of the 99 samples the shared WOMD scenes convert to: every field (sorted keys) but the two frame flags,
+``tl_amber`` and the history's acceleration columns. Re-pinned on purpose by the same-scene change (the old
+digest, fdb97fb5..., was main aa509a4's): samples at the rear axle (1.461 m behind the box centre),
+velocities from positions, frames from t0 = 17, the one perception window, arrows on their own lane, stop-sign
+lines, and the ego's lane matched along the driven path (CHANGELOG.md)."""
 
 
 def glitched(index: int, kind: str) -> dict:
@@ -34,8 +36,6 @@ def glitched(index: int, kind: str) -> dict:
             pos[t, :2] += rng.uniform(1.0, 2.0) * np.array([np.cos(angle), np.sin(angle)], dtype=np.float32)
     elif kind == "tail":  # one pose in the last 0.5 s thrown 1.5 m off
         pos[steps - 1 - int(rng.integers(0, 4)), :2] += np.array([1.5, 0.0], dtype=np.float32)
-    elif kind == "zero_velocity":  # ScenarioNet's finite difference ends in 0
-        vel[-1] = 0.0
     elif kind == "frozen":  # the logger repeats its last fix for three steps
         t = 60 + int(rng.integers(0, 40))
         pos[t + 1 : t + 4] = pos[t]
@@ -52,7 +52,7 @@ def clean():
     return samples, rates_of(samples)
 
 
-@pytest.mark.parametrize("kind", ["jumps", "tail", "zero_velocity", "frozen"])
+@pytest.mark.parametrize("kind", ["jumps", "tail", "frozen"])
 def test_glitched_tracks_come_back_to_the_clean_triggers_and_speeds(clean, kind):
     clean_samples, clean_rates = clean
     scenarios = [glitched(i, kind) for i in INDICES]
@@ -65,7 +65,8 @@ def test_glitched_tracks_come_back_to_the_clean_triggers_and_speeds(clean, kind)
         c, f = clean_rates[name] * len(clean_samples), rates[name] * n  # counts; one frame of slack at zero
         assert f <= 1.5 * c + 1 and f >= c / 1.5 - 1, (kind, name, c, f)
     worst = max(abs(float(s["v0"]) - float(by_id[s["sample_id"]]["v0"])) for s in fixed)
-    assert worst < 0.3, (kind, worst)
+    # 0.37 m/s at worst: the last frame before a cut tail, whose central difference reads the filled step.
+    assert worst < 0.4, (kind, worst)
     if not noisy_trigger_warnings(clean_rates):
         assert noisy_trigger_warnings(rates) == [], kind
 
@@ -85,10 +86,9 @@ def test_one_2_m_jump_on_a_hand_built_track_is_gated():
     truth = np.stack([10.0 * 0.1 * t, np.zeros(60)], axis=1)  # 10 m/s straight
     pos = truth.copy()
     pos[30, 1] += 2.0
-    vel = np.tile([10.0, 0.0], (60, 1))
-    out_pos, _, out_vel, valid, report = condition_track(None, pos, np.zeros(60), vel, np.ones(60, bool))
+    out_pos, _, valid, report = condition_track(None, pos, np.zeros(60), np.ones(60, bool))
     assert report.outliers_rejected == 1 and report.smoothed and report.trailing_dropped == 0
-    speed = np.linalg.norm(out_vel, axis=1)
+    speed = np.linalg.norm(np.gradient(out_pos, 0.1, axis=0), axis=1)
     assert np.abs(speed - 10.0).max() < 0.3
     assert np.abs(out_pos[30] - truth[30]).max() < 0.1  # filled from the motion model
 
@@ -96,29 +96,37 @@ def test_one_2_m_jump_on_a_hand_built_track_is_gated():
 def test_the_trailing_glitch_rule():
     t = np.arange(40)
     pos = np.stack([8.0 * 0.1 * t, np.zeros(40)], axis=1)
-    vel = np.tile([8.0, 0.0], (40, 1))
     cfg = TrackConditioning()
     tail = pos.copy()
     tail[37, 0] += 1.5  # 0.3 s before the end
-    g = find_glitches(tail, vel, np.ones(40, bool), cfg)
+    g = find_glitches(tail, np.ones(40, bool), cfg)
     assert g.outliers[37] and g.cut_from is None  # observed steps follow it: filled, not cut
     last = pos.copy()
     last[39, 0] += 1.5
-    g = find_glitches(last, vel, np.ones(40, bool), cfg)
+    g = find_glitches(last, np.ones(40, bool), cfg)
     assert g.cut_from == 39 and not g.outliers.any()
-    stale = vel.copy()
-    stale[39] = 0.0
-    _, _, _, valid, report = condition_track(None, pos, np.zeros(40), stale, np.ones(40, bool))
-    assert not valid[39] and valid[:39].all() and report.trailing_dropped == 1
-    stopped = np.tile(pos[:1], (40, 1))  # at rest: a zero velocity is the truth, nothing is cut
-    assert find_glitches(stopped, np.zeros((40, 2)), np.ones(40, bool), cfg).cut_from is None
+    stopped = np.tile(pos[:1], (40, 1))  # at rest, nothing is cut
+    assert find_glitches(stopped, np.ones(40, bool), cfg).cut_from is None
+
+
+def test_a_logged_velocity_never_enters_the_samples():
+    """The samples measure velocity from the positions (``history.velocity_from_positions``): ScenarioNet's
+    zero last-step velocity, or any other logged velocity, changes nothing."""
+    for i in list(INDICES)[:3]:
+        clean = convert_scenario(world_scenario(i), "c")
+        broken = world_scenario(i)
+        vel = broken["tracks"]["ego"]["state"]["velocity"]
+        vel[-1] = 0.0
+        vel[::7] *= -3.0
+        for a, b in zip(clean, convert_scenario(broken, "c"), strict=True):
+            assert all(np.array_equal(a[k], b[k]) for k in a), a["sample_id"]
 
 
 def test_a_clean_track_passes_through_untouched():
     sc = world_scenario(3)
     state = sc["tracks"]["ego"]["state"]
     pos = state["position"][:, :2].astype(np.float64)
-    g = find_glitches(pos, state["velocity"][:, :2].astype(np.float64), np.ones(len(pos), bool), TrackConditioning())
+    g = find_glitches(pos, np.ones(len(pos), bool), TrackConditioning())
     assert not g.any
 
 
@@ -129,25 +137,25 @@ def test_the_summary_counts_what_it_repaired(tmp_path):
 
     src = tmp_path / "src"
     src.mkdir()
-    for i, kind in enumerate(["jumps", "tail", "zero_velocity", "frozen", "none"]):
+    for i, kind in enumerate(["jumps", "tail", "frozen", "none"]):
         sc = glitched(i, kind) if kind != "none" else world_scenario(i)
         with open(src / f"{i}.pkl", "wb") as fh:
             pickle.dump(sc, fh)
     summary = convert_directory(src, tmp_path / "out")
     q = summary["quality"]["fixture"]
     tail_at_end = int(np.random.default_rng([1, 7]).integers(0, 4)) == 0  # glitched(1, "tail")'s pose
-    # 3 jumps (+ the tail pose when observed steps follow it), 3 frozen poses, the zero-velocity step (+ the
-    # tail pose when it is the last).
+    # 3 jumps (+ the tail pose when observed steps follow it), 3 frozen poses (+ the tail pose when it is the
+    # last, which is cut).
     assert q["outliers_rejected"] == 3 + (not tail_at_end) and q["frozen_steps"] == 3
-    assert q["trailing_dropped"] == 1 + tail_at_end
-    assert q["repaired_tracks"] == 4
+    assert q["trailing_dropped"] == int(tail_at_end)
+    assert q["repaired_tracks"] == 3
     before, after = summary["trigger_rates_before"]["fixture"], summary["trigger_rates_after"]["fixture"]
     assert set(before) == set(after) == set(summary["trigger_rates"])
     assert before["dccl/hard_brake"] > after["dccl/hard_brake"]  # the jumps' hard brakes, repaired
 
 
 @needs_real
-def test_the_shared_womd_scenes_convert_exactly_as_on_main_but_for_the_history_accelerations():
+def test_the_shared_womd_scenes_convert_to_the_pinned_samples():
     import hashlib
 
     from redlight.data.scenarionet import load_scenario

@@ -11,7 +11,7 @@ import torch
 from redlight.closed_loop.drive import Drive
 from redlight.closed_loop.observation import build_batch
 from redlight.closed_loop.scenario import Scenario
-from redlight.data.history import history_from_speeds, measured_history
+from redlight.data.history import history_from_speeds, measured_history, velocity_from_positions
 from redlight.data.scenarionet import convert_scenario
 from redlight.data.schema import collate
 from redlight.data.shards import DatasetError, read_manifest
@@ -72,7 +72,10 @@ def test_the_last_row_is_the_backward_difference_on_every_moving_frame():
     assert moving > 150
 
 
-def test_the_world_and_the_real_log_adapter_give_the_same_history_for_the_same_track():
+def test_the_real_log_adapter_measures_the_worlds_track_by_the_one_definition():
+    """A real log's history is ``measured_history`` of velocities from its positions (central differences); the
+    world's is of its exact speeds. On the world's own track the adapter applies that definition exactly, and
+    lands within 0.05 m/s of the world's history (the chord of a curve, and a speed's trapezoid step)."""
     seq = simulate_sequence(0, 5, WORLD)
     steps = len(seq.ego_s)
     xy, heading, _ = seq.road.at(seq.ego_s)
@@ -89,7 +92,10 @@ def test_the_world_and_the_real_log_adapter_give_the_same_history_for_the_same_t
     assert len(converted) > 10
     for sample in converted:
         t0 = int(sample["sample_id"].rsplit("-t", 1)[1])
-        np.testing.assert_allclose(sample["ego_history"], ego_history_at(seq, t0), atol=1e-5, err_msg=f"t0={t0}")
+        measured = measured_history(velocity_from_positions(xy[t0 - 17: t0 + 2])[1:-1], heading[t0 - 16: t0 + 1])
+        np.testing.assert_allclose(sample["ego_history"], measured, atol=1e-4, err_msg=f"t0={t0}")
+        world = ego_history_at(seq, t0)
+        assert np.abs(sample["ego_history"][:, :2] - world[:, :2]).max() < 0.05, t0
 
 
 def test_the_closed_loop_measures_its_driven_history_the_same_way():

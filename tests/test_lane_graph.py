@@ -57,3 +57,38 @@ def test_the_index_answers_what_a_scan_of_every_lane_answers(seed):
     assert matched > 300  # the queries land near lanes, not only in empty space
     far = lanes.locate(np.array([1e4, 1e4]), 0.0, any_heading=True)
     assert far is None and scan(lanes, np.array([1e4, 1e4]), 0.0, True) is None
+
+
+def _fork() -> Lanes:
+    """Lane "a" (x 0..50) forks into "b", straight on, and "c", a branch bending right (y = -0.05 (x - 50)²)."""
+    xs = np.arange(50.0, 150.0, 0.5)
+    return Lanes({"a": np.stack([np.arange(0.0, 50.5, 0.5), np.zeros(101)], 1),
+                  "b": np.stack([xs, np.zeros(len(xs))], 1),
+                  "c": np.stack([xs[:40], -0.05 * (xs[:40] - 50.0) ** 2], 1)},
+                 {"a": ["b", "c"], "b": [], "c": []})
+
+
+def test_just_past_a_fork_the_lane_is_the_one_the_log_drives():
+    lanes = _fork()
+    driven = np.stack([np.arange(53.0, 140.0, 1.0), np.full(87, -0.6)], 1)  # straight on, 0.6 m right of "b"
+    here = driven[0]
+    # The nearest point lies on the branch: c at x = 53 is at y = -0.45, 0.15 m away; b is 0.6 m away.
+    assert lanes.locate(here, 0.0)[0] == "c"
+    fid, i = lanes.locate_driven(here, 0.0, driven)
+    assert (fid, i) == ("b", 6)
+    path, route = lanes.route((fid, i), driven, 50.0)
+    assert route == ["b"] and np.abs(path[:, 1]).max() == 0.0
+    # Had the log taken the branch, the branch it is.
+    branch = np.stack([np.arange(53.0, 69.0, 0.5), -0.05 * (np.arange(53.0, 69.0, 0.5) - 50.0) ** 2], 1)
+    assert lanes.locate_driven(branch[0], math.atan2(-0.3, 1.0), branch)[0] == "c"
+    # A parked ego keeps the nearest point.
+    assert lanes.locate_driven(here, 0.0, np.tile(here, (20, 1)))[0] == "c"
+
+
+def test_the_frames_route_follows_the_driven_branch():
+    from redlight.data.log_frames import ego_frame
+
+    steps = 120
+    pos = np.stack([44.5 + np.arange(steps) * 0.5, np.full(steps, -0.6)], 1)  # 5 m/s straight on
+    frame = ego_frame(pos, np.zeros(steps), np.ones(steps, bool), 17, _fork())  # at x = 53: c 0.15 m away, b 0.6 m
+    assert frame.route_lanes[0] == "b" and np.abs(frame.route[:, 1] - 0.6).max() < 1e-9

@@ -15,6 +15,7 @@ import torch
 from redlight.cli import lightning_cli
 from redlight.data.codecs import FrameCodec
 from redlight.data.datamodule import DrivingDataModule
+from redlight.data.history import measured_history, velocity_from_positions
 from redlight.data.py123d_logs import (
     CAMERA_TOLERANCE_S,
     Log123dError,
@@ -77,13 +78,18 @@ def test_round_trip_equals_native_samples(exported):
     counts = {"red": 0, "green": 0, "line": 0, "relevant_unresolved": 0}
     for index, seq in seqs.items():
         t0s = sorted(t for i, t in converted if i == index)
-        assert t0s == list(range(16, len(seq.ego_s) - 1))  # every step with a full history and a next step
+        assert t0s == list(range(17, len(seq.ego_s) - 1))  # every step whose 17 states have central differences
         native = dict(cut_frames_at(seq, t0s, np.random.default_rng(0), "native", NOISE_FREE))
+        xy, yaw, _ = seq.road.at(seq.ego_s)
         for t0 in t0s:
             c, n = converted[(index, t0)], native[t0]
-            np.testing.assert_allclose(c["ego_history"], n["ego_history"], rtol=0, atol=1e-5)
+            # A log's history is measured from its positions (central differences), the world's from its exact
+            # speeds: the log's is the definition applied to the world's rear-axle track, exactly.
+            measured = measured_history(velocity_from_positions(xy[t0 - 17: t0 + 2])[1:-1], yaw[t0 - 16: t0 + 1])
+            np.testing.assert_allclose(c["ego_history"], measured, rtol=0, atol=1e-4)
+            assert c["v0"] == pytest.approx(float(np.linalg.norm(measured[-1, :2])), abs=1e-4)
             np.testing.assert_allclose(c["future_delta"], n["future_delta"], rtol=0, atol=1e-5)
-            assert (c["future_mask"] == n["future_mask"]).all() and c["v0"] == pytest.approx(n["v0"], abs=1e-5)
+            assert (c["future_mask"] == n["future_mask"]).all()
             for key in ("tl_state", "tl_any_raw", "tl_ego_relevant_raw", "stop_line_present"):
                 assert c[key] == n[key], (index, t0, key)
             if n["stop_line_present"]:
@@ -155,10 +161,9 @@ def test_light_of_the_lane_the_route_takes(tmp_path, turn_left, straight_status,
     lights = [[(2, straight_status), (3, "GREEN")] for _ in ts]
     log = write_log(tmp_path, "fork", SPLIT, ts, xy, yaw, speed, accel, lights, fork_map(), None, None)
     result = convert_log(read_log(log, None, camera=None), frame_stride=10, image_size=None)
-    first = result.samples[0]  # t0 = 16: 42 m before the fork
+    first = result.samples[0]  # t0 = 17: 41.5 m before the fork
     assert int(first["tl_state"]) == expected and bool(first["tl_ego_relevant_raw"])
-    assert result.unknown_statuses.get("UNKNOWN", 0) == unknown * sum(
-        1 for s in result.samples if s["tl_ego_relevant_raw"] and not turn_left)
+    assert result.unknown_statuses.get("UNKNOWN", 0) == unknown * result.frames  # each frame's detections
 
 
 def test_nearest_frames_known_answers():
@@ -180,7 +185,7 @@ def test_jittered_camera_and_a_frame_beyond_tolerance(tmp_path):
     result = convert_log(read_log(log, None), frame_stride=1, image_size=(8, 16))
     t0s = [int(s["sample_id"].rsplit("-t", 1)[1]) for s in result.samples]
     skipped = {40, 44, 48, 52, 56}  # the frames whose camera history wants the time of step 40
-    assert result.missing_camera == len(skipped) and set(range(16, len(ts) - 1)) - set(t0s) == skipped
+    assert result.missing_camera == len(skipped) and set(range(17, len(ts) - 1)) - set(t0s) == skipped
     sample = result.samples[t0s.index(30)]
     assert [int(img[0, 0, 0]) for img in sample["images"]] == [14, 18, 22, 26, 30]  # each step's own frame
 
@@ -320,11 +325,11 @@ def test_a_20_hz_ego_track_off_the_grid_converts(tmp_path):
     log = write_log(tmp_path, "hz20", SPLIT, ts, xy, yaw, np.full(steps, 5.0), np.zeros(steps),
                     [[] for _ in ts], None, frames, (10.0, 10.0, 8.0, 4.0))
     result = convert_log(read_log(log, None), frame_stride=10, image_size=(8, 16))
-    assert result.track.resampled and len(result.samples) == len(range(16, 99, 10))
-    first = result.samples[0]  # t0 = 16: 1.6 s after the first stamp
+    assert result.track.resampled and len(result.samples) == len(range(17, 99, 10))
+    first = result.samples[0]  # t0 = 17: 1.7 s after the first stamp
     np.testing.assert_allclose(first["ego_history"][:, 0], 5.0, atol=1e-6)
     np.testing.assert_allclose(first["future_delta"][first["future_mask"]], [[0.5, 0.0]] * 50, atol=1e-6)
-    assert [int(img[0, 0, 0]) for img in first["images"]] == [0, 4, 8, 12, 16]  # the 10 Hz frames on the grid
+    assert [int(img[0, 0, 0]) for img in first["images"]] == [1, 5, 9, 13, 17]  # the 10 Hz frames on the grid
 
 
 @pytest.mark.slow
@@ -375,9 +380,9 @@ def test_a_camera_out_of_phase_with_the_ego_moves_the_grid(tmp_path):
                     (10.0, 10.0, 8.0, 4.0))
     result = convert_log(read_log(log, None), frame_stride=1, image_size=(8, 16))
     assert result.missing_camera == 0 and result.track.resampled
-    assert len(result.samples) == len(ts) - 1 - 16 - 1  # the moved grid ends one step earlier
+    assert len(result.samples) == len(ts) - 1 - 17 - 1  # the moved grid ends one step earlier
     sample = result.samples[0]
-    assert [int(img[0, 0, 0]) for img in sample["images"]] == [0, 4, 8, 12, 16]
+    assert [int(img[0, 0, 0]) for img in sample["images"]] == [1, 5, 9, 13, 17]
     np.testing.assert_allclose(sample["ego_history"][:, 0], 5.0, atol=1e-6)
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from redlight.data.ego_reference import centre_to_rear_axle
 from redlight.data.ego_track import TrackConditioning, condition_track
 from redlight.data.scenarionet import ScenarioError, convert_directory, convert_scenario, load_scenario
 from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED, validate_sample
@@ -55,12 +56,12 @@ def test_both_state_encodings_give_the_same_targets(encoding):
                                "f.pkl")
     for s in samples:
         validate_sample(s)
-    first = samples[0]  # t0 = 16: ego at x = 16 m, the line at 60 m (44 m ahead: beyond the 40 m cap)
+    first = samples[0]  # t0 = 17: ego at x = 17 m, the line at 60 m (43 m ahead: beyond the 40 m cap)
     assert first["tl_state"] == TL_RED and first["tl_ego_relevant_raw"]
-    assert first["stop_line_present"] and first["stop_line_rho"] == pytest.approx(44.0, abs=1e-3)
+    assert first["stop_line_present"] and first["stop_line_rho"] == pytest.approx(43.0, abs=1e-3)
     assert np.allclose(first["stop_line_sincos"], [0.0, 1.0], atol=1e-6)
-    later = [s for s in samples if s["sample_id"].endswith("t046")][0]  # 14 m before the line, now green
-    assert later["tl_state"] == TL_GREEN and later["stop_line_rho"] == pytest.approx(14.0, abs=1e-3)
+    later = [s for s in samples if s["sample_id"].endswith("t047")][0]  # 13 m before the line, now green
+    assert later["tl_state"] == TL_GREEN and later["stop_line_rho"] == pytest.approx(13.0, abs=1e-3)
 
 
 def test_kinematics_reconstruct_the_log():
@@ -70,20 +71,26 @@ def test_kinematics_reconstruct_the_log():
     assert n == 50
     assert sample["v0"] == pytest.approx(12.0) and sample["ego_history"][-1, 2] == pytest.approx(0.0)
     x = np.concatenate([[0.0], np.cumsum(speeds[:-1] * 0.1)])
-    assert np.allclose(np.cumsum(sample["future_delta"][:, 0]), x[17:67] - x[16], atol=1e-4)
+    assert np.allclose(np.cumsum(sample["future_delta"][:, 0]), x[18:68] - x[17], atol=1e-4)
 
 
-def test_arrow_states_apply_only_when_the_route_turns():
+def test_an_arrow_governs_the_lane_it_is_on():
+    """An arrow on a lane of the route applies whether or not the route turns there (the lane says which way
+    the ego goes); py123d reads WOMD's arrows as plain colours, so both adapters agree."""
     straight = convert_scenario(fixture(10.0, stop_x=40.0, states=["arrow_stop"] * 91), "f.pkl")[0]
     turning = convert_scenario(fixture(10.0, stop_x=140.0, states=["arrow_stop"] * 91, lane_turns=True,
                                        x_start=110.0), "f.pkl")[0]
-    assert straight["tl_state"] == TL_NONE and turning["tl_state"] == TL_RED
+    assert straight["tl_state"] == TL_RED and turning["tl_state"] == TL_RED
+    elsewhere = fixture(10.0, stop_x=40.0, states=["arrow_stop"] * 91)
+    elsewhere["dynamic_map_states"]["l1"]["state"]["lane"] = np.full(91, 8)  # a lane the map lacks: off the route
+    off = convert_scenario(elsewhere, "f.pkl")[0]
+    assert off["tl_state"] == TL_NONE and off["tl_any_raw"] and not off["tl_ego_relevant_raw"]
 
 
 def test_route_does_not_leak_speed():
     # Same place at t0 (x = 100 m), very different speeds: identical route and goal.
-    slow = convert_scenario(fixture(5.0, x_start=100 - 16 * 0.5), "f.pkl")[0]
-    fast = convert_scenario(fixture(15.0, x_start=100 - 16 * 1.5), "f.pkl")[0]
+    slow = convert_scenario(fixture(5.0, x_start=100 - 17 * 0.5), "f.pkl")[0]
+    fast = convert_scenario(fixture(15.0, x_start=100 - 17 * 1.5), "f.pkl")[0]
     assert np.allclose(slow["route"], fast["route"], atol=1e-4) and np.allclose(slow["goal"], fast["goal"], atol=1e-4)
     assert np.allclose(np.diff(slow["route"][:, 0]), 5.0, atol=1e-4)
 
@@ -117,12 +124,13 @@ def test_real_scenarios_reconstruct_speed_and_position():
         scenario = load_scenario(path)
         track = scenario["tracks"][scenario["metadata"]["sdc_id"]]["state"]
         # The reference is the logged track on the exact 0.1 s grid (one file's stamps stray by 18 ms).
-        pos, heading, vel, _, _ = condition_track(
-            np.asarray(scenario["metadata"]["ts"], dtype=np.float64),
-            np.asarray(track["position"], dtype=np.float64)[:, :2],
-            np.asarray(track["heading"], dtype=np.float64).reshape(-1),
-            np.asarray(track["velocity"], dtype=np.float64)[:, :2],
-            np.asarray(track["valid"], dtype=bool).reshape(-1), TrackConditioning(smooth="none"))
+        # The samples are at the rear axle, 1.461 m behind the logged box centre (py123d's WOMD vehicle).
+        heading = np.asarray(track["heading"], dtype=np.float64).reshape(-1)
+        rear = centre_to_rear_axle(np.asarray(track["position"], dtype=np.float64)[:, :2], heading, 1.461)
+        pos, heading, _, _ = condition_track(np.asarray(scenario["metadata"]["ts"], dtype=np.float64), rear, heading,
+                                             np.asarray(track["valid"], dtype=bool).reshape(-1),
+                                             TrackConditioning(smooth="none"))
+        vel = np.gradient(pos, 0.1, axis=0)
         samples = convert_scenario(scenario, str(path))
         assert samples, path
         for s in samples:
@@ -173,8 +181,8 @@ def test_real_logs_camera_less_end_to_end(tmp_path):
 def _fork_scenario(take_left: bool, steps=150):
     """Lane 1 runs along x to x = 100 m and forks: lane 2 goes straight on, lane 3 bends left to +y. The ego
     (10 m/s, 149 m in all) follows lane 2 or lane 3 past the fork."""
-    straight = np.stack([np.arange(0.0, 101.0, 2.0), np.zeros(51)], -1)
-    ahead = np.stack([np.arange(100.0, 301.0, 2.0), np.zeros(101)], -1)
+    straight = np.stack([np.arange(0.0, 101.0, 1.0), np.zeros(101)], -1)
+    ahead = np.stack([np.arange(100.0, 301.0, 1.0), np.zeros(201)], -1)
     angles = np.linspace(0, math.pi / 2, 40)
     bend = np.stack([100.0 + 30.0 * np.sin(angles), 30.0 - 30.0 * np.cos(angles)], -1)
     left = np.concatenate([bend, np.stack([np.full(60, 130.0), 30.0 + np.arange(1, 61) * 2.0], -1)])
@@ -196,12 +204,12 @@ def _fork_scenario(take_left: bool, steps=150):
 
 @pytest.mark.parametrize("take_left", [True, False])
 def test_the_route_takes_the_fork_the_logged_trajectory_enters(take_left):
-    first = convert_scenario(_fork_scenario(take_left), "fork.pkl")[0]  # t0 = 16: the ego at x = 16 m
-    end = first["route"][-1]  # 95 m along the route from the ego: past the fork at 100 m - 16 m = 84 m ahead
+    first = convert_scenario(_fork_scenario(take_left), "fork.pkl")[0]  # t0 = 17: the ego at x = 17 m
+    end = first["route"][-1]  # 95 m along the route from the ego: past the fork at 100 m - 17 m = 83 m ahead
     if take_left:
-        # 84 m to the fork, then 11 m along the 30 m-radius bend: angle 11/30 rad; on main it went straight on.
-        angle = 11.0 / 30.0
-        assert end == pytest.approx([100.0 + 30.0 * math.sin(angle) - 16.0, 30.0 * (1 - math.cos(angle))], abs=0.05)
+        # 83 m to the fork, then 12 m along the 30 m-radius bend: angle 12/30 rad.
+        angle = 12.0 / 30.0
+        assert end == pytest.approx([100.0 + 30.0 * math.sin(angle) - 17.0, 30.0 * (1 - math.cos(angle))], abs=0.05)
     else:
         assert abs(end[1]) < 1e-3 and end[0] == pytest.approx(95.0, abs=1e-3)
 

@@ -21,7 +21,6 @@ because one glitch is only a few steps of a long track:
   departs from it by 4 cm);
 - a frozen pose: the same position repeated while the neighbours move (a logger that kept its last fix);
 - a trailing glitch: a pose in the last ``trailing_window_s`` far from the extrapolation of the two before it;
-- a zero last-step velocity while the positions still move (ScenarioNet's finite difference ends in 0).
 
 Outliers and frozen poses become missing observations of the RTS smoother, which fills them from the motion
 model instead of smoothing a 2 m jump into several steps of hard braking; a glitch at the track's end, where
@@ -67,8 +66,6 @@ class TrackConditioning:
             the track's own residuals, where those are larger (a jittered track's noise is not a glitch).
         moving_speed: a repeated pose is frozen only while its neighbours move faster than this (m/s).
         trailing_window_s: the last seconds of a track, where a glitch is cut off rather than filled.
-        stale_velocity: a last-step logged speed below this (m/s) while the positions move faster than
-            ``moving_speed`` is a zero-velocity artefact: the step is dropped.
     """
 
     smooth: SmoothMode = "auto"
@@ -82,7 +79,6 @@ class TrackConditioning:
     outlier_sigmas: float = 6.0
     moving_speed: float = 1.0
     trailing_window_s: float = 0.5
-    stale_velocity: float = 0.1
 
     def __post_init__(self):
         if self.smooth not in ("auto", "none", "rts"):
@@ -182,7 +178,7 @@ def _neighbour_prediction(pos: np.ndarray, observed: np.ndarray) -> np.ndarray:
     return out
 
 
-def find_glitches(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, cfg: TrackConditioning) -> Glitches:
+def find_glitches(pos: np.ndarray, valid: np.ndarray, cfg: TrackConditioning) -> Glitches:
     """Outliers, frozen poses and a glitched tail of a track on the 0.1 s grid (see the module docstring).
 
     Outliers are taken one at a time, largest residual first, each re-predicted without the ones already
@@ -233,10 +229,6 @@ def find_glitches(pos: np.ndarray, vel: np.ndarray, valid: np.ndarray, cfg: Trac
             if residual > max(cfg.outlier_gate_m, 2 * cfg.outlier_sigmas * noise) * (t - b):
                 cut_from = int(t)
                 break
-        end = last if cut_from is None else int(kept[kept < cut_from][-1])
-        moving = np.linalg.norm(pos[end] - pos[kept[kept < end][-1]]) / DT > cfg.moving_speed
-        if cut_from is None and moving and np.linalg.norm(vel[end]) < cfg.stale_velocity:
-            cut_from = end
     # Outliers inside the cut-off tail are not filled: they go with it.
     if cut_from is not None:
         outliers[cut_from:] = False
@@ -276,36 +268,35 @@ def rts_smooth(pos: np.ndarray, valid: np.ndarray, cfg: TrackConditioning) -> tu
     return xs[:, 0], xs[:, 1]
 
 
-def condition_track(ts: np.ndarray | None, pos: np.ndarray, heading: np.ndarray, vel: np.ndarray,
-                    valid: np.ndarray, cfg: TrackConditioning = TrackConditioning()):
+def condition_track(ts: np.ndarray | None, pos: np.ndarray, heading: np.ndarray, valid: np.ndarray,
+                    cfg: TrackConditioning = TrackConditioning()):
     """The ego track on an exact 0.1 s grid, smoothed per ``cfg``.
 
     Args:
         ts: (T,) timestamps (s) or None (steps are then taken as 0.1 s apart).
-        pos: (T, 2) m; heading: (T,) rad; vel: (T, 2) m/s; valid: (T,) bool.
+        pos: (T, 2) m; heading: (T,) rad; valid: (T,) bool.
 
     Returns:
-        ``(pos, heading, vel, valid, report)`` on the grid. A smoothed track's velocity is the smoother's
-        (consistent with its positions); an unsmoothed one keeps the logged velocity.
+        ``(pos, heading, valid, report)`` on the grid. No velocity goes in or comes out: the samples measure
+        velocities from these positions (``history.velocity_from_positions``), whatever the source logs.
     """
     report = TrackReport()
     if ts is not None and len(ts) == len(valid) and len(ts) > 1:
         ts = np.asarray(ts, dtype=np.float64)
         keep, report.repaired_timestamps = repair_timestamps(ts)
-        ts, pos, heading, vel, valid = ts[keep], pos[keep], heading[keep], vel[keep], valid[keep]
+        ts, pos, heading, valid = ts[keep], pos[keep], heading[keep], valid[keep]
         grid = ts[0] + DT * np.arange(int(np.floor((ts[-1] - ts[0]) / DT + cfg.grid_tolerance_s / DT)) + 1)
         regular = len(grid) == len(ts) and np.allclose(ts, grid, atol=cfg.grid_tolerance_s)
         if report.repaired_timestamps or not regular:
             report.resampled = True
             pos, ok = resample(ts, pos, valid, grid)
-            vel, _ = resample(ts, vel, valid, grid)
             heading, _ = resample(ts, np.unwrap(heading), valid, grid)
             valid = ok
     report.steps = len(valid)
     report.abs_accel, report.abs_jerk = step_profile(pos, valid)
     report.implausible_before = implausible_fraction(report.abs_accel, report.abs_jerk, cfg)
     report.implausible_after = report.implausible_before
-    glitches = find_glitches(pos, vel, valid, cfg) if cfg.smooth != "none" else None
+    glitches = find_glitches(pos, valid, cfg) if cfg.smooth != "none" else None
     observed = valid
     if glitches is not None and glitches.any:
         if glitches.cut_from is not None:
@@ -319,11 +310,10 @@ def condition_track(ts: np.ndarray | None, pos: np.ndarray, heading: np.ndarray,
     smooth = cfg.smooth == "rts" or (cfg.smooth == "auto" and (report.implausible_before > cfg.implausible_share
                                                                or to_fill))
     if observed.sum() >= 3 and smooth:
-        pos_s, vel_s = rts_smooth(pos, observed, cfg)  # unobserved steps (glitches) are predicted, not measured
+        pos_s, _ = rts_smooth(pos, observed, cfg)  # unobserved steps (glitches) are predicted, not measured
         pos = np.where(valid[:, None], pos_s, pos)
-        vel = np.where(valid[:, None], vel_s, vel)
         report.smoothed = True
     if report.smoothed or report.trailing_dropped:
         report.abs_accel, report.abs_jerk = step_profile(pos, valid)
         report.implausible_after = implausible_fraction(report.abs_accel, report.abs_jerk, cfg)
-    return pos, heading, vel, valid, report
+    return pos, heading, valid, report

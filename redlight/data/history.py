@@ -59,6 +59,25 @@ def measured_history(velocity: np.ndarray, heading: np.ndarray) -> np.ndarray:
     return np.concatenate([_rotate(velocity[1:], now), _rotate(acc, now)], axis=1)
 
 
+def velocity_from_positions(pos: np.ndarray) -> np.ndarray:
+    """A logged vehicle's velocity from its positions on the 0.1 s grid: central differences (p_{k+1} -
+    p_{k-1}) / (2 DT) inside, one-sided differences at the two ends (``numpy.gradient``).
+
+    Real logs use this for every source, rather than a velocity the source may or may not log, so the same
+    scene gives the same history through any adapter: py123d's WOMD logs carry no velocity, ScenarioNet's is
+    the box centre's. The central difference is what WOMD's and nuPlan's logged velocities are, to 0.012 m/s
+    on the shared WOMD scenes (the backward difference lags them by half a step: 0.13 m/s), and it is exact
+    for a constant acceleration. Its row at t0 reads p_{t0+1}, 0.1 s ahead, as those logged velocities do.
+
+    Args:
+        pos: (N >= 2, 2) world positions (m) at consecutive steps of the grid, oldest first.
+
+    Returns:
+        (N, 2) world-frame velocities (m/s) at the same steps.
+    """
+    return np.gradient(np.asarray(pos, dtype=np.float64), DT, axis=0)
+
+
 def history_from_speeds(speed: np.ndarray, heading: np.ndarray) -> np.ndarray:
     """``measured_history`` for a vehicle whose velocity points along its heading (the world and the closed
     loop): (17,) speeds m/s and (17,) headings rad -> (16, 4)."""

@@ -16,9 +16,45 @@ from redlight.data.schema import ROUTE_SPACING_M
 
 LANE_MATCH_M, LANE_MATCH_DEG = 3.0, 45.0
 """The ego's lane: the nearest lane point within this distance (m) whose direction is within this angle."""
+DRIVEN_MATCH_M, DRIVEN_TIE_M = 30.0, 0.25
+"""The ego's lane follows the driven path: the route of each lane in reach is compared with the next 30 m the
+log drives (mean distance), and another lane beats the nearest one only by more than 0.25 m."""
 FORK_REACHED_M = 5.0
 """At a fork the route follows the exit the logged path takes once the path comes within this of the fork;
 a log that never gets there leaves the straightest exit."""
+
+
+def _stretch(path: np.ndarray, length: float) -> np.ndarray:
+    """The first ``length`` metres of a polyline (N, 2): its points up to that arc length."""
+    if len(path) < 2:
+        return path
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    return path[along <= length]
+
+
+def distances_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Distance (m) from each of ``points`` (K, 2) to the polyline ``path`` (N, 2): to its nearest segment."""
+    points, path = np.asarray(points, dtype=np.float64), np.asarray(path, dtype=np.float64)
+    if len(path) < 2:
+        return np.linalg.norm(points - path[:1], axis=1)
+    a, seg = path[:-1], np.diff(path, axis=0)
+    length2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-12)
+    t = np.clip(np.einsum("kij,ij->ki", points[:, None] - a[None], seg) / length2, 0.0, 1.0)
+    foot = a[None] + t[..., None] * seg[None]
+    return np.linalg.norm(points[:, None] - foot, axis=-1).min(axis=1)
+
+
+STOP_LINE_HALF_M = 2.0
+"""A stop line drawn at a stop point runs this far to either side of the lane's centre (m)."""
+
+
+def stop_line_at(point: np.ndarray, heading: float, half_m: float = STOP_LINE_HALF_M) -> np.ndarray:
+    """A stop line across a lane: (2, 2) world points ``half_m`` either side of ``point`` (2,) m, perpendicular to
+    the lane's ``heading`` (rad) there. Both adapters draw a light's (and a stop sign's) line this way where the
+    map gives only a point."""
+    across = np.array([-math.sin(heading), math.cos(heading)])
+    point = np.asarray(point, dtype=np.float64)[:2]
+    return np.stack([point - across * half_m, point + across * half_m])
 
 
 def to_ego_frame(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
@@ -85,15 +121,15 @@ class Lanes:
                     exits[str(fid)] = [str(e) for e in feat.get("exit_lanes", [])]
         return cls(polylines, exits)
 
-    def locate(self, xy: np.ndarray, heading: float, any_heading: bool = False) -> tuple[str, int] | None:
-        """(lane id, point index) of the nearest lane point within LANE_MATCH_M whose direction matches
-        ``heading`` (rad) within LANE_MATCH_DEG (``any_heading``: in any direction)."""
-        best, best_d = None, LANE_MATCH_M
-        for fid in self._near(xy):  # the lanes in reach, in map order: the scan's result and its ties
+    def _matches(self, xy: np.ndarray, heading: float, any_heading: bool) -> list[tuple[str, int, float]]:
+        """(lane id, nearest point index, its distance m) of each lane in reach (a point within LANE_MATCH_M)
+        whose direction there matches ``heading`` within LANE_MATCH_DEG (``any_heading``: any), in map order."""
+        out = []
+        for fid in self._near(xy):
             poly = self.polylines[fid]
             d = np.linalg.norm(poly - xy, axis=1)
             i = int(d.argmin())
-            if d[i] >= best_d:
+            if d[i] >= LANE_MATCH_M:
                 continue
             j = min(i + 1, len(poly) - 1)
             k = max(j - 1, 0)
@@ -101,8 +137,38 @@ class Lanes:
             lane_heading = math.atan2(direction[1], direction[0])
             diff = abs(math.degrees(math.atan2(math.sin(lane_heading - heading), math.cos(lane_heading - heading))))
             if any_heading or diff <= LANE_MATCH_DEG:
-                best, best_d = (fid, i), d[i]
-        return best
+                out.append((fid, i, float(d[i])))
+        return out
+
+    def locate(self, xy: np.ndarray, heading: float, any_heading: bool = False) -> tuple[str, int] | None:
+        """(lane id, point index) of the nearest lane point within LANE_MATCH_M whose direction matches
+        ``heading`` (rad) within LANE_MATCH_DEG (``any_heading``: in any direction); the first in map order
+        among equals."""
+        matches = self._matches(xy, heading, any_heading)
+        if not matches:
+            return None
+        fid, i, _ = min(matches, key=lambda m: m[2])
+        return fid, i
+
+    def locate_driven(self, xy: np.ndarray, heading: float, driven: np.ndarray) -> tuple[str, int] | None:
+        """The lane the log drives at ``xy``: of the lanes ``locate`` accepts, the one whose route stays nearest
+        the driven path ``driven`` ((N, 2) world positions from ``xy`` on) over its next ``DRIVEN_MATCH_M``.
+
+        Just past a fork both branches lie within reach, and the nearest point can be the branch the log does
+        not take; the route built from it then runs off by up to the branch's length. The nearest point still
+        wins unless another lane follows the driven path better by more than ``DRIVEN_TIE_M`` (parallel lanes
+        of one road, a lane and its continuation), and whenever the log barely moves."""
+        matches = self._matches(xy, heading, any_heading=False)
+        if not matches:
+            return None
+        nearest = min(matches, key=lambda m: m[2])
+        ahead = _stretch(np.asarray(driven, dtype=np.float64), DRIVEN_MATCH_M)
+        if len(matches) == 1 or len(ahead) < 2 or np.linalg.norm(ahead[-1] - ahead[0]) < LANE_MATCH_M:
+            return nearest[0], nearest[1]
+        scores = {(fid, i): float(distances_to_path(ahead, self.route((fid, i), driven, DRIVEN_MATCH_M * 1.5)[0])
+                                  .mean()) for fid, i, _ in matches}
+        best = min(scores, key=scores.get)
+        return (nearest[0], nearest[1]) if scores[nearest[:2]] <= scores[best] + DRIVEN_TIE_M else best
 
     def heading_at(self, fid: str, xy: np.ndarray) -> float:
         poly = self.polylines[fid]

@@ -11,10 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from redlight.data.history import STATES_NEEDED, measured_history
-from redlight.data.lane_graph import Lanes, resample_polyline, route_turn_deg, to_ego_frame
-from redlight.data.schema import FUTURE_STEPS, HISTORY_STEPS, ROUTE_POINTS, ROUTE_SPACING_M
+from redlight.data.history import STATES_NEEDED, measured_history, velocity_from_positions
+from redlight.data.lane_graph import Lanes, arc_position, resample_polyline, route_turn_deg, to_ego_frame
+from redlight.data.schema import FUTURE_STEPS, ROUTE_POINTS, ROUTE_SPACING_M
 from redlight.data.synthetic.generate import split_assignment
+from redlight.data.targets import LightObservation, PerceptionWindow, RoadLine
 
 ROUTE_LENGTH_M = ROUTE_SPACING_M * (ROUTE_POINTS + 1)
 """The lane path a route is resampled from: 20 points 5 m apart plus the goal 100 m ahead."""
@@ -48,25 +49,29 @@ class EgoFrame:
 
 
 def frame_steps(valid: np.ndarray, frame_stride: int) -> Iterator[int]:
-    """The t0 steps (every ``frame_stride`` from 16) with a valid 17-state history and a valid next step."""
-    for t0 in range(HISTORY_STEPS, len(valid) - 1, frame_stride):
-        if valid[t0 - HISTORY_STEPS: t0 + 2].all():
+    """The t0 steps (every ``frame_stride`` from 17) whose 17 history states have central differences: valid
+    positions from t0 - 17 to t0 + 1 (``history.velocity_from_positions``)."""
+    for t0 in range(STATES_NEEDED, len(valid) - 1, frame_stride):
+        if valid[t0 - STATES_NEEDED: t0 + 2].all():
             yield t0
 
 
-def ego_frame(pos: np.ndarray, heading: np.ndarray, vel: np.ndarray, valid: np.ndarray, t0: int,
-              lanes: Lanes | None, path_length: float = ROUTE_LENGTH_M) -> EgoFrame:
+def ego_frame(pos: np.ndarray, heading: np.ndarray, valid: np.ndarray, t0: int, lanes: Lanes | None,
+              path_length: float = ROUTE_LENGTH_M) -> EgoFrame:
     """The frame at step ``t0`` of a conditioned track (``ego_track.condition_track``'s output on the 0.1 s grid:
-    pos (T, 2) m, heading (T,) rad, vel (T, 2) m/s world frame, valid (T,) bool).
+    pos (T, 2) m at the rear axle, heading (T,) rad, valid (T,) bool).
 
-    The route follows the lane graph from the ego's lane (``Lanes.route``: at a fork, the exit the log takes)
-    for ``path_length`` metres (at least the route's 105 m; an adapter asks for more when its lights need the
-    lanes further ahead); with no lane (or no map) it is the driven path, extended straight.
+    The history's velocities come from the positions (``history.velocity_from_positions``). The route follows
+    the lane graph from the lane the log drives (``Lanes.locate_driven``; at a fork, ``Lanes.route`` takes the
+    exit the log takes) for ``path_length`` metres (at least the route's 105 m; an adapter asks for more when
+    its lights need the lanes further ahead); with no lane (or no map) it is the driven path, extended straight.
     """
     steps = len(valid)
     origin, h0 = pos[t0], float(heading[t0])
     measured = np.arange(t0 - STATES_NEEDED + 1, t0 + 1)
-    ego_history = measured_history(vel[measured], heading[measured])
+    # Velocities from the positions, not the source's logged ones: one definition whatever the source logs.
+    velocity = velocity_from_positions(pos[t0 - STATES_NEEDED: t0 + 2])[1:-1]  # central at every state
+    ego_history = measured_history(velocity, heading[measured])
     fut = np.arange(t0, min(t0 + FUTURE_STEPS, steps - 1) + 1)
     ok = np.cumprod(valid[fut]).astype(bool)
     pts = to_ego_frame(pos[fut], origin, h0)
@@ -75,7 +80,7 @@ def ego_frame(pos: np.ndarray, heading: np.ndarray, vel: np.ndarray, valid: np.n
     future_delta[:n_valid] = np.diff(pts[: n_valid + 1], axis=0)
     future_mask = np.arange(FUTURE_STEPS) < n_valid
     driven = pos[t0:][valid[t0:]]
-    start = lanes.locate(origin, h0) if lanes is not None else None
+    start = lanes.locate_driven(origin, h0, driven) if lanes is not None else None
     if start is not None:
         path, route_lanes = lanes.route(start, driven, max(path_length, ROUTE_LENGTH_M))
     else:
@@ -83,6 +88,46 @@ def ego_frame(pos: np.ndarray, heading: np.ndarray, vel: np.ndarray, valid: np.n
     route = to_ego_frame(resample_polyline(path, ROUTE_SPACING_M, ROUTE_POINTS + 1), origin, h0)
     return EgoFrame(t0, origin, h0, ego_history, future_delta, future_mask, route[:ROUTE_POINTS],
                     route[ROUTE_POINTS], path, route_lanes, route_turn_deg(route))
+
+
+@dataclass(frozen=True)
+class LightDetection:
+    """A traffic light a log reports at one time: the lane it controls, its stop point (2,) world m, the contract
+    state it maps to, whether that red is amber, and whether the source resolved its colour at all."""
+
+    lane_id: str
+    stop_point: np.ndarray
+    state: int
+    amber: bool = False
+    resolved: bool = True
+
+
+def perceive(frame: EgoFrame, detections: list[LightDetection], stop_lines: np.ndarray,
+             window: PerceptionWindow) -> tuple[list[LightObservation], list[RoadLine]]:
+    """What perception reports at a frame of a log, by the one window of the world and every adapter.
+
+    A light is seen while its stop point lies in the window along the route (``window.sees_light`` of its arc
+    length past the ego's, on the frame's lane path). It is ego-relevant on a lane of the route (the lane the
+    ego drives and those it will enter); off the route it counts only as a light seen, within
+    ``window.light_lateral_m`` of the route and only with a resolved colour. A stop line (``stop_lines``: (L, 2,
+    2) world m) is seen while its centre's ego-frame x lies in the line window.
+
+    Returns:
+        (lights, lines) for ``targets.perception_targets``; lines in the ego frame.
+    """
+    ego_arc, _ = arc_position(frame.path, frame.origin)
+    route = set(frame.route_lanes)
+    lights = []
+    for light in detections:
+        arc, lateral = arc_position(frame.path, light.stop_point)
+        relevant = light.lane_id in route
+        if not window.sees_light(arc - ego_arc) or (not relevant and (lateral > window.light_lateral_m
+                                                                      or not light.resolved)):
+            continue
+        lights.append(LightObservation(light.state, relevant, distance=arc - ego_arc, amber=light.amber))
+    edges = to_ego_frame(np.asarray(stop_lines, dtype=np.float64).reshape(-1, 2, 2), frame.origin, frame.heading)
+    lines = [RoadLine(e, "solid") for e in edges[window.sees_line(edges[:, :, 0].mean(axis=1))]]
+    return lights, lines
 
 
 def split_logs(logs: int, seed: int, val_fraction: float, test_fraction: float) -> dict[str, list[int]]:

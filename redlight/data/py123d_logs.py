@@ -7,23 +7,25 @@ py123d is an optional extra (``pip install -e '.[123d]'``); this module imports 
 Per log (a folder under ``--src`` holding ``sync.arrow``; its map is the log's ``map.arrow`` or the dataset's
 map under ``maps/``, as py123d finds it):
 
-- The ego track: py123d's rear-axle poses and body-frame velocities at the log's own timestamps, conditioned
-  by ``redlight.data.ego_track`` (to the exact 0.1 s grid, its glitch repair and its smoother) like every real
-  log; the frame's history, future and route then come from ``redlight.data.log_frames`` (the ScenarioNet
-  adapter's definitions, so the route takes the exit the log takes at a fork and runs the full 95 m).
+- The ego track: py123d's rear-axle poses (the contract's point) at the log's own timestamps, conditioned by
+  ``redlight.data.ego_track`` (to the exact 0.1 s grid, its glitch repair and its smoother) like every real
+  log; the frame's history (velocities from the positions), future and route then come from
+  ``redlight.data.log_frames`` (the ScenarioNet adapter's definitions, so the route takes the exit the log
+  takes at a fork and runs the full 95 m).
 - The camera (``--camera``, py123d's name, ``pcam_f0`` by default): for each frame the 5 images 0.4 s apart
   ending at t0, each the camera frame nearest its time within ``CAMERA_TOLERANCE_S``; a frame missing one is
   skipped and counted. Images are resized to ``--image-size`` (bilinear), untouched at their native size; the
   camera's intrinsics (native and scaled) and extrinsics go into the manifest.
 - ``tl_state``: the detections nearest t0 (within ``LIGHT_TOLERANCE_S``). A detection on a lane of the ego's
   route (the lane it drives and those it will enter) is ego-relevant; one on another lane counts only as a
-  light seen (``tl_any_raw``). A light is perceived while its stop point lies between ``LIGHT_BEHIND_M``
-  behind and ``LIGHT_RANGE_M`` ahead along the route (the synthetic world's perception window); the stop point
+  light seen (``tl_any_raw``). A light is perceived while its stop point lies in the contract's perception
+  window along the route (``targets.PerceptionWindow``: 3 m behind to 110 m ahead); the stop point
   is the front edge of the stop zone controlling its lane, else the lane's entry. ``STATUS_TABLE`` maps the
   statuses: YELLOW is red (as CAUTION is for ScenarioNet), OFF is a light seen with no colour; UNKNOWN and any
   other status are no colour too, and are counted by name.
-- Stop lines: each stop zone's front edge (the edge across its controlled lane furthest along it), perceived
-  from ``LINE_BEHIND_M`` behind to ``LINE_RANGE_M`` ahead, through ``targets.perception_targets`` (the corridor,
+- Stop lines: each stop zone's front edge (the edge across its controlled lane furthest along it), and a line
+  across the lane at the stop point of each light whose lane no zone controls (``light_lines``), perceived
+  from 10 m behind to 60 m ahead (the window), through ``targets.perception_targets`` (the corridor,
   angle and cap rules of the world and ScenarioNet).
 - A log without a map converts with its route from the driven path, no light relevance and no stop lines:
   its frames carry ``rules_known`` False (their light and stop-line targets are unknown, and the aux losses
@@ -40,14 +42,15 @@ from pathlib import Path
 
 import numpy as np
 
+from redlight.data import ego_reference
 from redlight.data.codecs import FrameCodec
 from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track, repair_timestamps, resample
-from redlight.data.lane_graph import Lanes, arc_position, to_ego_frame
-from redlight.data.log_frames import ego_frame, frame_steps, split_logs
+from redlight.data.lane_graph import Lanes, stop_line_at
+from redlight.data.log_frames import LightDetection, ego_frame, frame_steps, perceive, split_logs
 from redlight.data.schema import IMAGE_FRAMES, TL_GREEN, TL_NONE, TL_RED, make_sample
 from redlight.data.shards import clear_incomplete, write_manifest, write_split
 from redlight.data.storage import Location
-from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
+from redlight.data.targets import PerceptionWindow, TargetConfig, perception_targets
 from redlight.errors import ConfigError, InputNotFoundError, RedlightError
 from redlight.kinematics import DT
 
@@ -58,12 +61,8 @@ CAMERA_TOLERANCE_S = 0.05
 nuScenes' 12 Hz cameras are always within 42 ms of some frame)."""
 LIGHT_TOLERANCE_S = 0.1
 """The detections used at t0 are those nearest it, if within this."""
-LIGHT_BEHIND_M, LIGHT_RANGE_M = 3.0, 110.0
-"""A light is perceived from this far past its stop point to this far ahead of it, along the route (m)."""
-LIGHT_LATERAL_M = 40.0
-"""A light on another lane counts as seen only if its stop point lies within this of the route (m)."""
-LINE_BEHIND_M, LINE_RANGE_M = 10.0, 60.0
-"""Stop lines are perceived from this far behind to this far ahead (ego-frame x of their centre, m)."""
+WINDOW = PerceptionWindow()
+"""What perception sees: the world's and the ScenarioNet adapter's window (``targets.PerceptionWindow``)."""
 LINE_ZONE_TYPES = ("TRAFFIC_LIGHT", "STOP_SIGN", "YIELD_SIGN", "UNKNOWN")
 """Stop-zone types whose line is a stop line (py123d's ``StopZoneType``); a pedestrian crossing's or a turn
 stop's zone is neither a stop line nor a light's stop point."""
@@ -139,7 +138,8 @@ class LogContent:
 
     Attributes:
         name: the log's name; dataset: py123d's dataset name.
-        ts_us: (T,) ego timestamps (µs); pos (T, 2) m, heading (T,) rad, vel (T, 2) m/s (world frame).
+        ts_us: (T,) ego timestamps (µs); pos (T, 2) m (the rear axle), heading (T,) rad (world frame).
+        rear_axle_behind_centre_m: the log's vehicle parameter (py123d's ``rear_axle_to_center_longitudinal``).
         lanes: the map's lanes (None without a map); stop_lines: (L, 2, 2) world points, the map's stop lines
             (each stop zone's entry edge).
         stop_points: lane id -> its stop point (2,) world m (its zone's front-edge midpoint, else its entry).
@@ -152,12 +152,12 @@ class LogContent:
     ts_us: np.ndarray
     pos: np.ndarray
     heading: np.ndarray
-    vel: np.ndarray
     lanes: Lanes | None
     stop_lines: np.ndarray
     stop_points: dict[str, np.ndarray]
     light_ts_us: np.ndarray
     lights: list[list[tuple[str, str]]]
+    rear_axle_behind_centre_m: float | None = None
     camera_ts_us: np.ndarray | None = None
     camera: dict = field(default_factory=dict)
     scene: object = None
@@ -205,11 +205,13 @@ def camera_record(metadata, name: str, log_dir: Path) -> dict:
             "camera_to_imu": [float(v) for v in np.asarray(pose.array, dtype=np.float64).reshape(-1)]}
 
 
-def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, np.ndarray, dict[str, np.ndarray]]:
+def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, list[np.ndarray], dict[str, np.ndarray], set[str]]:
+    """The map's lanes, its stop lines (each stop zone's entry edge, world (2, 2) m), each lane's stop point, and
+    the lanes a stop zone controls."""
     from py123d.datatypes.map_objects.map_layer_types import MapLayer
 
     if map_api is None:
-        return None, np.zeros((0, 2, 2)), {}
+        return None, [], {}, set()
     polylines, exits = {}, {}
     for lane in map_api.get_all_map_objects_in_layer(MapLayer.LANE):
         polylines[str(lane.object_id)] = np.asarray(lane.centerline.array, dtype=np.float64)[:, :2]
@@ -234,10 +236,19 @@ def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, np.ndarray, dict
         stop_lines.append(edge)
         for lane_id in controlled:  # a light's stop point: its traffic-light zone first
             (light_points if kind == "TRAFFIC_LIGHT" else stop_points).setdefault(lane_id, edge.mean(axis=0))
+    zoned = set(stop_points) | set(light_points)
     stop_points.update(light_points)
     for lane_id, poly in lanes.polylines.items():
         stop_points.setdefault(lane_id, poly[0])
-    return lanes, np.asarray(stop_lines, dtype=np.float64).reshape(-1, 2, 2), stop_points
+    return lanes, stop_lines, stop_points, zoned
+
+
+def light_lines(lanes: Lanes, lit: set[str], zoned: set[str]) -> list[np.ndarray]:
+    """Stop lines for the lights whose lane no stop zone controls (py123d's WOMD maps draw zones for stop signs
+    only): a line across the lane at its entry, the light's stop point, as the ScenarioNet adapter draws a
+    light's line through its stop point (``lane_graph.stop_line_at``). World (2, 2) m each, by lane id."""
+    return [stop_line_at(lanes.polylines[lane_id][0], lanes.heading_at(lane_id, lanes.polylines[lane_id][0]))
+            for lane_id in sorted(lit - zoned) if lane_id in lanes.polylines]
 
 
 def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | None = DEFAULT_CAMERA) -> LogContent:
@@ -261,28 +272,23 @@ def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | No
         raise Log123dError(f"{log_dir}: no ego states (ego_state_se3.arrow)")
     ts_us = np.array([e.timestamp.time_us for e in egos], dtype=np.int64)
     pose = np.array([[e.rear_axle_se2.x, e.rear_axle_se2.y, e.rear_axle_se2.yaw] for e in egos], dtype=np.float64)
-    body = np.array([e.dynamic_state_se3.velocity_2d.array if e.dynamic_state_se3 is not None else (np.nan, np.nan)
-                     for e in egos], dtype=np.float64)
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    vel = np.stack([body[:, 0] * c - body[:, 1] * s, body[:, 0] * s + body[:, 1] * c], axis=-1)
-    missing = ~np.isfinite(vel).all(axis=1)
-    if missing.any():  # rows without dynamics: velocity from the poses
-        if len(ts_us) < 2 or (np.diff(ts_us) <= 0).any():
-            raise Log123dError(f"{log_dir}: ego states without velocities need 2 or more increasing timestamps")
-        vel[missing] = np.gradient(pose[:, :2], ts_us / 1e6, axis=0)[missing]
     map_api = scene.get_map_api()
     if map_api is None and scene.log_metadata.map_metadata is not None:
         meta = scene.log_metadata.map_metadata
         raise Log123dError(f"{log_dir}: the log names a map (dataset {meta.dataset!r}, location {meta.location!r}, "
                            f"per log: {meta.map_is_per_log}) that py123d finds neither in the log folder nor under "
                            f"the maps root {maps_root}; pass --maps DIR (a 123D maps/ folder)")
-    lanes, stop_lines, stop_points = _map_content(map_api, log_dir)
+    lanes, stop_lines, stop_points, zoned = _map_content(map_api, log_dir)
     detections = list(scene.get_modality_between_timestamps(stamps[0], stamps[-1], "traffic_light_detections",
                                                             inclusive="both"))
     light_ts = np.array([d.timestamp.time_us for d in detections], dtype=np.int64)
     lights = [[(str(d.lane_id), d.status.name) for d in frame] for frame in detections]
-    content = LogContent(log_dir.name, str(scene.dataset), ts_us, pose[:, :2], pose[:, 2], vel, lanes, stop_lines,
-                         stop_points, light_ts, lights, scene=scene, log_dir=log_dir,
+    if lanes is not None:
+        stop_lines += light_lines(lanes, {lane for frame in lights for lane, _ in frame}, zoned)
+    offset = float(egos[0].metadata.rear_axle_to_center_longitudinal)
+    content = LogContent(log_dir.name, str(scene.dataset), ts_us, pose[:, :2], pose[:, 2], lanes,
+                         np.asarray(stop_lines, dtype=np.float64).reshape(-1, 2, 2), stop_points, light_ts, lights,
+                         rear_axle_behind_centre_m=offset, scene=scene, log_dir=log_dir,
                          has_lights="traffic_light_detections" in scene.get_all_modality_metadatas())
     if camera is not None:
         content.camera_id = _camera_id(scene, camera, log_dir)
@@ -371,40 +377,25 @@ class LogResult:
     detections_off_map: int = 0
 
 
-def _observations(content: LogContent, frame, time_us: int, result: LogResult) -> list[LightObservation]:
+def _detections(content: LogContent, time_us: int, result: LogResult) -> list[LightDetection]:
+    """The light detections nearest ``time_us`` (within ``LIGHT_TOLERANCE_S``), each at its lane's stop point;
+    a detection on a lane the map lacks and an unknown status are counted in ``result``."""
     if content.lanes is None or not len(content.light_ts_us):
         return []
     k = int(np.abs(content.light_ts_us - time_us).argmin())
     if abs(int(content.light_ts_us[k]) - time_us) > LIGHT_TOLERANCE_S * 1e6:
         return []
-    ego_arc, _ = arc_position(frame.path, frame.origin)
-    route = set(frame.route_lanes)
     out = []
     for lane_id, status in content.lights[k]:
         stop = content.stop_points.get(lane_id)
         if stop is None:  # a detection on a lane the map lacks (another map version?): counted
             result.detections_off_map += 1
             continue
-        arc, lateral = arc_position(frame.path, stop)
-        distance = arc - ego_arc
-        relevant = lane_id in route
-        if not -LIGHT_BEHIND_M <= distance <= LIGHT_RANGE_M or (not relevant and lateral > LIGHT_LATERAL_M):
-            continue
         if status not in KNOWN_STATUSES:
             result.unknown_statuses[status] += 1
-            if not relevant:  # an unresolved light off the route says nothing
-                continue
-        out.append(LightObservation(STATUS_TABLE.get(status, TL_NONE), relevant, distance=distance,
-                                    amber=status == "YELLOW"))
+        out.append(LightDetection(lane_id, stop, STATUS_TABLE.get(status, TL_NONE), amber=status == "YELLOW",
+                                  resolved=status in KNOWN_STATUSES))
     return out
-
-
-def _lines(content: LogContent, frame) -> list[RoadLine]:
-    """The stop lines perceived at the frame: centres from ``LINE_BEHIND_M`` behind to ``LINE_RANGE_M`` ahead (all
-    of a city map's lines at once, in the ego frame)."""
-    edges = to_ego_frame(content.stop_lines, frame.origin, frame.heading)  # (L, 2, 2)
-    ahead = edges[:, :, 0].mean(axis=1)
-    return [RoadLine(e, "solid") for e in edges[(ahead >= -LINE_BEHIND_M) & (ahead <= LINE_RANGE_M)]]
 
 
 PHASE_TOLERANCE_S = 0.005
@@ -415,10 +406,10 @@ def on_camera_phase(content: LogContent, with_camera: bool):
     """The ego track to condition, on a 0.1 s grid in phase with the camera: a 10 Hz camera 45 ms off the ego's
     first stamp would leave every wanted time at the edge of ``CAMERA_TOLERANCE_S``. The camera's phase is the
     circular mean offset of its frames from the ego's grid. Returns (grid origin µs,
-    timestamps µs, positions, headings, velocities, whether the track was resampled here); the log's own
+    timestamps µs, positions, headings, whether the track was resampled here); the log's own
     samples unchanged when the camera is in phase, or absent."""
     ts_us = content.ts_us
-    unchanged = (int(ts_us[0]), ts_us, content.pos, content.heading, content.vel, False)
+    unchanged = (int(ts_us[0]), ts_us, content.pos, content.heading, False)
     if not with_camera or not len(content.camera_ts_us):
         return unchanged
     period = int(round(DT * 1e6))
@@ -430,15 +421,14 @@ def on_camera_phase(content: LogContent, with_camera: bool):
         return unchanged
     phase %= period
     keep, _ = repair_timestamps(ts_us)
-    ts_us, xy, yaw, vel = ts_us[keep], content.pos[keep], np.unwrap(content.heading[keep]), content.vel[keep]
+    ts_us, xy, yaw = ts_us[keep], content.pos[keep], np.unwrap(content.heading[keep])
     origin = int(ts_us[0]) + phase
     grid = origin + period * np.arange(int((int(ts_us[-1]) - origin) // period) + 1)
     if len(grid) < 2:
         return unchanged
     valid = np.ones(len(ts_us), dtype=bool)
     t, g = ts_us.astype(np.float64), grid.astype(np.float64)
-    return (origin, grid, resample(t, xy, valid, g)[0], resample(t, yaw, valid, g)[0],
-            resample(t, vel, valid, g)[0], True)
+    return origin, grid, resample(t, xy, valid, g)[0], resample(t, yaw, valid, g)[0], True
 
 
 def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[int, int] | None = DEFAULT_IMAGE_SIZE,
@@ -448,10 +438,9 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
     camera-less). With ``codec`` (the dataset's), a frame the log stores in that codec at ``image_size`` is
     handed on encoded (the sample's ``images_encoded``: five bytes objects) instead of decoded."""
     with_camera = image_size is not None and content.camera_ts_us is not None
-    origin_us, ts_us, xy, yaw, vel_in, phased = on_camera_phase(content, with_camera)
+    origin_us, ts_us, xy, yaw, phased = on_camera_phase(content, with_camera)
     ts = (ts_us - origin_us) / 1e6
-    pos, heading, vel, valid, report = condition_track(ts, xy, yaw, vel_in, np.ones(len(ts), dtype=bool),
-                                                       conditioning)
+    pos, heading, valid, report = condition_track(ts, xy, yaw, np.ones(len(ts), dtype=bool), conditioning)
     report.resampled = report.resampled or phased
     sequence_id = f"{content.dataset}-{content.name}"
     result = LogResult([], report, Counter())
@@ -481,9 +470,8 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
                 passed_frames.update(int(i) for i in picks)
             else:
                 fields["images"] = np.stack([_decoded(f, image_size) for f in frames])
-        frame = ego_frame(pos, heading, vel, valid, t0, content.lanes, path_length=LIGHT_RANGE_M + 20.0)
-        observations = _observations(content, frame, time_us, result)
-        lines = _lines(content, frame)
+        frame = ego_frame(pos, heading, valid, t0, content.lanes, path_length=WINDOW.light_ahead_m + 20.0)
+        observations, lines = perceive(frame, _detections(content, time_us, result), content.stop_lines, WINDOW)
         if content.unknown_rules is not None:
             fields["rules_known"] = False
             result.rules_unknown += 1
@@ -565,7 +553,7 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
     if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
         raise ConfigError(f"--image-size {image_size}: expected two positive integers H W")
     logs, maps_root = find_logs(src, None if maps is None else Path(maps))
-    reports, unknown, cameras, counts, kept = [], Counter(), {}, Counter(), []
+    reports, unknown, cameras, counts, kept, offsets = [], Counter(), {}, Counter(), [], {}
     rules_unknown: dict[str, list[str]] = {}
 
     def convert(log_dir: Path) -> list[dict]:
@@ -578,6 +566,7 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
             raise Log123dError(f"{log_dir}: {type(err).__name__}: {err}") from err
         if content.camera:
             cameras[content.name] = content.camera
+        offsets.setdefault(content.dataset, content.rear_axle_behind_centre_m)
         if content.unknown_rules is not None:
             rules_unknown.setdefault(content.unknown_rules, []).append(content.name)
         unknown.update(result.unknown_statuses)
@@ -617,6 +606,8 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
                 "camera_frames_passed_through": counts["passed_through"]}
     write_manifest(out, splits, {"name": "redlight.py123d", "src": str(src), "frame_stride": frame_stride,
                                  "logs": kept, "seed": seed, "targets": asdict(targets),
+                                 "perception_window": asdict(WINDOW),
+                                 "ego_reference": ego_reference.record("rear_axle", offsets),
                                  "conditioning": asdict(conditioning), "camera_coverage": coverage,
                                  "cameras": cameras, "image_size": coverage["image_size"]}, codec)
     rates = trigger_rates(as_tensors(light))

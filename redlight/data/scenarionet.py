@@ -7,29 +7,25 @@ velocity, valid), ``dynamic_map_states[id]`` (per-step ``object_state``, a ``sto
 ``map_features`` (lanes with ``polyline`` and ``exit_lanes``, road lines by type, ...) and ``metadata``
 (``sdc_id``, ``ts``, ``dataset``).
 
-Per ego frame (t0 every ``frame_stride`` steps with a full 1.6 s history):
+Per ego frame (t0 every ``frame_stride`` steps from 17, with the positions its history is measured from):
 
-- The ego track is first conditioned (``redlight.data.ego_track``): timestamps to an exact 0.1 s grid (a
-  step stamped at or before its predecessor is dropped and counted), and under ``--smooth auto`` an RTS
-  smoother for a track that fails the plausibility rule. Clean tracks pass through untouched.
-- ``ego_history``: ``redlight.data.history.measured_history`` of the logged velocity (the smoother's for a
-  smoothed track) and heading: velocity in the t0 ego frame, acceleration by backward differences of speed
-  and heading (the definition the world and the closed loop share).
-- ``future_delta``/``future_mask``: from logged positions and valid flags (a valid prefix).
-- ``route``: the lane-graph path from the ego's lane at t0, 20 points 5 m apart. At a fork it takes the exit
-  lane the logged trajectory enters (what a navigation route knows), and it always runs the full 95 m,
-  continuing straight past the map's end, so it says where the road goes but nothing about how fast or how
-  far the ego drives (no speed leak). With no usable lane, the proxy is the ego's logged path over the whole
-  scenario, extended straight along its last heading to 95 m; it is coarse (5 m) and length-normalised for
-  the same reason. ``goal`` is the route point 100 m ahead.
-- ``tl_state``: the light controlling the ego's lane or the next lanes of its route, by ``TL_STATE_TABLE``.
-- stop-line fields: a line through each light's ``stop_point``, transverse to its lane, put through the same
-  target builder as the synthetic world (corridor 6 m, 30 deg, capped at 40 m).
+- The ego's box centre is moved to the contract's point, the rear axle (``redlight.data.ego_reference``:
+  py123d's vehicle parameter for ``metadata.dataset``, or ``rear_axle_offset``), before anything is measured.
+- The ego track is then conditioned (``redlight.data.ego_track``): timestamps to an exact 0.1 s grid (a step
+  stamped at or before its predecessor is dropped and counted), and under ``--smooth auto`` an RTS smoother
+  for a track that fails the plausibility rule. Clean tracks pass through untouched.
+- ``ego_history``, ``future_delta``/``future_mask``, ``route`` and ``goal``: ``log_frames.ego_frame``, shared
+  with the py123d adapter (velocities from the positions, the logged future, the lane-graph route from the
+  lane the log drives, taking at a fork the exit it enters, always the full 95 m).
+- ``tl_state`` and the stop-line fields: ``log_frames.perceive`` through the contract's perception window
+  (``targets.PerceptionWindow``), as the py123d adapter and the world see: a light on a lane of the route,
+  from 3 m behind its stop point to 110 m before it along the route, by ``TL_STATE_TABLE``; stop lines across
+  the lane at each light's ``stop_point`` and at each stop sign's lanes, put through the world's target
+  builder (corridor 6 m, 30 deg, capped at 40 m).
 """
 
 from __future__ import annotations
 
-import math
 import pickle
 from collections import Counter
 from dataclasses import asdict, dataclass, replace
@@ -37,9 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+from redlight.data import ego_reference
 from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track
-from redlight.data.lane_graph import Lanes, to_ego_frame
-from redlight.data.log_frames import ego_frame, frame_steps, split_logs
+from redlight.data.lane_graph import Lanes, stop_line_at
+from redlight.data.log_frames import LightDetection, ego_frame, frame_steps, perceive, split_logs
 from redlight.data.schema import (
     TL_GREEN,
     TL_NONE,
@@ -48,11 +45,12 @@ from redlight.data.schema import (
 )
 from redlight.data.shards import clear_incomplete, write_manifest, write_split
 from redlight.data.storage import Location
-from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
+from redlight.data.targets import PerceptionWindow, TargetConfig, perception_targets
 from redlight.errors import InputNotFoundError, RedlightError
 from redlight.kinematics import DT
 
-# Dataset light states -> (contract state, is an arrow). Arrows apply only when the ego turns (see below).
+# Dataset light states -> (contract state, is an arrow). An arrow governs the lane it is on, as a plain light does:
+# the route says whether the ego takes that lane (py123d reads WOMD's arrows the same way).
 # Three encodings occur: WOMD's integer codes, its LANE_STATE_* names, and MetaDrive's TRAFFIC_LIGHT_* type
 # names (ScenarioNet's nuPlan converter, among others). Yellow is amber: red, like CAUTION.
 TL_STATE_TABLE: dict[str, tuple[int, bool]] = {
@@ -79,12 +77,10 @@ WOMD_INT_CODES = ["LANE_STATE_UNKNOWN", "LANE_STATE_ARROW_STOP", "LANE_STATE_ARR
                   "LANE_STATE_STOP", "LANE_STATE_CAUTION", "LANE_STATE_GO", "LANE_STATE_FLASHING_STOP",
                   "LANE_STATE_FLASHING_CAUTION"]
 """WOMD's TrafficSignalLaneState enum: integer code i means WOMD_INT_CODES[i]."""
-TURN_THRESHOLD_DEG = 30.0
-"""The route turns (so arrow states apply) if its heading changes by more than this within 40 m."""
-LIGHT_RANGE_M = 80.0
 DATABASE_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
 """A ScenarioNet database's index files (not scenarios); skipped when walking ``--src``."""
-STOP_LINE_HALF_M = 2.0
+WINDOW = PerceptionWindow()
+"""What perception sees: the world's and the py123d adapter's window (``targets.PerceptionWindow``)."""
 
 
 class ScenarioError(RedlightError, ValueError):
@@ -133,9 +129,9 @@ AMBER_STATES = frozenset({"TRAFFIC_LIGHT_YELLOW", "TRAFFIC_LIGHT_ARROW_YELLOW", 
 """The states that map to red because they are amber (``tl_amber``); flashing amber maps to no light."""
 
 
-def map_light_state(value, ego_turns: bool) -> int:
-    state, arrow = TL_STATE_TABLE.get(decode_state(value), (TL_NONE, False))
-    return TL_NONE if arrow and not ego_turns else state
+def map_light_state(value) -> int:
+    """The contract state of a light state in any encoding (TL_NONE for one in no table)."""
+    return TL_STATE_TABLE.get(decode_state(value), (TL_NONE, False))[0]
 
 
 def _light_entries(scenario: dict):
@@ -169,27 +165,72 @@ class ScenarioResult:
     track: TrackReport
     unknown_states: Counter
     skipped: str | None = None  # "no valid steps" or "too short"
+    offset: float = 0.0  # metres from the rear axle forward to the box centre, as used
 
 
 def convert_scenario(scenario: dict, source: str, frame_stride: int = 10, targets: TargetConfig = TargetConfig(),
-                     conditioning: TrackConditioning = TrackConditioning()) -> list[dict]:
+                     conditioning: TrackConditioning = TrackConditioning(),
+                     rear_axle_offset: float | None = None) -> list[dict]:
     """Contract samples (camera-less) of one scenario; [] if it is too short for one frame."""
-    return convert_scenario_with_report(scenario, source, frame_stride, targets, conditioning).samples
+    return convert_scenario_with_report(scenario, source, frame_stride, targets, conditioning,
+                                        rear_axle_offset).samples
+
+
+def stop_sign_lines(scenario: dict, lanes: Lanes) -> list[np.ndarray]:
+    """A stop line at the entry of each lane a ``STOP_SIGN`` map feature controls (``lane_graph.stop_line_at``):
+    where py123d's WOMD parser draws the sign's stop zone. World (2, 2) m each."""
+    out = []
+    for feature in scenario["map_features"].values():
+        if str(feature.get("type", "")) != "STOP_SIGN":
+            continue
+        for lane in feature.get("lane", []):
+            lane_id = str(int(lane)) if not isinstance(lane, str) else lane
+            if lane_id in lanes.polylines:
+                entry = lanes.polylines[lane_id][0]
+                out.append(stop_line_at(entry, lanes.heading_at(lane_id, entry)))
+    return out
+
+
+def _detections(lights: list, t0: int, unknown: Counter) -> tuple[list[LightDetection], list[tuple[str, np.ndarray]]]:
+    """The lights of step ``t0`` as detections at their stop points, and (lane id, stop point) of each light with
+    a stop point; unknown states are counted by name in ``unknown``."""
+    detections, points = [], []
+    for lane, states, stop in lights:
+        stop_xy = None if stop is None else np.asarray(_at(stop, t0), dtype=np.float64)[:2]
+        if stop_xy is None or not np.isfinite(stop_xy).all() or lane is None:
+            continue
+        lane_id = str(int(_at(lane, t0))) if not isinstance(lane, str) else lane
+        name = decode_state(states[min(t0, len(states) - 1)])
+        if not is_known_state(name):
+            unknown[name] += 1
+        points.append((lane_id, stop_xy))
+        detections.append(LightDetection(lane_id, stop_xy, map_light_state(name), amber=name in AMBER_STATES,
+                                         resolved=name not in UNKNOWN_STATES))
+    return detections, points
 
 
 def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int = 10,
                                  targets: TargetConfig = TargetConfig(),
-                                 conditioning: TrackConditioning = TrackConditioning()) -> ScenarioResult:
-    """``convert_scenario`` plus the track-conditioning report and the unknown light states it met."""
+                                 conditioning: TrackConditioning = TrackConditioning(),
+                                 rear_axle_offset: float | None = None) -> ScenarioResult:
+    """``convert_scenario`` plus the track-conditioning report and the unknown light states it met.
+
+    The ego's box centre moves to its rear axle (``ego_reference``: ``rear_axle_offset`` metres back along the
+    heading, py123d's vehicle parameter for the dataset's ego vehicle when None) before anything is measured.
+
+    Raises:
+        EgoReferenceError: a dataset whose ego vehicle is unknown, without ``rear_axle_offset``.
+    """
     meta = scenario["metadata"]
     track = scenario["tracks"][meta["sdc_id"]]["state"]
-    pos = np.asarray(track["position"], dtype=np.float64)[:, :2]
     heading = np.asarray(track["heading"], dtype=np.float64).reshape(-1)
-    vel = np.asarray(track["velocity"], dtype=np.float64)[:, :2]
+    dataset = str(meta.get("dataset", "scenarionet"))
+    offset = ego_reference.rear_axle_offset(dataset, rear_axle_offset, source)
+    pos = ego_reference.centre_to_rear_axle(np.asarray(track["position"], dtype=np.float64)[:, :2], heading, offset)
     valid = np.asarray(track["valid"], dtype=bool).reshape(-1)
     unknown: Counter = Counter()
     if not valid.any():
-        return ScenarioResult([], TrackReport(steps=len(valid)), unknown, skipped="no valid steps")
+        return ScenarioResult([], TrackReport(steps=len(valid)), unknown, skipped="no valid steps", offset=offset)
     ts = meta.get("ts")
     ts = None if ts is None else np.asarray(ts, dtype=np.float64).reshape(-1)
     if ts is not None and len(ts) > 1:
@@ -198,51 +239,32 @@ def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int 
         if abs(median - DT) > 0.01:
             raise ScenarioError(f"{source}: steps of {median:.3f} s; redlight needs {DT} s (resample with "
                                 "ScenarioNet first)")
-    pos, heading, vel, valid, report = condition_track(ts, pos, heading, vel, valid, conditioning)
+    pos, heading, valid, report = condition_track(ts, pos, heading, valid, conditioning)
     lanes = Lanes.from_scenarionet(scenario["map_features"])
     lights = list(_light_entries(scenario))
+    signs = stop_sign_lines(scenario, lanes)
     scenario_id = str(scenario.get("id", meta.get("scenario_id", Path(source).stem)))
-    dataset = str(meta.get("dataset", "scenarionet"))
     sequence_id = f"{dataset}-{scenario_id}"
     samples = []
     for t0 in frame_steps(valid, frame_stride):
-        frame = ego_frame(pos, heading, vel, valid, t0, lanes)
-        origin, h0, route_lanes = frame.origin, frame.heading, frame.route_lanes
-        ego_turns = abs(frame.turn_deg) > TURN_THRESHOLD_DEG
-        observations, lines = [], []
-        controlled = set(route_lanes[:3])
-        for lane, states, stop in lights:
-            stop_xy = None if stop is None else np.asarray(_at(stop, t0))[:2]
-            if stop_xy is None or not np.isfinite(stop_xy).all():
-                continue
-            stop_ego = to_ego_frame(stop_xy, origin, h0)
-            distance = float(np.hypot(*stop_ego))
-            state_value = states[min(t0, len(states) - 1)]
-            if not is_known_state(decode_state(state_value)):
-                unknown[decode_state(state_value)] += 1
-            lane_id = None if lane is None else str(int(_at(lane, t0)) if not isinstance(lane, str) else lane)
-            relevant = lane_id in controlled
-            if distance <= LIGHT_RANGE_M and (decode_state(state_value) not in UNKNOWN_STATES or relevant):
-                observations.append(LightObservation(map_light_state(state_value, ego_turns), relevant,
-                                                     distance=float(stop_ego[0]),
-                                                     amber=decode_state(state_value) in AMBER_STATES))
-            if lane_id in lanes.polylines:
-                lane_heading = lanes.heading_at(lane_id, stop_xy) - h0
-                along = np.array([-math.sin(lane_heading), math.cos(lane_heading)])
-                seg = np.stack([stop_ego - along * STOP_LINE_HALF_M, stop_ego + along * STOP_LINE_HALF_M])
-                lines.append(RoadLine(seg, "solid"))
-        visible = [o for o in observations if not o.ego_relevant or o.distance >= -2.0]
+        frame = ego_frame(pos, heading, valid, t0, lanes, path_length=WINDOW.light_ahead_m + 20.0)
+        detections, points = _detections(lights, t0, unknown)
+        # A light's stop line runs across its lane at its stop point (WOMD's stop point is the lane's entry).
+        lines = signs + [stop_line_at(xy, lanes.heading_at(lane_id, xy)) for lane_id, xy in points
+                         if lane_id in lanes.polylines]
+        observations, seen = perceive(frame, detections, np.asarray(lines).reshape(-1, 2, 2), WINDOW)
         samples.append(make_sample(
             f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=frame.ego_history,
             future_delta=frame.future_delta, future_mask=frame.future_mask, route=frame.route, goal=frame.goal,
-            **perception_targets(visible, lines, targets),
+            **perception_targets(observations, seen, targets),
         ))
-    return ScenarioResult(samples, report, unknown, skipped=None if samples else "too short")
+    return ScenarioResult(samples, report, unknown, skipped=None if samples else "too short", offset=offset)
 
 
 def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.2, test_fraction: float = 0.2,
                       seed: int = 0, frame_stride: int = 10, targets: TargetConfig = TargetConfig(),
-                      conditioning: TrackConditioning = TrackConditioning()) -> dict:
+                      conditioning: TrackConditioning = TrackConditioning(),
+                      rear_axle_offset: float | None = None) -> dict:
     """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out``; returns a summary: counts,
     skipped files by reason, timestamp repairs, unknown light states by name, the per-source data quality
     (with the glitches repaired), the trigger rates after conditioning (over all sources, and per source as
@@ -257,9 +279,11 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
     per_file, skipped, reports, unknown, repairs = [], {"too short": [], "no valid steps": []}, [], Counter(), {}
     before: dict[str, list[dict]] = {}
     after: dict[str, list[dict]] = {}
+    offsets: dict[str, float] = {}
     for path in files:
         scenario = load_scenario(path)
-        result = convert_scenario_with_report(scenario, str(path), frame_stride, targets, conditioning)
+        result = convert_scenario_with_report(scenario, str(path), frame_stride, targets, conditioning,
+                                              rear_axle_offset)
         unknown.update(result.unknown_states)
         if result.track.repaired_timestamps:
             repairs[path.name] = result.track.repaired_timestamps
@@ -267,13 +291,14 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
             skipped[result.skipped].append(path.name)
             continue
         source = str(scenario["metadata"].get("dataset", "scenarionet"))
+        offsets.setdefault(source, result.offset)
         reports.append((source, result.track))
         per_file.append((path, result.samples))
         track = result.track
         after.setdefault(source, []).extend(result.samples)
         if track.smoothed or track.trailing_dropped:  # what the samples were before conditioning, for the report
             raw = convert_scenario_with_report(scenario, str(path), frame_stride, targets,
-                                               replace(conditioning, smooth="none"))
+                                               replace(conditioning, smooth="none"), rear_axle_offset)
             before.setdefault(source, []).extend(raw.samples)
         else:
             before.setdefault(source, []).extend(result.samples)
@@ -290,6 +315,8 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
         splits[split] = write_split(out, split, (s for i in indices for s in per_file[i][1]))
     write_manifest(out, splits, {"name": "redlight.scenarionet", "src": str(src), "frame_stride": frame_stride,
                                  "files": [p.name for p, _ in per_file], "seed": seed, "targets": asdict(targets),
+                                 "perception_window": asdict(WINDOW),
+                                 "ego_reference": ego_reference.record("box_centre", offsets),
                                  "conditioning": asdict(conditioning)})
     from redlight.data.quality import as_tensors, noisy_trigger_warnings, track_quality, trigger_rates
 

@@ -41,6 +41,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from redlight.data.codecs import FrameCodec
+from redlight.data.ego_reference import check_ego_reference
 from redlight.data.schema import FIELDS, IMAGE_FRAMES, SCHEMA_VERSION, validate_sample
 from redlight.data.storage import Location
 from redlight.errors import RedlightError
@@ -356,6 +357,7 @@ def read_manifest(root: str | Path | Location) -> dict:
                "two definitions must not be mixed." if isinstance(version, int) and version < 2 else "")
         raise DatasetError(f"{path}: {made_by}; this redlight reads schema version {SCHEMA_VERSION}.{why} "
                            "Regenerate (synthetic) or convert (real logs) the dataset")
+    check_ego_reference(manifest, str(path))
     return manifest
 
 

@@ -35,6 +35,46 @@ class TargetConfig:
 
 
 @dataclass(frozen=True)
+class PerceptionWindow:
+    """What perception sees of the lights and stop lines around the ego: one window for the synthetic world and
+    both real-log adapters, so the same scene gives the same targets from any source.
+
+    Distances are along the ego's route (the world's road; a log's lane-graph route), positive ahead, from the
+    contract's ego reference point (the rear axle, ``redlight.data.ego_reference``).
+
+    Attributes:
+        light_behind_m, light_ahead_m: a light is perceived while its stop point lies between this far behind
+            and this far ahead (m): a light just passed still governs the junction, and 110 m is where a
+            480x960 front camera still resolves a lamp.
+        light_lateral_m: a light on a lane off the route counts as seen (``tl_any_raw``) only if its stop point
+            lies within this of the route (m).
+        line_behind_m, line_ahead_m: a stop line is perceived from this far behind to this far ahead (m; for a
+            log, the line centre's distance ahead in the ego frame). Lines are painted on the road, so they are
+            seen nearer than lamps.
+    """
+
+    light_behind_m: float = 3.0
+    light_ahead_m: float = 110.0
+    light_lateral_m: float = 40.0
+    line_behind_m: float = 10.0
+    line_ahead_m: float = 60.0
+
+    def sees_light(self, ahead_m: float) -> bool:
+        """A light whose stop point is ``ahead_m`` along the route (m; negative: passed) is in the window."""
+        return -self.light_behind_m <= ahead_m <= self.light_ahead_m
+
+    def sees_line(self, ahead_m) -> bool | np.ndarray:
+        """A stop line ``ahead_m`` ahead (m; a float or an array) is in the window."""
+        return (ahead_m >= -self.line_behind_m) & (ahead_m <= self.line_ahead_m)
+
+
+def recorded_window(manifest: dict) -> PerceptionWindow | None:
+    """The perception window a dataset was made with (``generator.perception_window``); None before the record."""
+    record = (manifest.get("generator") or {}).get("perception_window")
+    return None if record is None else PerceptionWindow(**record)
+
+
+@dataclass(frozen=True)
 class LightObservation:
     """One perceived traffic light. ``state`` is TL_NONE when perception could not resolve its colour;
     ``amber``: a light whose red ``state`` is amber (YELLOW, CAUTION), which the contract's ``tl_state`` folds

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from redlight.data import ego_reference
 from redlight.data.codecs import RENDERED
 from redlight.data.schema import IMAGE_FRAMES, SCHEMA_VERSION, TL_NONE
 from redlight.data.shards import SPLITS, clear_incomplete, write_manifest, write_split
@@ -191,6 +192,8 @@ def generate_dataset(
         "val_fraction": val_fraction,
         "test_fraction": test_fraction,
         "config": asdict(config),
+        "perception_window": asdict(config.window()),
+        "ego_reference": ego_reference.record("rear_axle"),  # the world simulates the rear axle
         # Frames with a resolved ego-relevant light within 60 m, and those whose signal head is in view.
         "lamp_visibility": visibility,
     }

@@ -32,7 +32,7 @@ from redlight.data.schema import (
     TL_RED,
     make_sample,
 )
-from redlight.data.targets import LightObservation, RoadLine, TargetConfig, perception_targets
+from redlight.data.targets import LightObservation, PerceptionWindow, RoadLine, TargetConfig, perception_targets
 from redlight.kinematics import DT
 
 IMAGE_STRIDE = 4
@@ -184,6 +184,11 @@ class WorldConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def window(self) -> PerceptionWindow:
+        """The perception window this world sees through: ``targets.PerceptionWindow``, with its reaches ahead
+        from ``light_range_m`` and ``line_range_m`` (whose defaults are the window's)."""
+        return PerceptionWindow(light_ahead_m=self.light_range_m, line_ahead_m=self.line_range_m)
 
 
 @dataclass
@@ -600,9 +605,10 @@ def perceive_at(seq: Sequence, s_ego: float, origin: np.ndarray, heading: float,
     """
     lights: list[LightObservation] = []
     lines: list[RoadLine] = []
+    window = config.window()
     for inter in seq.intersections:
         to_line = inter.s_line - s_ego
-        if -3.0 <= to_line <= config.light_range_m:
+        if window.sees_light(to_line):
             state = inter.state(time_s)
             if state != TL_NONE and rng is not None and rng.random() < config.color_flip_prob:
                 state = TL_RED if state == TL_GREEN else TL_GREEN
@@ -611,7 +617,7 @@ def perceive_at(seq: Sequence, s_ego: float, origin: np.ndarray, heading: float,
             lights.append(LightObservation(state=state, ego_relevant=True, distance=to_line, amber=amber))
             if inter.cross_light:
                 lights.append(LightObservation(state=inter.cross_state(time_s), ego_relevant=False, distance=to_line))
-        if -10.0 <= to_line <= config.line_range_m:
+        if window.sees_line(to_line):
             for line in stop_line_segments(seq, inter, rng, config):
                 lines.append(RoadLine(_to_ego(line.points, origin, heading), line.kind))
     return lights, lines
@@ -650,10 +656,11 @@ def ego_light_index(seq: Sequence, t: int, config: WorldConfig) -> int | None:
     """Index of the intersection whose light is the ego-relevant one perception reports at step t (the
     nearest non-dark light with its stop line between 3 m behind and ``light_range_m`` ahead), or None."""
     s_ego = seq.ego_s[t]
+    window = config.window()
     best, best_d = None, math.inf
     for i, inter in enumerate(seq.intersections):
         to_line = inter.s_line - s_ego
-        if not inter.dark and -3.0 <= to_line <= config.light_range_m and to_line < best_d:
+        if not inter.dark and window.sees_light(to_line) and to_line < best_d:
             best, best_d = i, to_line
     return best
 
