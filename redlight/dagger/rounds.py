@@ -185,7 +185,8 @@ def collect(module, dataset: Path, cfg: DaggerConfig, round_index: int, policy: 
     write_manifest(out, {"train": entry}, {
         "name": "redlight.dagger", "policy": str(policy), "round": round_index, "source_dataset": str(dataset),
         "world_version": source.get("world_version"), "lateral": cfg.lateral, "replan_s": cfg.replan_s,
-        "rest_at_red": cfg.rest_at_red,
+        "rest_at_red": cfg.rest_at_red, "ego_reference": source.get("ego_reference"),
+        "perception_window": source.get("perception_window"),
         "scenarios": [sc.scenario_id for sc in scenarios]}, RENDERED)
     drove = {k: result.summary[k]["value"] for k in ("driving_score", "failure_rate", "red_violation_rate",
                                                      "collision_rate")}

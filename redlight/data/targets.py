@@ -68,12 +68,6 @@ class PerceptionWindow:
         return (ahead_m >= -self.line_behind_m) & (ahead_m <= self.line_ahead_m)
 
 
-def recorded_window(manifest: dict) -> PerceptionWindow | None:
-    """The perception window a dataset was made with (``generator.perception_window``); None before the record."""
-    record = (manifest.get("generator") or {}).get("perception_window")
-    return None if record is None else PerceptionWindow(**record)
-
-
 @dataclass(frozen=True)
 class LightObservation:
     """One perceived traffic light. ``state`` is TL_NONE when perception could not resolve its colour;
