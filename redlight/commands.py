@@ -45,6 +45,7 @@ def _data_parser(sub) -> None:
     conv.add_argument("--smooth", choices=("auto", "none", "rts"), default="auto",
                       help="ego-track smoothing: auto = only tracks that fail the plausibility rule (more than 2%% of "
                            "steps with |a| > 8 m/s² or |jerk| > 50 m/s³); none; rts = always (RTS smoother)")
+    _engine_arguments(conv)
     conv.add_argument("--rear-axle-offset", type=float, default=None, metavar="METRES",
                       help="metres from the ego's rear axle forward to its box centre (default: py123d's vehicle "
                            "parameter for the scenario's metadata.dataset; needed for a dataset without one)")
@@ -66,6 +67,7 @@ def _data_parser(sub) -> None:
     c123.add_argument("--seed", type=int, default=0)
     c123.add_argument("--smooth", choices=("auto", "none", "rts"), default="auto",
                       help="ego-track smoothing, as for convert-scenarionet")
+    _engine_arguments(c123)
     e123 = dsub.add_parser("export-123d", help="write synthetic-world sequences as 123D logs (py123d's writers), "
                                              "e.g. to view them in py123d's viewer")
     e123.add_argument("--out", required=True, help="123D data root to write (logs/ inside)")
@@ -74,6 +76,15 @@ def _data_parser(sub) -> None:
     e123.add_argument("--split", default="redlight_test", help="py123d split name of the logs")
     e123.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
                       help="rendered frame size (default 64 128)")
+
+
+def _engine_arguments(parser) -> None:
+    parser.add_argument("--workers", type=int, default=1, metavar="N",
+                        help="convert logs in N local processes (default 1: this process); with --ray, the CPUs of "
+                             "the local Ray it starts")
+    parser.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                        help="convert logs as Ray tasks, one a log: on a local Ray (no ADDRESS) or the cluster at "
+                             "ADDRESS (e.g. ray://head:10001 or auto); the tasks write the output")
 
 
 def _codec_arguments(parser, default: str) -> None:
@@ -98,6 +109,11 @@ def _print_conversion(summary: dict, smooth: str) -> int:
 
     print(json.dumps(summary, indent=2))
     print("\n".join(format_quality(summary["quality"], f"\nEgo-track quality per source (--smooth {smooth})")))
+    timings = summary.get("timings")
+    if timings:
+        shares = ", ".join(f"{stage} {100 * share:.0f}%" for stage, share in timings["stage_share"].items())
+        slowest = ", ".join(f"{t['log']} ({t['seconds']:.1f} s)" for t in timings["slowest_logs"][:3])
+        print(f"\nTime per stage ({timings['log_seconds']:.1f} s over the logs): {shares}\nSlowest logs: {slowest}")
     for warning in summary["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)
     return 0
@@ -144,7 +160,7 @@ def _run_data(args) -> int:
         summary = convert_directory(args.src, args.out, val_fraction=args.val_fraction,
                                     test_fraction=args.test_fraction, seed=args.seed,
                                     frame_stride=args.frame_stride, conditioning=TrackConditioning(smooth=args.smooth),
-                                    rear_axle_offset=args.rear_axle_offset)
+                                    rear_axle_offset=args.rear_axle_offset, workers=args.workers, ray=args.ray)
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "convert-123d":
         from redlight.data.ego_track import TrackConditioning
@@ -154,7 +170,7 @@ def _run_data(args) -> int:
                                image_size=tuple(args.image_size), frame_stride=args.frame_stride,
                                val_fraction=args.val_fraction, test_fraction=args.test_fraction, seed=args.seed,
                                conditioning=TrackConditioning(smooth=args.smooth), maps=args.maps,
-                               codec=_codec(args))
+                               codec=_codec(args), workers=args.workers, ray=args.ray)
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "export-123d":
         from redlight.data.synthetic.export_123d import export_world

@@ -130,7 +130,8 @@ def test_real_logs_are_refused_there_is_no_expert_to_ask(tmp_path):
     data = tmp_path / "real"
     data.mkdir()
     (data / "manifest.json").write_text(json.dumps({"schema_version": SCHEMA_VERSION, "splits": {},
-                                                    "generator": {"name": "redlight.scenarionet"}}))
+                                                    "generator": {"name": "redlight.scenarionet",
+                                                                  "ego_reference": {"point": "rear_axle"}}}))
     ckpt = write_checkpoint(tmp_path / "model.ckpt")
     config = write_config(tmp_path / "config.yaml", data, wandb=False)
     with pytest.raises(ConfigError, match="real logs have no expert to ask"):

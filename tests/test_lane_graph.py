@@ -92,3 +92,32 @@ def test_the_frames_route_follows_the_driven_branch():
     pos = np.stack([44.5 + np.arange(steps) * 0.5, np.full(steps, -0.6)], 1)  # 5 m/s straight on
     frame = ego_frame(pos, np.zeros(steps), np.ones(steps, bool), 17, _fork())  # at x = 53: c 0.15 m away, b 0.6 m
     assert frame.route_lanes[0] == "b" and np.abs(frame.route[:, 1] - 0.6).max() < 1e-9
+
+
+def test_stop_lines_read_around_the_ego_give_the_scans_targets():
+    """A city's 5,000 stop lines behind a grid: at 300 random poses the stop-line targets equal those of the
+    scan over every line (the window and the corridor are applied after either)."""
+    from redlight.data.lane_graph import StopLines, to_ego_frame
+    from redlight.data.targets import PerceptionWindow, RoadLine, stop_line_fields
+
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(0.0, 3000.0, (5000, 2))
+    angle = rng.uniform(0.0, np.pi, 5000)
+    half = rng.uniform(1.0, 12.0, 5000)[:, None]
+    along = np.stack([np.cos(angle), np.sin(angle)], 1)
+    lines = np.stack([centres - half * along, centres + half * along], 1)
+    index, window = StopLines(lines), PerceptionWindow()
+    reach = math.hypot(window.line_ahead_m, 6.0) + 1.0
+    hits = 0
+    for _ in range(300):
+        xy, heading = rng.uniform(0.0, 3000.0, 2), float(rng.uniform(-np.pi, np.pi))
+
+        def fields(candidates):
+            edges = to_ego_frame(candidates, xy, heading)
+            seen = edges[window.sees_line(edges[:, :, 0].mean(axis=1))]
+            return stop_line_fields([RoadLine(e, "solid") for e in seen])
+
+        scan, grid = fields(lines), fields(index.around(xy, reach))
+        assert scan[0] == grid[0] and scan[1] == grid[1] and np.array_equal(scan[2], grid[2])
+        hits += int(scan[0])
+    assert hits > 20  # the poses do meet lines

@@ -13,6 +13,7 @@ import pytest
 from redlight.data.ego_reference import centre_to_rear_axle
 from redlight.data.ego_track import TrackConditioning, condition_track
 from redlight.data.scenarionet import ScenarioError, convert_directory, convert_scenario, load_scenario
+from redlight.data.log_frames import split_logs
 from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED, validate_sample
 from redlight.data.split import SplitData
 
@@ -110,7 +111,10 @@ def test_bad_files_are_named_and_short_scenarios_are_counted(tmp_path):
     (src / "dataset_summary.pkl").write_bytes(pickle.dumps({"index": "of a ScenarioNet database"}))
     summary = convert_directory(src, tmp_path / "out")
     assert summary["skipped_too_short"] == 1 and summary["skipped_files"] == ["short.pkl"]
-    assert set(summary["frames"]) == {"train", "val", "test"}
+    # Splits are decided from the sorted files before any converts (ok0 ok1 ok2 short: val is short.pkl), so
+    # the short scenario's split is left empty.
+    assert split_logs(4, 0, 0.2, 0.2) == {"val": [3], "test": [1], "train": [0, 2]}
+    assert set(summary["frames"]) == {"train", "test"}
     assert not SplitData(tmp_path / "out", "train").has_images
 
 

@@ -57,6 +57,49 @@ def stop_line_at(point: np.ndarray, heading: float, half_m: float = STOP_LINE_HA
     return np.stack([point - across * half_m, point + across * half_m])
 
 
+class StopLines:
+    """A map's stop lines, (L, 2, 2) world m, with a grid over their centres so that a frame reads the lines
+    around the ego, not a city's every line.
+
+    ``around`` keeps every line that could reach within ``reach`` of a point (its centre within ``reach`` plus
+    the longest line's half-length), in map order: a superset of what a window and a corridor of that size
+    accept, so the targets equal those of a scan over all lines (tested). Small sets skip the grid.
+    """
+
+    CELL_M = 50.0
+    GRID_FROM = 64
+
+    def __init__(self, lines):
+        self.lines = np.asarray(lines, dtype=np.float64).reshape(-1, 2, 2)
+        self.centres = self.lines.mean(axis=1)
+        self.half = float((np.linalg.norm(self.lines[:, 1] - self.lines[:, 0], axis=1) / 2).max(initial=0.0))
+        self._cells: dict[tuple[int, int], np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+    def around(self, xy: np.ndarray, reach: float) -> np.ndarray:
+        """The lines (K, 2, 2) whose centre lies within ``reach`` + the longest half-length of ``xy`` (2,) m."""
+        radius = reach + self.half
+        if len(self.lines) < self.GRID_FROM:
+            keep = np.linalg.norm(self.centres - np.asarray(xy)[:2], axis=1) <= radius
+            return self.lines[keep]
+        if self._cells is None:
+            keys = np.floor(self.centres / self.CELL_M).astype(np.int64)
+            cells: dict[tuple[int, int], list[int]] = {}
+            for i, key in enumerate(map(tuple, keys.tolist())):
+                cells.setdefault(key, []).append(i)
+            self._cells = {k: np.asarray(v) for k, v in cells.items()}
+        cx, cy = (int(v) for v in np.floor(np.asarray(xy[:2], dtype=np.float64) / self.CELL_M))
+        span = int(math.ceil(radius / self.CELL_M))
+        found = [self._cells[(cx + dx, cy + dy)] for dx in range(-span, span + 1) for dy in range(-span, span + 1)
+                 if (cx + dx, cy + dy) in self._cells]
+        if not found:
+            return self.lines[:0]
+        index = np.sort(np.concatenate(found))
+        return self.lines[index[np.linalg.norm(self.centres[index] - np.asarray(xy)[:2], axis=1) <= radius]]
+
+
 def to_ego_frame(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
     c, s = math.cos(heading), math.sin(heading)
     d = np.asarray(points, dtype=np.float64)[..., :2] - origin[:2]

@@ -6,13 +6,14 @@ simulation, by the same definitions: ``redlight.data.history`` and the contract)
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from redlight.data.history import STATES_NEEDED, measured_history, velocity_from_positions
-from redlight.data.lane_graph import Lanes, arc_position, resample_polyline, route_turn_deg, to_ego_frame
+from redlight.data.lane_graph import Lanes, StopLines, arc_position, resample_polyline, route_turn_deg, to_ego_frame
 from redlight.data.schema import FUTURE_STEPS, ROUTE_POINTS, ROUTE_SPACING_M
 from redlight.data.synthetic.generate import split_assignment
 from redlight.data.targets import LightObservation, PerceptionWindow, RoadLine
@@ -102,15 +103,16 @@ class LightDetection:
     resolved: bool = True
 
 
-def perceive(frame: EgoFrame, detections: list[LightDetection], stop_lines: np.ndarray,
-             window: PerceptionWindow) -> tuple[list[LightObservation], list[RoadLine]]:
+def perceive(frame: EgoFrame, detections: list[LightDetection], stop_lines: StopLines,
+             window: PerceptionWindow, corridor_m: float) -> tuple[list[LightObservation], list[RoadLine]]:
     """What perception reports at a frame of a log, by the one window of the world and every adapter.
 
     A light is seen while its stop point lies in the window along the route (``window.sees_light`` of its arc
     length past the ego's, on the frame's lane path). It is ego-relevant on a lane of the route (the lane the
     ego drives and those it will enter); off the route it counts only as a light seen, within
-    ``window.light_lateral_m`` of the route and only with a resolved colour. A stop line (``stop_lines``: (L, 2,
-    2) world m) is seen while its centre's ego-frame x lies in the line window.
+    ``window.light_lateral_m`` of the route and only with a resolved colour. A stop line (of the map's
+    ``stop_lines``, read around the ego) is seen while its centre's ego-frame x lies in the line window; the
+    lines read are every one that could also meet the target corridor (``corridor_m``, its half-width).
 
     Returns:
         (lights, lines) for ``targets.perception_targets``; lines in the ego frame.
@@ -125,7 +127,8 @@ def perceive(frame: EgoFrame, detections: list[LightDetection], stop_lines: np.n
                                                                       or not light.resolved)):
             continue
         lights.append(LightObservation(light.state, relevant, distance=arc - ego_arc, amber=light.amber))
-    edges = to_ego_frame(np.asarray(stop_lines, dtype=np.float64).reshape(-1, 2, 2), frame.origin, frame.heading)
+    reach = math.hypot(max(window.line_ahead_m, window.line_behind_m), corridor_m) + 1.0
+    edges = to_ego_frame(stop_lines.around(frame.origin, reach), frame.origin, frame.heading)
     lines = [RoadLine(e, "solid") for e in edges[window.sees_line(edges[:, :, 0].mean(axis=1))]]
     return lights, lines
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import io
 import math
+import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,11 +45,20 @@ import numpy as np
 
 from redlight.data import ego_reference
 from redlight.data.codecs import FrameCodec
+from redlight.data.conversion import (
+    LogJob,
+    LogOutput,
+    convert_logs,
+    json_safe,
+    part_columns,
+    remove_parts,
+    timing_summary,
+)
 from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track, repair_timestamps, resample
-from redlight.data.lane_graph import Lanes, stop_line_at
+from redlight.data.lane_graph import Lanes, StopLines, stop_line_at
 from redlight.data.log_frames import LightDetection, ego_frame, frame_steps, perceive, split_logs
 from redlight.data.schema import IMAGE_FRAMES, TL_GREEN, TL_NONE, TL_RED, make_sample
-from redlight.data.shards import clear_incomplete, write_manifest, write_split
+from redlight.data.shards import write_manifest
 from redlight.data.storage import Location
 from redlight.data.targets import PerceptionWindow, TargetConfig, perception_targets
 from redlight.errors import ConfigError, InputNotFoundError, RedlightError
@@ -164,6 +174,7 @@ class LogContent:
     camera_id: object = None
     has_lights: bool = True
     log_dir: Path | None = None
+    stages: dict = field(default_factory=dict)
 
     @property
     def unknown_rules(self) -> str | None:
@@ -251,6 +262,26 @@ def light_lines(lanes: Lanes, lit: set[str], zoned: set[str]) -> list[np.ndarray
             for lane_id in sorted(lit - zoned) if lane_id in lanes.polylines]
 
 
+MAP_CACHE_SIZE = 4
+"""Maps kept per process: a city's lanes, zones and their indexes are built once for all its logs (a worker
+converting logs of several cities keeps the last few)."""
+_MAPS: dict[tuple, tuple] = {}
+
+
+def _cached_map_content(map_api, scene, maps_root, log_dir: Path):
+    """``_map_content``, once per map and process: a per-log map is keyed by its log, a dataset's map (a city
+    that thousands of logs share) by its maps root, dataset and location."""
+    meta = scene.log_metadata.map_metadata
+    if map_api is None or meta is None or meta.map_is_per_log:
+        return _map_content(map_api, log_dir)
+    key = (str(maps_root), str(meta.dataset), str(meta.location), str(getattr(meta, "version", "")))
+    if key not in _MAPS:
+        while len(_MAPS) >= MAP_CACHE_SIZE:
+            _MAPS.pop(next(iter(_MAPS)))
+        _MAPS[key] = _map_content(map_api, log_dir)
+    return _MAPS[key]
+
+
 def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | None = DEFAULT_CAMERA) -> LogContent:
     """Read one 123D log (its ego track, map, detections and camera index). ``camera`` None: camera-less.
 
@@ -261,6 +292,7 @@ def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | No
     require_py123d()
     from py123d.api.scene.arrow.arrow_scene_api import ArrowSceneAPI
 
+    began = time.perf_counter()
     log_dir = Path(log_dir)
     check_arrow_files(log_dir)
     scene = ArrowSceneAPI(log_dir=log_dir, maps_root=Path(maps_root) if maps_root else None)
@@ -278,7 +310,10 @@ def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | No
         raise Log123dError(f"{log_dir}: the log names a map (dataset {meta.dataset!r}, location {meta.location!r}, "
                            f"per log: {meta.map_is_per_log}) that py123d finds neither in the log folder nor under "
                            f"the maps root {maps_root}; pass --maps DIR (a 123D maps/ folder)")
-    lanes, stop_lines, stop_points, zoned = _map_content(map_api, log_dir)
+    started = time.perf_counter()
+    lanes, stop_lines, stop_points, zoned = _cached_map_content(map_api, scene, maps_root, log_dir)
+    map_seconds = time.perf_counter() - started
+    stop_lines = list(stop_lines)
     detections = list(scene.get_modality_between_timestamps(stamps[0], stamps[-1], "traffic_light_detections",
                                                             inclusive="both"))
     light_ts = np.array([d.timestamp.time_us for d in detections], dtype=np.int64)
@@ -289,6 +324,7 @@ def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | No
     content = LogContent(log_dir.name, str(scene.dataset), ts_us, pose[:, :2], pose[:, 2], lanes,
                          np.asarray(stop_lines, dtype=np.float64).reshape(-1, 2, 2), stop_points, light_ts, lights,
                          rear_axle_behind_centre_m=offset, scene=scene, log_dir=log_dir,
+                         stages={"map": map_seconds, "read": time.perf_counter() - began - map_seconds},
                          has_lights="traffic_light_detections" in scene.get_all_modality_metadatas())
     if camera is not None:
         content.camera_id = _camera_id(scene, camera, log_dir)
@@ -375,6 +411,7 @@ class LogResult:
     passed_through: int = 0
     rules_unknown: int = 0
     detections_off_map: int = 0
+    stages: dict = field(default_factory=dict)
 
 
 def _detections(content: LogContent, time_us: int, result: LogResult) -> list[LightDetection]:
@@ -437,6 +474,7 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
     """Contract samples of one log, every ``frame_stride`` steps of the 0.1 s grid (``image_size`` None:
     camera-less). With ``codec`` (the dataset's), a frame the log stores in that codec at ``image_size`` is
     handed on encoded (the sample's ``images_encoded``: five bytes objects) instead of decoded."""
+    began = time.perf_counter()
     with_camera = image_size is not None and content.camera_ts_us is not None
     origin_us, ts_us, xy, yaw, phased = on_camera_phase(content, with_camera)
     ts = (ts_us - origin_us) / 1e6
@@ -444,11 +482,13 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
     report.resampled = report.resampled or phased
     sequence_id = f"{content.dataset}-{content.name}"
     result = LogResult([], report, Counter())
+    result.stages = {"track": time.perf_counter() - began, "camera": 0.0}
     images = with_camera
     cache: dict[int, np.ndarray | bytes] = {}
     native = with_camera and (content.camera.get("height"), content.camera.get("width")) == tuple(image_size)
     stored = StoredFrames(content, codec, image_size) if native and codec is not None else None
     passed_frames: set[int] = set()
+    stop_lines = StopLines(content.stop_lines)
     for t0 in frame_steps(valid, frame_stride):
         result.frames += 1
         time_us = origin_us + int(round(t0 * DT * 1e6))
@@ -461,6 +501,7 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
                 continue
             for old in [k for k in cache if k < int(picks[0])]:  # frames no later t0 needs
                 del cache[old]
+            camera_began = time.perf_counter()
             for i in picks:
                 if int(i) not in cache:
                     cache[int(i)] = _camera_frame(content, int(content.camera_ts_us[i]), image_size, stored)
@@ -470,8 +511,10 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
                 passed_frames.update(int(i) for i in picks)
             else:
                 fields["images"] = np.stack([_decoded(f, image_size) for f in frames])
+            result.stages["camera"] += time.perf_counter() - camera_began
         frame = ego_frame(pos, heading, valid, t0, content.lanes, path_length=WINDOW.light_ahead_m + 20.0)
-        observations, lines = perceive(frame, _detections(content, time_us, result), content.stop_lines, WINDOW)
+        observations, lines = perceive(frame, _detections(content, time_us, result), stop_lines, WINDOW,
+                                       targets.corridor_half_width)
         if content.unknown_rules is not None:
             fields["rules_known"] = False
             result.rules_unknown += 1
@@ -483,6 +526,7 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
             sample["images_encoded"] = passed
         result.samples.append(sample)
     result.passed_through = len(passed_frames)  # distinct camera frames, as the manifest's camera_frames
+    result.stages["frames"] = time.perf_counter() - began - sum(result.stages.values())
     return result
 
 
@@ -522,13 +566,39 @@ def find_logs(src: Path, maps: Path | None = None) -> tuple[list[Path], Path | N
     return logs, Path(maps) if maps is not None else (src / "maps" if (src / "maps").is_dir() else None)
 
 
-SHARD_SAMPLES = 2048
-"""Samples per shard. The writer streams a shard's frames to its frames file as they come, so the memory a
-shard takes is its numeric rows (about 1.3 kB a sample), whatever the image size."""
+def _report_record(report: TrackReport) -> dict:
+    """A track report as JSON holds it (a part's manifest records it)."""
+    return json_safe(asdict(report))
 
 
-SUMMARY_FIELDS = ("future_delta", "future_mask", "v0", "tl_state", "stop_line_present", "stop_line_rho", "route")
-"""What the summary's trigger rates read of each sample (kept after its images are written)."""
+def _report_from(record: dict) -> TrackReport:
+    return TrackReport(**{**record, "abs_accel": np.asarray(record["abs_accel"], dtype=np.float64),
+                          "abs_jerk": np.asarray(record["abs_jerk"], dtype=np.float64)})
+
+
+def convert_one_log(job: LogJob, options: dict) -> LogOutput:
+    """The engine's task for one 123D log (``conversion.convert_logs``): read it, convert it, and say what it
+    found. ``options``: camera, image_size, frame_stride, targets, conditioning, codec, maps_root.
+
+    Raises:
+        Log123dError: naming the log, for any log that cannot be read or converted.
+    """
+    log_dir, camera = Path(job.source), options["camera"]
+    try:
+        content = read_log(log_dir, options["maps_root"], camera)
+        result = convert_log(content, options["frame_stride"], options["image_size"] if camera else None,
+                             options["targets"], options["conditioning"], options["codec"])
+    except Log123dError:
+        raise
+    except Exception as err:  # noqa: BLE001 (py123d's own errors on a bad log: name the log)
+        raise Log123dError(f"{log_dir}: {type(err).__name__}: {err}") from err
+    summary = {"name": content.name, "dataset": content.dataset, "camera": content.camera or None,
+               "unknown_rules": content.unknown_rules, "unknown_statuses": dict(result.unknown_statuses),
+               "offset": content.rear_axle_behind_centre_m, "track": _report_record(result.track),
+               "counts": {"frames": result.frames, "missing_camera": result.missing_camera,
+                          "rules_unknown": result.rules_unknown, "detections_off_map": result.detections_off_map,
+                          "passed_through": result.passed_through}}
+    return LogOutput(result.samples, summary, {**content.stages, **result.stages})
 
 
 def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEFAULT_CAMERA,
@@ -536,86 +606,70 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
                       val_fraction: float = 0.2, test_fraction: float = 0.2, seed: int = 0,
                       targets: TargetConfig = TargetConfig(),
                       conditioning: TrackConditioning = TrackConditioning(), maps: str | Path | None = None,
-                      codec: FrameCodec | None = None) -> dict:
+                      codec: FrameCodec | None = None, workers: int = 1, ray: str | None = None,
+                      progress: bool = True) -> dict:
     """Convert every 123D log under ``src`` into a dataset at ``out`` (a folder or a URI; ``camera`` None:
-    camera-less), its frames stored with ``codec`` (JPEG q95 by default). Logs go to
-    splits by the ScenarioNet adapter's seeded rule, and each split is written as its logs convert (one log's
-    frames in memory at a time). Returns the summary: counts, frames skipped for a missing camera frame, the
-    camera coverage, unknown light statuses by name, the logs whose rules are unknown (by reason) and their
-    frames, the ego-track quality and the trigger rates.
+    camera-less), its frames stored with ``codec`` (JPEG q95 by default), through the conversion engine
+    (``redlight.data.conversion``: one log a task, in ``workers`` local processes or as Ray tasks with ``ray``;
+    resumable). Logs go to splits by the ScenarioNet adapter's seeded rule over the sorted logs. Returns the
+    summary: counts, frames skipped for a missing camera frame, the camera coverage, unknown light statuses by
+    name, the logs whose rules are unknown (by reason) and their frames, the ego-track quality, the trigger
+    rates and the per-log timings.
 
     Raises:
-        Log123dError: naming the log, for any log that cannot be read or converted.
+        Log123dError: naming the first log that cannot be read or converted (after converting the others; all
+            are named in the failures file).
     """
-    from redlight.data.quality import as_tensors, noisy_trigger_warnings, track_quality, trigger_rates
+    from redlight.data.quality import batch_from_columns, noisy_trigger_warnings, track_quality, trigger_rates
 
     src, out, codec = Path(src), Location.of(out), codec or FrameCodec("jpeg")
     if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
         raise ConfigError(f"--image-size {image_size}: expected two positive integers H W")
     logs, maps_root = find_logs(src, None if maps is None else Path(maps))
-    reports, unknown, cameras, counts, kept, offsets = [], Counter(), {}, Counter(), [], {}
+    split_of = {i: split for split, indices in split_logs(len(logs), seed, val_fraction, test_fraction).items()
+                for i in indices}
+    jobs = [LogJob(log.relative_to(src).as_posix(), str(log), split_of[i]) for i, log in enumerate(logs)]
+    options = {"camera": camera, "image_size": tuple(image_size) if image_size is not None else None,
+               "frame_stride": frame_stride, "targets": targets, "conditioning": conditioning, "codec": codec,
+               "maps_root": None if maps_root is None else str(maps_root)}
+    splits, done = convert_logs(jobs, convert_one_log, options, out, codec, workers, ray, progress, Log123dError)
+    records = [d.summary for d in done]
+    counts: Counter = Counter()
+    unknown: Counter = Counter()
     rules_unknown: dict[str, list[str]] = {}
-
-    def convert(log_dir: Path) -> list[dict]:
-        try:
-            content = read_log(log_dir, maps_root, camera)
-            result = convert_log(content, frame_stride, image_size if camera else None, targets, conditioning, codec)
-        except Log123dError:
-            raise
-        except Exception as err:  # noqa: BLE001 (py123d's own errors on a bad log: name the log)
-            raise Log123dError(f"{log_dir}: {type(err).__name__}: {err}") from err
-        if content.camera:
-            cameras[content.name] = content.camera
-        offsets.setdefault(content.dataset, content.rear_axle_behind_centre_m)
-        if content.unknown_rules is not None:
-            rules_unknown.setdefault(content.unknown_rules, []).append(content.name)
-        unknown.update(result.unknown_statuses)
-        counts.update(frames=result.frames, missing_camera=result.missing_camera, rules_unknown=result.rules_unknown,
-                      detections_off_map=result.detections_off_map, passed_through=result.passed_through)
-        reports.append((content.dataset, result.track))
-        if result.samples:
-            kept.append(content.name)
-        else:
-            counts["logs_without_frames"] += 1
-        return result.samples
-
-    light: list[dict] = []
-
-    def frames_of(indices: list[int]):
-        for i in indices:
-            for sample in convert(logs[i]):
-                light.append({k: sample[k] for k in (*SUMMARY_FIELDS, "sequence_id")})
-                yield sample
-
-    out.mkdir()
-    clear_incomplete(out)
-    splits = {}
-    for split, indices in split_logs(len(logs), seed, val_fraction, test_fraction).items():
-        if not indices:
-            continue
-        before = len(light)
-        entry = write_split(out, split, frames_of(indices), shard_size=SHARD_SAMPLES, codec=codec)
-        if len(light) > before:
-            splits[split] = entry
-    if not light:
+    for record in records:
+        counts.update(record["counts"])
+        unknown.update(record["unknown_statuses"])
+        if record["unknown_rules"] is not None:
+            rules_unknown.setdefault(record["unknown_rules"], []).append(record["name"])
+    kept = [d.summary["name"] for d in done if d.samples]
+    written = sum(d.samples for d in done)
+    if not written:
         raise Log123dError(f"{src}: no log gives a frame ({counts['frames']} candidate frames, "
                            f"{counts['missing_camera']} without all {IMAGE_FRAMES} camera frames)")
     coverage = {"camera": camera, "image_size": list(image_size) if camera else None,
                 "tolerance_s": CAMERA_TOLERANCE_S, "frames": counts["frames"],
-                "with_images": len(light) if camera else 0, "skipped_missing_camera": counts["missing_camera"],
+                "with_images": written if camera else 0, "skipped_missing_camera": counts["missing_camera"],
                 "camera_frames_passed_through": counts["passed_through"]}
+    offsets = {}
+    for record in records:
+        offsets.setdefault(record["dataset"], record["offset"])
+    rates = trigger_rates(batch_from_columns([c for d in done if d.samples
+                                              for c in [part_columns(out, d)] if c is not None]))
     write_manifest(out, splits, {"name": "redlight.py123d", "src": str(src), "frame_stride": frame_stride,
                                  "logs": kept, "seed": seed, "targets": asdict(targets),
                                  "perception_window": asdict(WINDOW),
                                  "ego_reference": ego_reference.record("rear_axle", offsets),
                                  "conditioning": asdict(conditioning), "camera_coverage": coverage,
-                                 "cameras": cameras, "image_size": coverage["image_size"]}, codec)
-    rates = trigger_rates(as_tensors(light))
-    quality = track_quality(reports, conditioning)
-    return {"logs": len(logs), "converted": len(kept), "logs_without_frames": counts["logs_without_frames"],
+                                 "cameras": {r["name"]: r["camera"] for r in records if r["camera"]},
+                                 "image_size": coverage["image_size"]}, codec)
+    remove_parts(out)
+    quality = track_quality([(r["dataset"], _report_from(r["track"])) for r in records], conditioning)
+    return {"logs": len(logs), "converted": len(kept), "logs_without_frames": len(logs) - len(kept),
             "frames": {k: v["frames"] for k, v in splits.items()}, "camera_coverage": coverage,
             "unknown_light_statuses": dict(sorted(unknown.items())),
             "detections_on_lanes_not_in_the_map": counts["detections_off_map"],
             "logs_without_map": rules_unknown.get("no map", []), "logs_with_rules_unknown": rules_unknown,
             "frames_rules_unknown": counts["rules_unknown"], "out": str(out),
-            "quality": quality, "trigger_rates": rates, "warnings": noisy_trigger_warnings(rates)}
+            "quality": quality, "trigger_rates": rates, "warnings": noisy_trigger_warnings(rates),
+            "timings": timing_summary(done)}

@@ -117,6 +117,15 @@ def format_quality(quality: dict, title: str) -> list[str]:
     return lines
 
 
+def batch_from_columns(parts: list[dict]) -> dict:
+    """``as_tensors`` of samples stored in splits: the same batch from their numeric columns (each part's
+    ``SplitData.columns`` and ``sequence_id``), concatenated in order."""
+    keys = ("future_delta", "future_mask", "v0", "tl_state", "stop_line_present", "stop_line_rho", "route")
+    batch = {k: torch.from_numpy(np.concatenate([np.asarray(p[k]) for p in parts])) for k in keys}
+    batch["sequence_id"] = [s for p in parts for s in p["sequence_id"]]
+    return batch
+
+
 def as_tensors(samples: list[dict]) -> dict:
     """The trajectory and rule fields of samples as one batch (no images)."""
     keys = ("future_delta", "future_mask", "v0", "tl_state", "stop_line_present", "stop_line_rho", "route")

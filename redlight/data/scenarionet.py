@@ -27,6 +27,7 @@ Per ego frame (t0 every ``frame_stride`` steps from 17, with the positions its h
 from __future__ import annotations
 
 import pickle
+import time
 from collections import Counter
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -34,8 +35,18 @@ from pathlib import Path
 import numpy as np
 
 from redlight.data import ego_reference
+from redlight.data.codecs import FrameCodec
+from redlight.data.conversion import (
+    LogJob,
+    LogOutput,
+    convert_logs,
+    json_safe,
+    part_columns,
+    remove_parts,
+    timing_summary,
+)
 from redlight.data.ego_track import TrackConditioning, TrackReport, condition_track
-from redlight.data.lane_graph import Lanes, stop_line_at
+from redlight.data.lane_graph import Lanes, StopLines, stop_line_at
 from redlight.data.log_frames import LightDetection, ego_frame, frame_steps, perceive, split_logs
 from redlight.data.schema import (
     TL_GREEN,
@@ -43,7 +54,7 @@ from redlight.data.schema import (
     TL_RED,
     make_sample,
 )
-from redlight.data.shards import clear_incomplete, write_manifest, write_split
+from redlight.data.shards import write_manifest
 from redlight.data.storage import Location
 from redlight.data.targets import PerceptionWindow, TargetConfig, perception_targets
 from redlight.errors import InputNotFoundError, RedlightError
@@ -252,7 +263,7 @@ def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int 
         # A light's stop line runs across its lane at its stop point (WOMD's stop point is the lane's entry).
         lines = signs + [stop_line_at(xy, lanes.heading_at(lane_id, xy)) for lane_id, xy in points
                          if lane_id in lanes.polylines]
-        observations, seen = perceive(frame, detections, np.asarray(lines).reshape(-1, 2, 2), WINDOW)
+        observations, seen = perceive(frame, detections, StopLines(lines), WINDOW, targets.corridor_half_width)
         samples.append(make_sample(
             f"{sequence_id}-t{t0:03d}", sequence_id, ego_history=frame.ego_history,
             future_delta=frame.future_delta, future_mask=frame.future_mask, route=frame.route, goal=frame.goal,
@@ -261,70 +272,102 @@ def convert_scenario_with_report(scenario: dict, source: str, frame_stride: int 
     return ScenarioResult(samples, report, unknown, skipped=None if samples else "too short", offset=offset)
 
 
+def convert_one_scenario(job: LogJob, options: dict) -> LogOutput:
+    """The engine's task for one scenario file (``conversion.convert_logs``): its samples, and for a track that
+    conditioning changed, the same scenario's samples with ``--smooth none`` (the part's ``unconditioned`` set,
+    for the summary's trigger rates before conditioning). ``options``: frame_stride, targets, conditioning,
+    rear_axle_offset.
+
+    Raises:
+        ScenarioError: naming the file, for an unreadable, foreign or inconsistent scenario.
+    """
+    began = time.perf_counter()
+    path = Path(job.source)
+    scenario = load_scenario(path)
+    read = time.perf_counter() - began
+    args = (options["frame_stride"], options["targets"])
+    result = convert_scenario_with_report(scenario, str(path), *args, options["conditioning"],
+                                          options["rear_axle_offset"])
+    extra = {}
+    if not result.skipped and (result.track.smoothed or result.track.trailing_dropped):
+        extra["unconditioned"] = convert_scenario_with_report(
+            scenario, str(path), *args, replace(options["conditioning"], smooth="none"),
+            options["rear_axle_offset"]).samples
+    summary = {"file": path.name, "source": str(scenario["metadata"].get("dataset", "scenarionet")),
+               "skipped": result.skipped, "unknown_states": dict(result.unknown_states), "offset": result.offset,
+               "track": json_safe(asdict(result.track))}
+    return LogOutput(result.samples, summary, {"read": read, "convert": time.perf_counter() - began - read},
+                     extra)
+
+
 def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.2, test_fraction: float = 0.2,
                       seed: int = 0, frame_stride: int = 10, targets: TargetConfig = TargetConfig(),
                       conditioning: TrackConditioning = TrackConditioning(),
-                      rear_axle_offset: float | None = None) -> dict:
-    """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out``; returns a summary: counts,
-    skipped files by reason, timestamp repairs, unknown light states by name, the per-source data quality
-    (with the glitches repaired), the trigger rates after conditioning (over all sources, and per source as
+                      rear_axle_offset: float | None = None, workers: int = 1, ray: str | None = None,
+                      progress: bool = True) -> dict:
+    """Convert every ``*.pkl`` under ``src`` (sorted) into a dataset at ``out`` through the conversion engine
+    (``redlight.data.conversion``: one file a task, in ``workers`` local processes or as Ray tasks with ``ray``;
+    resumable); files go to splits by the seeded rule over the sorted files. Returns a summary: counts, skipped
+    files by reason, timestamp repairs, unknown light states by name, the per-source data quality (with the
+    glitches repaired), the trigger rates after conditioning (over all sources, and per source as
     ``trigger_rates_after``) and per source before it (``trigger_rates_before``: the same scenarios with
-    ``--smooth none``), and any noisy-trigger warnings."""
+    ``--smooth none``), any noisy-trigger warnings, and the per-file timings.
+
+    Raises:
+        ScenarioError: naming the first file that cannot be converted (after converting the others), or when no
+            scenario gives a frame.
+    """
+    from redlight.data.quality import batch_from_columns, noisy_trigger_warnings, track_quality, trigger_rates
+
     src, out = Path(src), Location.of(out)
     if not src.is_dir():
         raise InputNotFoundError(f"--src {src}: no such directory")
     files = sorted(p for p in src.rglob("*.pkl") if p.name not in DATABASE_INDEX_FILES)
     if not files:
         raise InputNotFoundError(f"--src {src}: no .pkl scenario files")
-    per_file, skipped, reports, unknown, repairs = [], {"too short": [], "no valid steps": []}, [], Counter(), {}
+    split_of = {i: split for split, indices in split_logs(len(files), seed, val_fraction, test_fraction).items()
+                for i in indices}
+    jobs = [LogJob(path.relative_to(src).as_posix(), str(path), split_of[i]) for i, path in enumerate(files)]
+    options = {"frame_stride": frame_stride, "targets": targets, "conditioning": conditioning,
+               "rear_axle_offset": rear_axle_offset}
+    splits, done = convert_logs(jobs, convert_one_scenario, options, out, FrameCodec(), workers, ray, progress,
+                                ScenarioError)
+    skipped = {"too short": [], "no valid steps": []}
+    reports, unknown, repairs, offsets = [], Counter(), {}, {}
     before: dict[str, list[dict]] = {}
     after: dict[str, list[dict]] = {}
-    offsets: dict[str, float] = {}
-    for path in files:
-        scenario = load_scenario(path)
-        result = convert_scenario_with_report(scenario, str(path), frame_stride, targets, conditioning,
-                                              rear_axle_offset)
-        unknown.update(result.unknown_states)
-        if result.track.repaired_timestamps:
-            repairs[path.name] = result.track.repaired_timestamps
-        if result.skipped:
-            skipped[result.skipped].append(path.name)
+    converted = []
+    for d in done:
+        record = d.summary
+        unknown.update(record["unknown_states"])
+        track = TrackReport(**{**record["track"], "abs_accel": np.asarray(record["track"]["abs_accel"]),
+                               "abs_jerk": np.asarray(record["track"]["abs_jerk"])})
+        if track.repaired_timestamps:
+            repairs[record["file"]] = track.repaired_timestamps
+        if record["skipped"]:
+            skipped[record["skipped"]].append(record["file"])
             continue
-        source = str(scenario["metadata"].get("dataset", "scenarionet"))
-        offsets.setdefault(source, result.offset)
-        reports.append((source, result.track))
-        per_file.append((path, result.samples))
-        track = result.track
-        after.setdefault(source, []).extend(result.samples)
-        if track.smoothed or track.trailing_dropped:  # what the samples were before conditioning, for the report
-            raw = convert_scenario_with_report(scenario, str(path), frame_stride, targets,
-                                               replace(conditioning, smooth="none"), rear_axle_offset)
-            before.setdefault(source, []).extend(raw.samples)
-        else:
-            before.setdefault(source, []).extend(result.samples)
-    if not per_file:
+        source = record["source"]
+        converted.append(record["file"])
+        offsets.setdefault(source, record["offset"])
+        reports.append((source, track))
+        columns = part_columns(out, d)
+        after.setdefault(source, []).append(columns)
+        before.setdefault(source, []).append(part_columns(out, d, "unconditioned") or columns)
+    if not converted:
         raise ScenarioError(f"{src}: no scenario gives a frame (too short: {len(skipped['too short'])}, no valid "
                             f"ego steps: {len(skipped['no valid steps'])})")
-    out.mkdir()
-    clear_incomplete(out)
-    assignment = split_logs(len(per_file), seed, val_fraction, test_fraction)
-    splits = {}
-    for split, indices in assignment.items():
-        if not indices:
-            continue
-        splits[split] = write_split(out, split, (s for i in indices for s in per_file[i][1]))
     write_manifest(out, splits, {"name": "redlight.scenarionet", "src": str(src), "frame_stride": frame_stride,
-                                 "files": [p.name for p, _ in per_file], "seed": seed, "targets": asdict(targets),
+                                 "files": converted, "seed": seed, "targets": asdict(targets),
                                  "perception_window": asdict(WINDOW),
                                  "ego_reference": ego_reference.record("box_centre", offsets),
                                  "conditioning": asdict(conditioning)})
-    from redlight.data.quality import as_tensors, noisy_trigger_warnings, track_quality, trigger_rates
-
-    rates = trigger_rates(as_tensors([s for _, samples in per_file for s in samples]))
+    remove_parts(out)
+    rates = trigger_rates(batch_from_columns([c for parts in after.values() for c in parts]))
     quality = track_quality(reports, conditioning)
     steps = sum(max(len(r.abs_accel), 1) for _, r in reports)
     implausible = sum(r.implausible_after * max(len(r.abs_accel), 1) for _, r in reports) / steps
-    return {"scenarios": len(files), "converted": len(per_file), "skipped_too_short": len(skipped["too short"]),
+    return {"scenarios": len(files), "converted": len(converted), "skipped_too_short": len(skipped["too short"]),
             "skipped_no_valid_steps": len(skipped["no valid steps"]),
             "skipped_files": sorted(skipped["too short"] + skipped["no valid steps"]),
             "timestamp_repairs": {"repaired": "steps stamped at or before their predecessor were dropped",
@@ -332,8 +375,8 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
             "unknown_light_states": dict(sorted(unknown.items())),
             "frames": {k: v["frames"] for k, v in splits.items()}, "out": str(out),
             "quality": quality, "trigger_rates": rates,
-            "trigger_rates_before": {source: trigger_rates(as_tensors(samples)) if samples else {}
-                                     for source, samples in sorted(before.items())},
-            "trigger_rates_after": {source: trigger_rates(as_tensors(samples)) if samples else {}
-                                    for source, samples in sorted(after.items())},
-            "warnings": noisy_trigger_warnings(rates, implausible=implausible)}
+            "trigger_rates_before": {source: trigger_rates(batch_from_columns(parts))
+                                     for source, parts in sorted(before.items())},
+            "trigger_rates_after": {source: trigger_rates(batch_from_columns(parts))
+                                    for source, parts in sorted(after.items())},
+            "warnings": noisy_trigger_warnings(rates, implausible=implausible), "timings": timing_summary(done)}

@@ -228,6 +228,15 @@ class Location:
         except (pa.ArrowException, OSError) as err:
             raise StorageError(f"{self}: cannot delete ({err})") from err
 
+    def delete_tree(self) -> None:
+        """Remove this folder and everything below it, if present."""
+        fs, path = self.resolve()
+        try:
+            if fs.get_file_info(path).type == pafs.FileType.Directory:
+                fs.delete_dir(path)
+        except (pa.ArrowException, OSError) as err:
+            raise StorageError(f"{self}: cannot delete ({err})") from err
+
     def delete_temporaries(self) -> None:
         """Remove leftover temporary files of interrupted local writes below this folder."""
         if self.is_local and os.path.isdir(self.local_path()):
