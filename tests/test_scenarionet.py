@@ -12,8 +12,8 @@ import pytest
 
 from redlight.data.ego_reference import centre_to_rear_axle
 from redlight.data.ego_track import TrackConditioning, condition_track
-from redlight.data.scenarionet import ScenarioError, convert_directory, convert_scenario, load_scenario
 from redlight.data.log_frames import split_logs
+from redlight.data.scenarionet import ScenarioError, convert_directory, convert_scenario, load_scenario
 from redlight.data.schema import TL_GREEN, TL_NONE, TL_RED, validate_sample
 from redlight.data.split import SplitData
 
