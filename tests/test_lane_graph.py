@@ -112,7 +112,7 @@ def test_stop_lines_read_around_the_ego_give_the_scans_targets():
     for _ in range(300):
         xy, heading = rng.uniform(0.0, 3000.0, 2), float(rng.uniform(-np.pi, np.pi))
 
-        def fields(candidates):
+        def fields(candidates, xy=xy, heading=heading):
             edges = to_ego_frame(candidates, xy, heading)
             seen = edges[window.sees_line(edges[:, :, 0].mean(axis=1))]
             return stop_line_fields([RoadLine(e, "solid") for e in seen])
