@@ -21,7 +21,7 @@ DAGGER_ROUNDS ?= 2
 DAGGER_CONTROL ?= 1
 
 .DEFAULT_GOAL := help
-.PHONY: help install install-123d test docs lint bench data sweep-2x2 sweep-recovery sweep-dagger sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
+.PHONY: help install install-123d test docs screenshot lint bench data sweep-2x2 sweep-recovery sweep-dagger sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
         sweep-rule-tokens sweep-data-scaling sweep-weighters sweep-decoder report clean
 
 help: ## list the targets
@@ -48,6 +48,9 @@ install-123d: $(VENV)/.installed-123d ## also install the 123d extra (py123d: co
 test: install-123d ## run the test suite (CPU only; DDP tests use 2 gloo processes), then build the docs with --strict
 	$(BIN)/python -m pytest -q
 	$(BIN)/mkdocs build --strict --quiet --site-dir "$$(mktemp -d)"
+
+screenshot: install ## the README's picture: the main job's report in headless Chromium (docs/report-first-screen.png)
+	$(BIN)/python docs/browser.py runs/2x2/report/report.html docs/report-first-screen.png
 
 docs: install ## build the docs site into site/ (mkdocs; `.venv/bin/mkdocs serve` to browse it)
 	$(BIN)/mkdocs build --strict

@@ -3,6 +3,7 @@
 import bench_closed_loop
 import bench_convert
 import bench_convert_123d
+import bench_convert_scale
 import bench_data
 import bench_decoder
 import bench_lane_index
@@ -18,6 +19,7 @@ if __name__ == "__main__":
     bench_storage.main()
     bench_convert.main()
     bench_convert_123d.main()
+    bench_convert_scale.main()
     bench_lane_index.main()
     bench_reweighting.main()
     bench_train.main()

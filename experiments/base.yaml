@@ -35,6 +35,8 @@ trainer:
     - class_path: redlight.callbacks.WandbDashboard
     # `redlight predict` writes <default_root_dir>/predictions.npz (read by `redlight evaluate`).
     - class_path: redlight.callbacks.PredictionWriter
+    # The step and stage a sweep's progress display shows; inert outside `redlight sweep`.
+    - class_path: redlight.callbacks.ProgressFile
 model:
   vla:
     aux:

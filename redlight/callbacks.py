@@ -1,4 +1,5 @@
-"""Lightning callbacks: the predictions writer and W&B tables/overlays at validation."""
+"""Lightning callbacks: the predictions writer, W&B tables/overlays at validation, and the progress file a sweep
+watches."""
 
 from __future__ import annotations
 
@@ -114,3 +115,31 @@ class WandbDashboard(L.Callback):
             plt.close(fig)
         for lg in loggers:
             lg.experiment.log({**payload, "trainer/global_step": trainer.global_step})
+
+
+class ProgressFile(L.Callback):
+    """Reports the fit's step and the test's batch to ``redlight.progress`` (the file a sweep watches for its
+    progress display and its stage times); inert unless the sweep set ``REDLIGHT_PROGRESS_FILE``."""
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        from redlight import progress
+
+        total = trainer.max_steps if trainer.max_steps and trainer.max_steps > 0 else None
+        progress.report("fit", trainer.global_step, total, "steps")
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        from redlight import progress
+
+        progress.finish("fit")
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        from redlight import progress
+
+        batches = trainer.num_test_batches[dataloader_idx] if trainer.num_test_batches else None
+        progress.report("test", batch_idx + 1, int(batches) if batches not in (None, float("inf")) else None,
+                        "batches")
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        from redlight import progress
+
+        progress.finish("test")

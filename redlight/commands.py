@@ -291,15 +291,15 @@ def _run_sweep(args) -> int:
 
     sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds), closed_loop=args.closed_loop,
                        dagger=args.dagger, dagger_control=args.dagger_control)
+    gpus = args.gpus.split(",") if args.gpus else None
     if args.dry_run:
-        dry_run(sweep, args.devices)
+        dry_run(sweep, args.devices, only=_ints(args.only), num_nodes=args.nodes, parallel=args.parallel, gpus=gpus)
         return 0
     if args.slurm:
         script = write_slurm(sweep, Path(args.runs) / sweep.name / "sweep.sbatch", args.slurm_gpus,
                              args.slurm_nodes, args.slurm_time, args.slurm_partition)
         print(f"wrote {script}; submit with: sbatch {script}")
         return 0
-    gpus = args.gpus.split(",") if args.gpus else None
     return run_sweep(sweep, args.parallel, args.devices, gpus, only=_ints(args.only), num_nodes=args.nodes)
 
 

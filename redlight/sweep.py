@@ -24,6 +24,7 @@ from pathlib import Path
 
 import yaml
 
+from redlight import progress
 from redlight.atomic import atomic_write_bytes, atomic_write_json
 from redlight.closed_loop.modes import MODE_FOLDERS, DriveRequest, missing_modes
 from redlight.errors import RedlightError
@@ -307,8 +308,9 @@ def base_command(sweep: Sweep, run: Run) -> list[str]:
 
 
 def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None,
-                  num_nodes: int | None = None) -> list[str]:
-    """The fit or test command of a run, with its folder and checkpoint wired in.
+                  num_nodes: int | None = None, fitted: bool = False) -> list[str]:
+    """The fit or test command of a run, with its folder and checkpoint wired in (``fitted``: the test command
+    as it will run after a fit still to come, which leaves ``best.ckpt``).
 
     Only logger-independent arguments are added (every Lightning logger has ``save_dir``), so a sweep runs
     with W&B, CSV or TensorBoard alike; W&B's run fields travel as environment variables
@@ -328,7 +330,8 @@ def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None
         if run.last_checkpoint.is_file():
             cmd.append(f"--ckpt_path={run.last_checkpoint}")
     else:
-        cmd += [f"--ckpt_path={run.tested_checkpoint}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
+        tested = run.best_checkpoint if fitted else run.tested_checkpoint
+        cmd += [f"--ckpt_path={tested}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
         if stage == "test" and sweep.closed_loop and _missing_modes(sweep, run):
             cmd += closed_loop_callback_args(sweep)
     return cmd
@@ -341,12 +344,57 @@ def run_environment(sweep: Sweep, run: Run, stage: str) -> dict[str, str]:
             "WANDB_JOB_TYPE": run.condition, "WANDB_TAGS": f"{sweep.name},{run.condition}"}
 
 
+def _read_status(run: Run) -> dict:
+    try:
+        return json.loads((run.folder / "run.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def _write_status(run: Run, status: str, **extra) -> None:
     if global_rank() != 0:
         return  # under srun with several tasks only the first writes
-    info = {"name": run.name, "condition": run.condition, "params": run.params, "status": status,
+    kept = {k: v for k, v in _read_status(run).items() if k in ("stages", "machine")}
+    info = {"name": run.name, "condition": run.condition, "params": run.params, **kept, "status": status,
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
     atomic_write_json(run.folder / "run.json", info)
+
+
+def _record_stage(run: Run, stage: str, start: float, end: float, code: int, child: dict | None) -> None:
+    """Add a stage's times to run.json: its start, end and seconds, and what its process reported of the stages
+    inside it (data generation and the fit's steps in the fit; the test and each closed-loop mode in the test)."""
+    if global_rank() != 0:
+        return
+    info = _read_status(run)
+    stages = info.setdefault("stages", {})
+    stages[stage] = {"start": _iso(start), "end": _iso(end), "seconds": round(end - start, 3), "returncode": code}
+    for name, rec in ((child or {}).get("stages") or {}).items():
+        if "start" not in rec:
+            continue
+        sub = {"start": _iso(rec["start"]), "end": _iso(rec.get("end", end)),
+               "seconds": round(rec.get("end", end) - rec["start"], 3), "done": rec.get("done"),
+               "total": rec.get("total"), "unit": rec.get("unit")}
+        if name == stage:  # the fit's own record: its steps and their rate, beside the stage's wall time
+            stages[stage].update({k: sub[k] for k in ("done", "total", "unit")})
+            if sub["unit"] == "steps" and sub["seconds"] > 0:
+                stages[stage]["steps_per_s"] = round(sub["done"] / sub["seconds"], 3)
+        else:
+            stages[name] = {**sub, "within": stage}
+    atomic_write_json(run.folder / "run.json", info)
+
+
+def machine_record(env: dict) -> dict:
+    """The machine a run's stages ran on (``sweep_progress.machine``), with the torch threads its processes get."""
+    from redlight.sweep_progress import machine
+
+    record = machine()
+    if env.get("OMP_NUM_THREADS"):
+        record["torch_threads"] = int(env["OMP_NUM_THREADS"])
+    return record
+
+
+def _iso(t: float) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(t)) + f".{int(t % 1 * 1000):03d}"
 
 
 class _Stop(Exception):
@@ -376,7 +424,7 @@ def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children
         return _closed_loop_stages(sweep, run, env, children, stopping, [], [])
     run.folder.mkdir(parents=True, exist_ok=True)
     fit_cmd = stage_command(sweep, run, "fit", devices, num_nodes)
-    _write_status(run, "running", fit_command=fit_cmd)
+    _write_status(run, "running", fit_command=fit_cmd, machine=machine_record(env))
     ended = _stage(sweep, run, "fit", fit_cmd, env, children, stopping)
     if ended:
         return ended
@@ -394,7 +442,12 @@ def _stage(sweep: Sweep, run: Run, stage: str, cmd: list[str], env: dict, childr
     """Run one stage into ``<stage>.log``; None when it succeeded (exit 0 and ``done()``), else the run's final
     status ("interrupted" or "failed"), already written to run.json."""
     log = run.folder / f"{stage.replace('-', '_')}.log"
-    code = _run_stage(cmd, log, {**env, **run_environment(sweep, run, stage)}, children)
+    progress_file = run.folder / "progress.json"
+    progress_file.unlink(missing_ok=True)
+    start = time.time()
+    code = _run_stage(cmd, log, {**env, **run_environment(sweep, run, stage),
+                                 progress.PROGRESS_ENV: str(progress_file)}, children)
+    _record_stage(run, stage, start, time.time(), code, progress.read(progress_file))
     if stopping():
         _write_status(run, "interrupted")
         return "interrupted"
@@ -462,12 +515,16 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     results: dict[str, str] = {}
+    from redlight.sweep_progress import SweepDisplay
+
+    display = SweepDisplay(len(runs), out)
+    began = time.time()
     try:
         pending = [r for r in runs if not run_complete(sweep, r)]
         for r in runs:
             if run_complete(sweep, r):
                 results[r.name] = "finished"
-                print(f"[skip] {r.name}: finished", file=out, flush=True)
+                display.skipped(r.name)
         active: list = []
         import threading
 
@@ -478,7 +535,7 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
             status = execute_run(sweep, run, devices, env, children, lambda: state["stop"] is not None, num_nodes)
             with lock:
                 results[run.name] = status
-                print(f"[{status}] {run.name}", file=out, flush=True)
+                display.done_run(run.name, status, _read_status(run).get("stages"))
 
         slots = list(range(max(1, parallel)))
         while pending and state["stop"] is None:
@@ -486,7 +543,7 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
                 run = pending.pop(0)
                 used = {s for _, s in active}
                 slot = next(s for s in slots if s not in used)
-                print(f"[start] {run.name}", file=out, flush=True)
+                display.start(run.name, run.folder)
                 t = threading.Thread(target=worker, args=(run, slot), daemon=True)
                 t.start()
                 active.append((t, slot))
@@ -495,8 +552,10 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
         for t, _ in active:
             t.join()
     finally:
+        display.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    _write_sweep_record(sweep, runs, began, time.time(), results)
     failed = [r for r in runs if results.get(r.name) == "failed"]
     if state["stop"] is not None:
         name = signal.Signals(state["stop"]).name
@@ -513,13 +572,53 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
     return 0
 
 
-def dry_run(sweep: Sweep, devices: int | None = None, out=sys.stdout) -> None:
-    for run in sweep.runs:
-        state = "finished" if run.finished else ("resume" if run.last_checkpoint.is_file() else "new")
+def _write_sweep_record(sweep: Sweep, runs: list[Run], began: float, ended: float, results: dict) -> None:
+    """``runs/<sweep>/sweep.json``: this invocation's wall time and its runs' statuses (the report's cost table
+    compares its stage times with it)."""
+    if global_rank() != 0 or not runs:
+        return
+    atomic_write_json(runs[0].folder.parent / "sweep.json", {
+        "name": sweep.name, "start": _iso(began), "end": _iso(ended), "seconds": round(ended - began, 3),
+        "runs": {r.name: results.get(r.name) for r in runs}})
+
+
+def planned_stages(sweep: Sweep, run: Run, devices: int | None = None, num_nodes: int | None = None,
+                   env: dict | None = None) -> list[tuple[str, list[str]]]:
+    """(stage, command) of what ``execute_run`` will run for ``run`` from its folder's state now: the fit and the
+    test (with the closed loop inside it) of a run not tested, the closed-loop modes a tested run lacks, then the
+    DAgger stages. ``env``: the slot's environment (its threads reach the closed loop's command)."""
+    if run_complete(sweep, run):
+        return []
+    planned = []
+    if not run.finished:
+        planned += [("fit", stage_command(sweep, run, "fit", devices, num_nodes)),
+                    ("test", stage_command(sweep, run, "test", devices, num_nodes, fitted=True))]
+    elif _missing_modes(sweep, run):
+        threads = (env or {}).get("OMP_NUM_THREADS")
+        planned.append(("closed-loop", closed_loop_command(sweep, run, _missing_modes(sweep, run),
+                                                           int(threads) if threads else None)))
+    for control in (False, True):
+        if sweep.dagger and not _dagger_done(sweep, run, control):
+            planned.append(("dagger-control" if control else "dagger", dagger_command(sweep, run, control)))
+    return planned
+
+
+def dry_run(sweep: Sweep, devices: int | None = None, out=sys.stdout, only: list[int] | None = None,
+            num_nodes: int | None = None, parallel: int = 1, gpus: list[str] | None = None) -> None:
+    """Print what ``run_sweep`` with the same arguments would run: per selected run, its state and each stage's
+    environment and command (``planned_stages``)."""
+    runs = [r for i, r in enumerate(sweep.runs) if only is None or i in only]
+    for slot, run in enumerate(r for r in runs if not run_complete(sweep, r)):
+        state = "tested" if run.finished else ("resume" if run.last_checkpoint.is_file() else "new")
         print(f"# {run.name} ({state})", file=out)
-        for stage in ("fit", "test"):
-            env = " ".join(f"{k}={shlex.quote(v)}" for k, v in run_environment(sweep, run, stage).items())
-            print(f"{env} {shlex.join(stage_command(sweep, run, stage, devices))}", file=out)
+        slot_env = slot_environment(slot % max(1, parallel), gpus, parallel)
+        for stage, cmd in planned_stages(sweep, run, devices, num_nodes, slot_env):
+            env = " ".join(f"{k}={shlex.quote(v)}" for k, v in {**slot_env, **run_environment(sweep, run, stage)}
+                           .items())
+            print(f"{env} {shlex.join(cmd)}", file=out)
+    for run in runs:
+        if run_complete(sweep, run):
+            print(f"# {run.name} (finished: nothing to run)", file=out)
 
 
 def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 1, time_limit: str = "24:00:00",

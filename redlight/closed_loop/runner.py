@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from redlight import progress
 from redlight.atomic import atomic_write_bytes, atomic_write_json
 from redlight.closed_loop.config import ClosedLoopConfig
 from redlight.closed_loop.drive import CAMERA_SPAN_STEPS, ENDED_OK, Drive
@@ -289,10 +290,13 @@ def run_closed_loop(policy: Policy, scenarios: list[Scenario], config: ClosedLoo
             if logged_red_approaches(sc, config) > 0:
                 wanted.add(sc.scenario_id)
     rows, traces, frames, peak = [], {}, {}, 0
+    stage = f"closed-loop ({config.lateral})"
+    progress.report(stage, 0, len(scenarios), "scenarios")
     for lo in range(0, len(scenarios), config.batch_size):
         chunk = scenarios[lo : lo + config.batch_size]
         r, tr, fr, held = _run_batch(policy, chunk, config, with_images, wanted, recorder)
         rows += r
+        progress.report(stage, len(rows), len(scenarios), "scenarios")
         traces.update(tr)
         frames.update(fr)
         peak = max(peak, held)

@@ -25,6 +25,7 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from redlight import progress
 from redlight.atomic import atomic_write_json, file_sha256
 from redlight.errors import ConfigError, InputNotFoundError
 
@@ -229,6 +230,7 @@ def run_dagger(configs: list[str], ckpt: str | Path, cfg: DaggerConfig, out: str
     datamodule = load_datamodule(configs)
     policy = ckpt
     for r in range(1, cfg.rounds + 1):
+        progress.report("dagger", r - 1, cfg.rounds, "rounds")
         folder = out / f"round-{r}"
         expected = _record(cfg, policy, r, configs)
         done = _stored_record(folder)
@@ -257,4 +259,5 @@ def run_dagger(configs: list[str], ckpt: str | Path, cfg: DaggerConfig, out: str
                                                 "aggregated_frames": len(tuning.train_dataset())})
         log(f"dagger round {r}: fine-tuned {cfg.steps} steps in {fit_seconds:.0f} s -> {folder / 'model.ckpt'}")
         policy = folder / "model.ckpt"
+    progress.report("dagger", cfg.rounds, cfg.rounds, "rounds")
     return policy

@@ -138,10 +138,12 @@ def _serial(jobs, task, options, out, codec) -> Iterator[LogDone]:
 
 def _processes(jobs, task, options, out, codec, workers: int) -> Iterator[LogDone]:
     from concurrent.futures import ProcessPoolExecutor, as_completed
-    from multiprocessing import get_context
+    from multiprocessing import get_all_start_methods, get_context
 
-    # Spawned, not forked: a worker starts clean of the parent's threads (pyarrow's, torch's) and open files.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    # Forked where the platform can (as the synthetic world's generator does): a worker inherits the imports
+    # the adapter made (py123d's take 4.5 s to import), where a spawned one would pay them again.
+    context = get_context("fork" if "fork" in get_all_start_methods() else "spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = [pool.submit(run_job, job, task, options, out, codec) for job in jobs]
         for future in as_completed(futures):
             yield future.result()

@@ -58,46 +58,56 @@ def stop_line_at(point: np.ndarray, heading: float, half_m: float = STOP_LINE_HA
 
 
 class StopLines:
-    """A map's stop lines, (L, 2, 2) world m, with a grid over their centres so that a frame reads the lines
-    around the ego, not a city's every line.
+    """Stop lines, (L, 2, 2) world m, with a grid over their centres so that a frame reads the lines around the
+    ego, not a city's every line; ``base``: a map's lines (their grid built once for all its logs) that these
+    add to (a log's own lines).
 
     ``around`` keeps every line that could reach within ``reach`` of a point (its centre within ``reach`` plus
-    the longest line's half-length), in map order: a superset of what a window and a corridor of that size
-    accept, so the targets equal those of a scan over all lines (tested). Small sets skip the grid.
+    the longest line's half-length): a superset of what a window and a corridor of that size accept, so the
+    targets equal those of a scan over all lines (tested). Small sets skip the grid.
     """
 
     CELL_M = 50.0
     GRID_FROM = 64
 
-    def __init__(self, lines):
+    def __init__(self, lines, base: StopLines | None = None):
         self.lines = np.asarray(lines, dtype=np.float64).reshape(-1, 2, 2)
+        self.base = base
         self.centres = self.lines.mean(axis=1)
         self.half = float((np.linalg.norm(self.lines[:, 1] - self.lines[:, 0], axis=1) / 2).max(initial=0.0))
         self._cells: dict[tuple[int, int], np.ndarray] | None = None
 
     def __len__(self) -> int:
-        return len(self.lines)
+        return len(self.lines) + (len(self.base) if self.base is not None else 0)
 
-    def around(self, xy: np.ndarray, reach: float) -> np.ndarray:
-        """The lines (K, 2, 2) whose centre lies within ``reach`` + the longest half-length of ``xy`` (2,) m."""
-        radius = reach + self.half
-        if len(self.lines) < self.GRID_FROM:
-            keep = np.linalg.norm(self.centres - np.asarray(xy)[:2], axis=1) <= radius
-            return self.lines[keep]
-        if self._cells is None:
+    def build(self) -> StopLines:
+        """Build the grid now (a map's, with the map) rather than at the first lookup; returns self."""
+        if self._cells is None and len(self.lines) >= self.GRID_FROM:
             keys = np.floor(self.centres / self.CELL_M).astype(np.int64)
             cells: dict[tuple[int, int], list[int]] = {}
             for i, key in enumerate(map(tuple, keys.tolist())):
                 cells.setdefault(key, []).append(i)
             self._cells = {k: np.asarray(v) for k, v in cells.items()}
-        cx, cy = (int(v) for v in np.floor(np.asarray(xy[:2], dtype=np.float64) / self.CELL_M))
-        span = int(math.ceil(radius / self.CELL_M))
-        found = [self._cells[(cx + dx, cy + dy)] for dx in range(-span, span + 1) for dy in range(-span, span + 1)
-                 if (cx + dx, cy + dy) in self._cells]
-        if not found:
-            return self.lines[:0]
-        index = np.sort(np.concatenate(found))
-        return self.lines[index[np.linalg.norm(self.centres[index] - np.asarray(xy)[:2], axis=1) <= radius]]
+        return self
+
+    def around(self, xy: np.ndarray, reach: float) -> np.ndarray:
+        """The lines (K, 2, 2) whose centre lies within ``reach`` + the longest half-length of ``xy`` (2,) m: the
+        base's, then these."""
+        xy = np.asarray(xy, dtype=np.float64)[:2]
+        radius = reach + self.half
+        if len(self.lines) < self.GRID_FROM:
+            mine = self.lines[np.linalg.norm(self.centres - xy, axis=1) <= radius]
+        else:
+            self.build()
+            cx, cy = (int(v) for v in np.floor(xy / self.CELL_M))
+            span = int(math.ceil(radius / self.CELL_M))
+            found = [self._cells[(cx + dx, cy + dy)] for dx in range(-span, span + 1)
+                     for dy in range(-span, span + 1) if (cx + dx, cy + dy) in self._cells]
+            index = np.sort(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
+            mine = self.lines[index[np.linalg.norm(self.centres[index] - xy, axis=1) <= radius]]
+        if self.base is None:
+            return mine
+        return np.concatenate([self.base.around(xy, reach), mine])
 
 
 def to_ego_frame(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
@@ -141,6 +151,13 @@ class Lanes:
         """The lanes with a point within LANE_MATCH_M of ``xy``, and perhaps a few more, in map order: a grid of
         LANE_MATCH_M cells over every lane point, built once, so a lookup reads the 3 x 3 cells around ``xy``
         whatever the map's size, where a scan over a city's lanes grew with it."""
+        self.build_index()
+        cx, cy = (int(v) for v in np.floor(np.asarray(xy[:2], dtype=np.float64) / LANE_MATCH_M))
+        found = {o for dx in (-1, 0, 1) for dy in (-1, 0, 1) for o in self._cells.get((cx + dx, cy + dy), ())}
+        return [self._ids[o] for o in sorted(found)]
+
+    def build_index(self) -> Lanes:
+        """Build the lookup grid now (with the map) rather than at the first lookup; returns self."""
         if self._cells is None:
             cells: dict[tuple[int, int], set[int]] = {}
             for order, poly in enumerate(self.polylines.values()):
@@ -148,9 +165,7 @@ class Lanes:
                     cells.setdefault(key, set()).add(order)
             self._cells = {k: sorted(v) for k, v in cells.items()}
             self._ids = list(self.polylines)
-        cx, cy = (int(v) for v in np.floor(np.asarray(xy[:2], dtype=np.float64) / LANE_MATCH_M))
-        found = {o for dx in (-1, 0, 1) for dy in (-1, 0, 1) for o in self._cells.get((cx + dx, cy + dy), ())}
-        return [self._ids[o] for o in sorted(found)]
+        return self
 
     @classmethod
     def from_scenarionet(cls, map_features: dict) -> Lanes:
@@ -208,8 +223,11 @@ class Lanes:
         ahead = _stretch(np.asarray(driven, dtype=np.float64), DRIVEN_MATCH_M)
         if len(matches) == 1 or len(ahead) < 2 or np.linalg.norm(ahead[-1] - ahead[0]) < LANE_MATCH_M:
             return nearest[0], nearest[1]
-        scores = {(fid, i): float(distances_to_path(ahead, self.route((fid, i), driven, DRIVEN_MATCH_M * 1.5)[0])
-                                  .mean()) for fid, i, _ in matches}
+        ahead = ahead[:: max(1, len(ahead) // 30)]  # about 1 m apart at most: the score needs no more
+        reach = DRIVEN_MATCH_M * 1.5
+        scores = {(fid, i): float(distances_to_path(ahead, _stretch(self.route((fid, i), driven, reach)[0],
+                                                                    reach + LANE_MATCH_M)).mean())
+                  for fid, i, _ in matches}
         best = min(scores, key=scores.get)
         return (nearest[0], nearest[1]) if scores[nearest[:2]] <= scores[best] + DRIVEN_TIE_M else best
 

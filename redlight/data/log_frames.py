@@ -13,7 +13,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from redlight.data.history import STATES_NEEDED, measured_history, velocity_from_positions
-from redlight.data.lane_graph import Lanes, StopLines, arc_position, resample_polyline, route_turn_deg, to_ego_frame
+from redlight.data.lane_graph import (
+    Lanes,
+    StopLines,
+    _stretch,
+    arc_position,
+    resample_polyline,
+    route_turn_deg,
+    to_ego_frame,
+)
 from redlight.data.schema import FUTURE_STEPS, ROUTE_POINTS, ROUTE_SPACING_M
 from redlight.data.synthetic.generate import split_assignment
 from redlight.data.targets import LightObservation, PerceptionWindow, RoadLine
@@ -83,7 +91,9 @@ def ego_frame(pos: np.ndarray, heading: np.ndarray, valid: np.ndarray, t0: int, 
     driven = pos[t0:][valid[t0:]]
     start = lanes.locate_driven(origin, h0, driven) if lanes is not None else None
     if start is not None:
-        path, route_lanes = lanes.route(start, driven, max(path_length, ROUTE_LENGTH_M))
+        length = max(path_length, ROUTE_LENGTH_M)
+        path, route_lanes = lanes.route(start, driven, length)
+        path = path[: len(_stretch(path, length + 20.0)) + 1]  # a long last lane: only what is read of it
     else:
         path, route_lanes = driven, []
     route = to_ego_frame(resample_polyline(path, ROUTE_SPACING_M, ROUTE_POINTS + 1), origin, h0)

@@ -150,8 +150,8 @@ class LogContent:
         name: the log's name; dataset: py123d's dataset name.
         ts_us: (T,) ego timestamps (µs); pos (T, 2) m (the rear axle), heading (T,) rad (world frame).
         rear_axle_behind_centre_m: the log's vehicle parameter (py123d's ``rear_axle_to_center_longitudinal``).
-        lanes: the map's lanes (None without a map); stop_lines: (L, 2, 2) world points, the map's stop lines
-            (each stop zone's entry edge).
+        lanes: the map's lanes (None without a map); stop_lines: the map's stop lines (each stop zone's entry
+            edge, world m) and the log's (its lights' lines where no zone is, ``light_lines``).
         stop_points: lane id -> its stop point (2,) world m (its zone's front-edge midpoint, else its entry).
         light_ts_us: (K,) detection timestamps; lights: per timestamp, (lane id, status name) pairs.
         camera_ts_us: (N,) the camera's frame timestamps (µs), or None for a camera-less conversion.
@@ -163,7 +163,7 @@ class LogContent:
     pos: np.ndarray
     heading: np.ndarray
     lanes: Lanes | None
-    stop_lines: np.ndarray
+    stop_lines: StopLines
     stop_points: dict[str, np.ndarray]
     light_ts_us: np.ndarray
     lights: list[list[tuple[str, str]]]
@@ -216,13 +216,13 @@ def camera_record(metadata, name: str, log_dir: Path) -> dict:
             "camera_to_imu": [float(v) for v in np.asarray(pose.array, dtype=np.float64).reshape(-1)]}
 
 
-def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, list[np.ndarray], dict[str, np.ndarray], set[str]]:
-    """The map's lanes, its stop lines (each stop zone's entry edge, world (2, 2) m), each lane's stop point, and
-    the lanes a stop zone controls."""
+def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, StopLines, dict[str, np.ndarray], set[str]]:
+    """The map's lanes, its stop lines (each stop zone's entry edge), each lane's stop point, and the lanes a
+    stop zone controls; the lane and line indexes built."""
     from py123d.datatypes.map_objects.map_layer_types import MapLayer
 
     if map_api is None:
-        return None, [], {}, set()
+        return None, StopLines([]), {}, set()
     polylines, exits = {}, {}
     for lane in map_api.get_all_map_objects_in_layer(MapLayer.LANE):
         polylines[str(lane.object_id)] = np.asarray(lane.centerline.array, dtype=np.float64)[:, :2]
@@ -251,7 +251,8 @@ def _map_content(map_api, log_dir: Path) -> tuple[Lanes | None, list[np.ndarray]
     stop_points.update(light_points)
     for lane_id, poly in lanes.polylines.items():
         stop_points.setdefault(lane_id, poly[0])
-    return lanes, stop_lines, stop_points, zoned
+    lanes.build_index()
+    return lanes, StopLines(stop_lines).build(), stop_points, zoned
 
 
 def light_lines(lanes: Lanes, lit: set[str], zoned: set[str]) -> list[np.ndarray]:
@@ -313,16 +314,14 @@ def read_log(log_dir: str | Path, maps_root: str | Path | None, camera: str | No
     started = time.perf_counter()
     lanes, stop_lines, stop_points, zoned = _cached_map_content(map_api, scene, maps_root, log_dir)
     map_seconds = time.perf_counter() - started
-    stop_lines = list(stop_lines)
     detections = list(scene.get_modality_between_timestamps(stamps[0], stamps[-1], "traffic_light_detections",
                                                             inclusive="both"))
     light_ts = np.array([d.timestamp.time_us for d in detections], dtype=np.int64)
     lights = [[(str(d.lane_id), d.status.name) for d in frame] for frame in detections]
-    if lanes is not None:
-        stop_lines += light_lines(lanes, {lane for frame in lights for lane, _ in frame}, zoned)
+    own = light_lines(lanes, {lane for frame in lights for lane, _ in frame}, zoned) if lanes is not None else []
     offset = float(egos[0].metadata.rear_axle_to_center_longitudinal)
     content = LogContent(log_dir.name, str(scene.dataset), ts_us, pose[:, :2], pose[:, 2], lanes,
-                         np.asarray(stop_lines, dtype=np.float64).reshape(-1, 2, 2), stop_points, light_ts, lights,
+                         StopLines(own, base=stop_lines), stop_points, light_ts, lights,
                          rear_axle_behind_centre_m=offset, scene=scene, log_dir=log_dir,
                          stages={"map": map_seconds, "read": time.perf_counter() - began - map_seconds},
                          has_lights="traffic_light_detections" in scene.get_all_modality_metadatas())
@@ -488,7 +487,6 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
     native = with_camera and (content.camera.get("height"), content.camera.get("width")) == tuple(image_size)
     stored = StoredFrames(content, codec, image_size) if native and codec is not None else None
     passed_frames: set[int] = set()
-    stop_lines = StopLines(content.stop_lines)
     for t0 in frame_steps(valid, frame_stride):
         result.frames += 1
         time_us = origin_us + int(round(t0 * DT * 1e6))
@@ -513,7 +511,7 @@ def convert_log(content: LogContent, frame_stride: int = 10, image_size: tuple[i
                 fields["images"] = np.stack([_decoded(f, image_size) for f in frames])
             result.stages["camera"] += time.perf_counter() - camera_began
         frame = ego_frame(pos, heading, valid, t0, content.lanes, path_length=WINDOW.light_ahead_m + 20.0)
-        observations, lines = perceive(frame, _detections(content, time_us, result), stop_lines, WINDOW,
+        observations, lines = perceive(frame, _detections(content, time_us, result), content.stop_lines, WINDOW,
                                        targets.corridor_half_width)
         if content.unknown_rules is not None:
             fields["rules_known"] = False
@@ -626,6 +624,9 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
     if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
         raise ConfigError(f"--image-size {image_size}: expected two positive integers H W")
     logs, maps_root = find_logs(src, None if maps is None else Path(maps))
+    require_py123d()
+    from py123d.api.scene.arrow.arrow_scene_api import ArrowSceneAPI  # noqa: F401 (imported once, before workers fork)
+
     split_of = {i: split for split, indices in split_logs(len(logs), seed, val_fraction, test_fraction).items()
                 for i in indices}
     jobs = [LogJob(log.relative_to(src).as_posix(), str(log), split_of[i]) for i, log in enumerate(logs)]

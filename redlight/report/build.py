@@ -27,8 +27,9 @@ from redlight.metrics.functional.coverage import FRACTIONS, GROUPS
 from redlight.metrics.functional.displacement import BUCKETS
 from redlight.report import figures
 from redlight.report.closed_loop import closed_loop_section
+from redlight.report.cost import cost_section
 from redlight.report.explain import explanations
-from redlight.report.paired import PAIRED_FIGURE, paired_section
+from redlight.report.paired import PAIRED_FIGURE, paired_section, verdict_matrix
 from redlight.report.tables import (
     AUX_ROWS,
     DISPLACEMENT_ROWS,
@@ -190,6 +191,7 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
           "`value [95% CI] (n)`, CIs from a sequence-level bootstrap."
           + ((" Δ is against the Baseline of the same seed." if several_seeds else f" Δ is against `{base.name}`.")
              if base else ""), ""]
+    md += verdict_matrix(done) if done else []
     md += ["| run | status | BR weighters | aux TL/SL | train fraction | w_max |", "|---|---|---|---|---|---|"]
     md += [f"| {r.name} | {r.status} | {'+'.join(r.weighters) or 'off'} | {int(r.aux[0])}/{int(r.aux[1])} | "
            f"{r.train_fraction:g} | {r.w_max:g} |" for r in runs]
@@ -234,6 +236,7 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
         md += explanations(done, *_dataset_and_weighting(done))
         md += _figures(done, base, out)
         md += closed_loop_section(done, out)
+    md += cost_section(runs, sweep_dir)
     text = "\n".join(md) + "\n"
     md_path = out / "report.md"
     atomic_write_bytes(md_path, text.encode())
@@ -425,7 +428,9 @@ def markdown_to_html(text: str, folder: Path, title: str) -> str:
         elif line.startswith("![") and "](" in line:
             name = line[line.index("](") + 2 : -1]
             path = folder / name
-            body.append(_inline_image(path) if path.is_file() else f"<p>missing figure {html.escape(name)}</p>")
+            # A missing figure stays an image that fails to load (naturalWidth 0), so a browser check sees it.
+            body.append(_inline_image(path) if path.is_file() else
+                        f'<img alt="missing figure {html.escape(name)}" src="{html.escape(name)}">')
         elif line.strip():
             body.append(f"<p>{html.escape(line)}</p>")
     flush_table()

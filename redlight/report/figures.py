@@ -174,19 +174,23 @@ def paired_figure(panels: list[tuple[str, list[tuple[str, dict[int, float], floa
 
     ``panels``: [(metric label, [(comparison label, {seed: difference}, mean, low, high), ...]), ...]."""
     rows = max(len(p[1]) for p in panels)
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 0.42 * rows + 1.4), sharey=True,
-                             squeeze=False)
-    for ax, (title, comparisons) in zip(axes[0], panels):
+    # A grid of three columns, so that every label stays readable at a browser's width.
+    ncols = min(3, len(panels))
+    nrows = math.ceil(len(panels) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.6 * ncols, (0.45 * rows + 1.5) * nrows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (title, comparisons) in zip(axes.flat, panels):
         for i, (_, per_seed, mean, low, high) in enumerate(comparisons):
             y = len(comparisons) - 1 - i
-            ax.scatter(list(per_seed.values()), [y] * len(per_seed), s=14, color="0.45", zorder=3)
+            ax.scatter(list(per_seed.values()), [y] * len(per_seed), s=16, color="0.45", zorder=3)
             if math.isfinite(low) and math.isfinite(high):
                 ax.plot([low, high], [y, y], color="tab:blue", linewidth=2.5, zorder=2)
-            ax.plot([mean], [y], marker="D", color="tab:blue", markersize=5, zorder=4)
+            ax.plot([mean], [y], marker="D", color="tab:blue", markersize=6, zorder=4)
         ax.axvline(0.0, color="0.3", linestyle="--", linewidth=0.8)
-        ax.set_yticks(range(len(comparisons)), [c[0] for c in comparisons][::-1], fontsize=8)
-        ax.set_title(title, fontsize=9)
-        ax.tick_params(axis="x", labelsize=8)
+        ax.set_yticks(range(len(comparisons)), [c[0] for c in comparisons][::-1], fontsize=10)
+        ax.set_title(title, fontsize=11)
+        ax.tick_params(axis="x", labelsize=9)
     fig.suptitle("Paired differences (condition - reference): dots = seeds, bar = mean with 95% CI", fontsize=10)
     fig.tight_layout()
     return save(fig, path)

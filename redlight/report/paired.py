@@ -156,6 +156,40 @@ def verdict_tables(pairs: list[tuple[str, str]], groups: dict, sums: dict[str, d
 
 PAIRED_FIGURE = "![paired differences](paired.png)"
 
+MATRIX_KEYS = [("decision: red overshoot", "rule/decision/red_overshoot"), ("red overshoot", "rule/red_overshoot"),
+               ("probe: travel green - red @5s (m)", "probe/travel_delta@5s"), ("TL ADE@3s (m)", "tl/ade@3s"),
+               ("non-TL ADE@3s (m)", "nontl/ade@3s"), ("curve lateral error @2s", "path/curve_lateral_error@2s")]
+"""The verdict matrix's columns: what the report answers first (the light at decision points, the probe, the
+displacement and curve following that decide closed loop)."""
+
+
+def verdict_matrix(runs, cfg: StatsConfig = StatsConfig()) -> list[str]:  # noqa: B008
+    """The report's first table: every condition against Baseline (of the same seeds) on ``MATRIX_KEYS``, each
+    cell the mean paired difference, its 95% CI and the verdict (better, worse, unresolved, or one seed);
+    empty without a Baseline and another condition."""
+    groups = _by_condition(runs)
+    pairs = [(ref, name) for ref, name in comparisons(runs) if _all(groups[ref], "is_baseline")]
+    if not pairs:
+        return []
+    sums = {name: {seed: SequenceSums.load(r.folder) for seed, r in g.items()} for name, g in groups.items()}
+    seeds = sorted({s for g in groups.values() for s in g})
+    rows = []
+    for ref, name in pairs:
+        cells = []
+        for _, key in MATRIX_KEYS:
+            a = {s: v for s, v in sums[ref].items() if v is not None}
+            b = {s: v for s, v in sums[name].items() if v is not None}
+            result = paired_comparison(a, b, PREFIX + key, cfg) if a and b else None
+            cells.append("n/a" if result is None else f"{_cell(result.mean)} [{_cell(result.low)}, "
+                         f"{_cell(result.high)}] {result.verdict}")
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    return ["## Verdicts against Baseline", "",
+            f"Seeds {', '.join(map(str, seeds))}: each cell is the condition's mean paired difference from Baseline "
+            "(condition - Baseline within a seed) with its 95% CI and the verdict; lower is better but for the "
+            "probe's travel difference. The tables below give every comparison and seed.", "",
+            "| condition | " + " | ".join(label for label, _ in MATRIX_KEYS) + " |",
+            "|---" * (len(MATRIX_KEYS) + 1) + "|", *rows, ""]
+
 
 def _all(group: dict, flag: str) -> bool:
     return all(getattr(r, flag) for r in group.values())

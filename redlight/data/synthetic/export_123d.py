@@ -106,8 +106,9 @@ def exported_intersections(seq: Sequence) -> list:
     return sorted((i for i in seq.intersections if 0.0 < i.s_line < grid_end), key=lambda i: i.s_line)
 
 
-def map_objects(seq: Sequence, config: WorldConfig) -> list:
-    """The per-log map of one sequence: ego lanes, cross and side lanes, stop zones (py123d map objects)."""
+def map_objects(seq: Sequence, config: WorldConfig, id_base: int = 0) -> list:
+    """The per-log map of one sequence: ego lanes, cross and side lanes, stop zones (py123d map objects), every
+    id shifted by ``id_base`` (so that many sequences' roads can share one city map)."""
     from py123d.datatypes.map_objects.map_layer_types import StopZoneType
 
     from redlight.data.synthetic.world import stop_line_segments
@@ -117,44 +118,47 @@ def map_objects(seq: Sequence, config: WorldConfig) -> list:
     inters = exported_intersections(seq)
     pieces = _split_points(road.xy, grid, [float(inter.s_line) for inter in inters])
     n = len(pieces)
-    objects = [_lane(EGO_LANE_ID + k, piece, [EGO_LANE_ID + k + 1] if k + 1 < n else [],
-                     [EGO_LANE_ID + k - 1] if k else [], road.speed_limit) for k, piece in enumerate(pieces)]
+    ego = id_base + EGO_LANE_ID
+    objects = [_lane(ego + k, piece, [ego + k + 1] if k + 1 < n else [], [ego + k - 1] if k else [],
+                     road.speed_limit) for k, piece in enumerate(pieces)]
     for k, inter in enumerate(inters):
-        controlled = EGO_LANE_ID + k + 1
+        controlled = ego + k + 1
         centre, heading, _ = road.at(inter.s_line)
         tangent = np.array([math.cos(heading), math.sin(heading)])
         normal = np.array([-tangent[1], tangent[0]])
         lines = stop_line_segments(seq, inter, None, config)
-        objects.append(_stop_zone(STOP_ZONE_ID + k, lines[0].points, tangent, controlled, StopZoneType.TRAFFIC_LIGHT))
+        objects.append(_stop_zone(id_base + STOP_ZONE_ID + k, lines[0].points, tangent, controlled,
+                                  StopZoneType.TRAFFIC_LIGHT))
         if inter.cross_light:
             across = centre[None] + np.linspace(-CROSS_LANE_HALF_M, CROSS_LANE_HALF_M, 31)[:, None] * normal[None]
-            objects.append(_lane(CROSS_LANE_ID + k, across, [], [], road.speed_limit))
+            objects.append(_lane(id_base + CROSS_LANE_ID + k, across, [], [], road.speed_limit))
         if inter.offset_decoy is not None:
             edge = lines[1].points
             mid = edge.mean(axis=0)
             side = mid[None] + np.linspace(0.0, SIDE_LANE_LENGTH_M, 21)[:, None] * tangent[None]
-            objects.append(_lane(SIDE_LANE_ID + k, side, [], [], road.speed_limit))
-            objects.append(_stop_zone(DECOY_ZONE_ID + k, edge, tangent, SIDE_LANE_ID + k, StopZoneType.STOP_SIGN))
+            objects.append(_lane(id_base + SIDE_LANE_ID + k, side, [], [], road.speed_limit))
+            objects.append(_stop_zone(id_base + DECOY_ZONE_ID + k, edge, tangent, id_base + SIDE_LANE_ID + k,
+                                      StopZoneType.STOP_SIGN))
     return objects
 
 
-def light_statuses(inters: list, t: int) -> list[tuple[int, str]]:
+def light_statuses(inters: list, t: int, id_base: int = 0) -> list[tuple[int, str]]:
     """(lane id, py123d ``TrafficLightStatus`` name) at step t of the ``exported_intersections``: each one's
     light on the lane it controls (OFF when dark, YELLOW at amber) and each visible cross-street light on its
     cross lane."""
     status = {PHASE_GREEN: "GREEN", PHASE_AMBER: "YELLOW", PHASE_RED: "RED", None: "OFF"}
     out = []
     for k, inter in enumerate(inters):
-        out.append((EGO_LANE_ID + k + 1, status[inter.phase(t * DT)]))
+        out.append((id_base + EGO_LANE_ID + k + 1, status[inter.phase(t * DT)]))
         if inter.cross_light:
-            out.append((CROSS_LANE_ID + k, "GREEN" if inter.cross_state(t * DT) == 1 else "RED"))
+            out.append((id_base + CROSS_LANE_ID + k, "GREEN" if inter.cross_state(t * DT) == 1 else "RED"))
     return out
 
 
 def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
               speed: np.ndarray, accel: np.ndarray, lights: list[list[tuple[int, str]]] | None, objects: list | None,
               frames: list[tuple[int, np.ndarray]] | None, intrinsics: tuple[float, float, float, float] | None,
-              camera_name: str = "PCAM_F0") -> Path:
+              camera_name: str = "PCAM_F0", map_metadata=None) -> Path:
     """Write one 123D log ``root/logs/<split>/<name>`` with py123d's writers, and its per-log map.
 
     Args:
@@ -162,11 +166,13 @@ def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarr
             accel (T,): body-frame longitudinal m/s and m/s².
         lights: per ego step, (lane id, ``TrafficLightStatus`` name) detections; None: a log without the light
             modality (as py123d's nuScenes logs).
-        objects: py123d map objects (``map_objects``), or None for a log without a map.
+        objects: py123d map objects (``map_objects``), or None for a log without a map of its own.
         frames: (timestamp µs, (H, W, 3) uint8 image) camera frames in time order, each written with the last
             ego step at or before it that no earlier frame took (a sync row holds one frame of a camera; each
             keeps its own timestamp); None: no camera.
         intrinsics: (fx, fy, cx, cy) px of the camera (None: written without, for the bad-input test).
+        map_metadata: py123d ``MapMetadata`` of a map the log shares (a city's, ``write_city_map``), when
+            ``objects`` is None.
     """
     from py123d.api.map.arrow.arrow_map_writer import ArrowMapWriter
     from py123d.api.scene.arrow.arrow_log_writer import ArrowLogWriter
@@ -189,7 +195,7 @@ def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarr
     from py123d.parser.base_dataset_parser import ModalitiesSync
 
     logs = Path(root) / "logs"
-    map_meta = None
+    map_meta = map_metadata
     if objects is not None:
         map_meta = MapMetadata(dataset=DATASET, location=name, map_has_z=False, map_is_per_log=True, split=split,
                                log_name=name)
@@ -200,7 +206,8 @@ def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarr
         map_writer.close()
     writer = ArrowLogWriter(LogWriterConfig(force_log_conversion=True, camera_store_option="png_binary"),
                             logs_root=logs, sensors_root=Path(root) / "sensors")
-    writer.reset(LogMetadata(dataset=DATASET, split=split, log_name=name, location=name, map_metadata=map_meta))
+    location = map_meta.location if map_meta is not None else name  # py123d finds a shared map by location
+    writer.reset(LogMetadata(dataset=DATASET, split=split, log_name=name, location=location, map_metadata=map_meta))
     identity = PoseSE3(x=0.0, y=0.0, z=0.0, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
     ego_meta = EgoStateSE3Metadata(vehicle_name="redlight-synthetic", width=1.85, length=4.5, height=1.5,
                                    wheel_base=2.8, center_to_imu_se3=PoseSE3(x=1.4, y=0.0, z=0.0, qw=1.0, qx=0.0,
@@ -246,9 +253,10 @@ def write_log(root: Path, name: str, split: str, ts_us: np.ndarray, xy: np.ndarr
 
 
 def export_sequence(seq: Sequence, root: Path, name: str, split: str, config: WorldConfig,
-                    images: bool = True, with_map: bool = True) -> Path:
+                    images: bool = True, with_map: bool = True, id_base: int = 0, map_metadata=None) -> Path:
     """Write one simulated sequence as the 123D log ``root/logs/<split>/<name>`` (with its per-log map unless
-    ``with_map`` is False): every step's pose and lights, and (``images``) its camera frame. Returns the log
+    ``with_map`` is False, or the city map ``map_metadata`` names, whose objects for this sequence carry ids
+    shifted by ``id_base``): every step's pose and lights, and (``images``) its camera frame. Returns the log
     directory."""
     steps = len(seq.ego_s)
     ts_us = np.round(np.arange(steps) * DT * 1e6).astype(np.int64)
@@ -257,9 +265,26 @@ def export_sequence(seq: Sequence, root: Path, name: str, split: str, config: Wo
     frames = None
     if images:
         frames = [(int(ts_us[t]), render_frame(seq, t, config).transpose(1, 2, 0)) for t in range(steps)]
+    own_map = map_objects(seq, config, id_base) if with_map and map_metadata is None else None
     return write_log(root, name, split, ts_us, xy, yaw, seq.ego_v, seq.ego_a,
-                     [light_statuses(inters, t) for t in range(steps)], map_objects(seq, config) if with_map else None,
-                     frames, camera_intrinsics(config.image_height, config.image_width))
+                     [light_statuses(inters, t, id_base) for t in range(steps)], own_map,
+                     frames, camera_intrinsics(config.image_height, config.image_width), map_metadata=map_metadata)
+
+
+def write_city_map(root: Path, location: str, split: str, objects: list):
+    """Write one map that many logs share (as nuPlan's cities are shared): ``root/maps/...`` by py123d's map
+    writer, not per log. Returns its ``MapMetadata`` for ``export_sequence``."""
+    from py123d.api.map.arrow.arrow_map_writer import ArrowMapWriter
+    from py123d.datatypes import MapMetadata
+
+    meta = MapMetadata(dataset=DATASET, location=location, map_has_z=False, map_is_per_log=False, split=split,
+                       log_name=None)
+    writer = ArrowMapWriter(force_map_conversion=True, maps_root=Path(root) / "maps", logs_root=Path(root) / "logs")
+    writer.reset(meta)
+    for obj in objects:
+        writer.write_map_object(obj)
+    writer.close()
+    return meta
 
 
 def export_world(out: str | Path, sequences: int, seed: int = 0, config: WorldConfig | None = None,

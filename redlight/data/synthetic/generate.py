@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from redlight import progress as run_progress
 from redlight.data import ego_reference
 from redlight.data.codecs import RENDERED
 from redlight.data.schema import IMAGE_FRAMES, SCHEMA_VERSION, TL_NONE
@@ -175,6 +176,7 @@ def generate_dataset(
             def frames(results=results, counts=counts):
                 for samples, seen in results:
                     bar.update(1)
+                    run_progress.report("data", bar.n, sequences, "sequences")
                     counts["frames"] += seen["frames"]
                     counts["visible"] += seen["visible"]
                     yield from samples
@@ -198,4 +200,5 @@ def generate_dataset(
         "lamp_visibility": visibility,
     }
     write_manifest(out, splits, generator, RENDERED)
+    run_progress.finish("data")
     return out

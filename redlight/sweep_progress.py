@@ -1,0 +1,180 @@
+"""The sweep's one progress display, and the times it records.
+
+One line: runs done of all, each active run with its stage and how far that stage is (the fit's step of its
+max steps, data generation's sequences, the closed loop's scenarios), the time elapsed, and an ETA for the whole
+sweep from the rates measured so far. On a terminal it is one line redrawn in place (tqdm); in a log file (CI,
+SLURM) a plain line every ``LOG_INTERVAL_S``. The children's own output stays in each run's stage logs.
+
+The ETA: an active fit's remaining steps at its measured step rate, plus, for its later stages and for every run
+not started, the times finished runs took: those of the runs as fast as the latest finished one (a blind bound
+trains faster than a camera model, so the camera runs that follow are predicted from a camera run).
+"""
+
+from __future__ import annotations
+
+import platform
+import sys
+import threading
+import time
+from pathlib import Path
+
+from redlight import progress
+
+LOG_INTERVAL_S = 30.0
+TTY_INTERVAL_S = 1.0
+STAGE_ORDER = ("fit", "test", "closed-loop", "dagger", "dagger-control")
+
+
+def machine() -> dict:
+    """What the run's numbers depend on: cores, the CPU's model, torch's threads and CPU kernels' instruction set,
+    and the device."""
+    import torch
+
+    model = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return {"cores": os.cpu_count(), "cpu": model, "torch_threads": torch.get_num_threads(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
+
+
+def _clock(seconds: float | None) -> str:
+    if seconds is None:
+        return "--"
+    seconds = int(round(seconds))
+    h, rest = divmod(seconds, 3600)
+    return f"{h}:{rest // 60:02d}:{rest % 60:02d}" if h else f"{rest // 60}:{rest % 60:02d}"
+
+
+def run_seconds(stages: dict) -> float:
+    """A run's wall time over its top-level stages (those the sweep ran: fit, test, closed loop, DAgger)."""
+    return float(sum(rec.get("seconds", 0.0) for name, rec in stages.items() if name in STAGE_ORDER))
+
+
+def work_seconds(stages: dict) -> float:
+    """``run_seconds`` without data generation (done inside the first run's fit, once for the sweep)."""
+    return run_seconds(stages) - float((stages.get("data") or {}).get("seconds", 0.0))
+
+
+def estimate_remaining(finished: list[dict], active: list[dict], pending: int) -> float | None:
+    """Seconds left: ``finished`` are the finished runs' stage records (this sweep's), ``active`` the running runs'
+    (their stage, its progress and start), ``pending`` the runs not started. None until a rate is measured."""
+    if finished:
+        latest = finished[-1]
+        rate = _steps_per_s(latest)
+        alike = [f for f in finished if rate is None or _steps_per_s(f) is None
+                 or 1 / 1.5 <= _steps_per_s(f) / rate <= 1.5]
+        per_run = sum(work_seconds(f) for f in alike) / len(alike)
+        after_fit = sum(run_seconds({k: v for k, v in f.items() if k != "fit"}) for f in alike) / len(alike)
+    else:
+        per_run = after_fit = None
+    total = 0.0
+    for run in active:
+        fit = run.get("fit")
+        if run.get("stage") == "fit" and fit and fit.get("total") and fit.get("done", 0) > 0:
+            left = (fit["total"] - fit["done"]) / (fit["done"] / max(time.time() - fit["start"], 1e-9))
+            if after_fit is None:
+                return None
+            total += left + after_fit
+        elif per_run is None:
+            return None
+        else:
+            total += max(per_run - (time.time() - run["started"]), 0.0)
+    if pending:
+        if per_run is None:
+            return None
+        total += pending * per_run
+    return total
+
+
+def _steps_per_s(stages: dict) -> float | None:
+    fit = stages.get("fit") or {}
+    return fit.get("steps_per_s")
+
+
+class SweepDisplay:
+    """The live display of one sweep run: ``start``/``done`` as runs begin and end, ``message`` for a line above
+    it, ``close`` at the end. ``runs``: the number of runs this invocation covers."""
+
+    def __init__(self, runs: int, out=sys.stdout, tty: bool | None = None):
+        self.total, self.out = runs, out
+        self.tty = out.isatty() if tty is None else tty
+        self.began = time.time()
+        self.finished: list[dict] = []
+        self.done = 0
+        self.active: dict[str, dict] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._bar = None
+        if self.tty:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=runs, file=out, bar_format="{desc}", dynamic_ncols=True, leave=True)
+        self._last_line = 0.0
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def start(self, name: str, folder: Path) -> None:
+        with self._lock:
+            self.active[name] = {"folder": Path(folder), "started": time.time()}
+        self.message(f"[start] {name}")
+
+    def done_run(self, name: str, status: str, stages: dict | None) -> None:
+        with self._lock:
+            self.active.pop(name, None)
+            self.done += 1
+            if status == "finished" and stages:
+                self.finished.append(stages)
+        self.message(f"[{status}] {name}")
+
+    def skipped(self, name: str) -> None:
+        with self._lock:
+            self.done += 1
+        self.message(f"[skip] {name}: finished")
+
+    def message(self, text: str) -> None:
+        if self._bar is not None:
+            self._bar.write(text, file=self.out)
+        else:
+            print(text, file=self.out, flush=True)
+
+    def line(self) -> str:
+        """The status line now."""
+        with self._lock:
+            parts, active = [], []
+            for name, run in self.active.items():
+                state = progress.read(run["folder"] / "progress.json") or {}
+                stage = state.get("current")
+                record = (state.get("stages") or {}).get(stage) or {}
+                where = stage or "starting"
+                if record.get("total"):
+                    where += f" {record['done']}/{record['total']} {record.get('unit', '')}".rstrip()
+                parts.append(f"{name}: {where}")
+                active.append({"stage": stage, "started": run["started"],
+                               "fit": record if stage == "fit" else None})
+            pending = self.total - self.done - len(self.active)
+            eta = estimate_remaining(self.finished, active, pending)
+        return (f"sweep {self.done}/{self.total} runs | {'; '.join(parts) or 'idle'} | elapsed "
+                f"{_clock(time.time() - self.began)} | ETA {_clock(eta)}")
+
+    def _loop(self) -> None:
+        while not self._stop.wait(TTY_INTERVAL_S if self.tty else 1.0):
+            if self.tty:
+                self._bar.set_description_str(self.line())
+            elif time.time() - self._last_line >= LOG_INTERVAL_S:
+                self._last_line = time.time()
+                print(self.line(), file=self.out, flush=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        if self._bar is not None:
+            self._bar.set_description_str(self.line())
+            self._bar.close()

@@ -1,0 +1,126 @@
+"""A sweep that shows where it is: the dry run prints exactly what then runs, run.json holds every stage's times,
+the progress file a run's process writes, the display's line and ETA, and the report's cost table."""
+
+import io
+import json
+import os
+import shlex
+import time
+
+from test_sweep import stub_sweep
+
+from redlight import progress
+from redlight.report.cost import cost_section
+from redlight.sweep import dry_run, load_sweep, run_sweep
+from redlight.sweep_progress import SweepDisplay, estimate_remaining
+
+
+def _commands(text: str) -> list[list[str]]:
+    """The commands of a dry run's lines, without their environment prefix."""
+    out = []
+    for line in text.splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        words = shlex.split(line)
+        out.append([w for w in words if not ("=" in w.split("/")[0] and w.split("=")[0].isupper())])
+    return out
+
+
+def test_the_dry_run_prints_exactly_what_the_sweep_then_runs(tmp_path):
+    sweep = load_sweep(stub_sweep(tmp_path), tmp_path / "runs", seeds=[0, 1], closed_loop=3)
+    text = io.StringIO()
+    dry_run(sweep, out=text, only=[1])
+    assert "# seed1 (new)" in text.getvalue() and "seed0" not in text.getvalue()  # --only is honoured
+    planned = _commands(text.getvalue())
+    assert [c[2] for c in planned] == ["fit", "test"]
+    assert any(w.endswith("checkpoints/best.ckpt") for w in planned[1])  # what the test will load after the fit
+    assert run_sweep(sweep, only=[1], out=open(os.devnull, "w")) == 0
+    run = tmp_path / "runs" / "stub" / "seed1"
+    executed = [shlex.split(next(line[2:] for line in (run / f"{stage}.log").read_text().splitlines()
+                                 if line.startswith("$ "))) for stage in ("fit", "test")]
+    assert planned == executed
+    again = io.StringIO()
+    dry_run(sweep, out=again, only=[1])
+    assert _commands(again.getvalue()) == [] and "(finished: nothing to run)" in again.getvalue()
+
+
+def test_run_json_records_each_stage_and_the_sweep_its_wall_time(tmp_path):
+    sweep = load_sweep(stub_sweep(tmp_path), tmp_path / "runs")
+    began = time.time()
+    assert run_sweep(sweep, out=open(os.devnull, "w")) == 0
+    wall = time.time() - began
+    total = 0.0
+    for name in ("seed0", "seed1"):
+        info = json.loads((tmp_path / "runs" / "stub" / name / "run.json").read_text())
+        assert info["status"] == "finished" and set(info["stages"]) == {"fit", "test"}
+        for record in info["stages"].values():
+            assert record["returncode"] == 0 and record["seconds"] > 0 and record["start"] < record["end"]
+            total += record["seconds"]
+        assert info["machine"]["cores"] == os.cpu_count() and info["machine"]["cpu_capability"]
+    record = json.loads((tmp_path / "runs" / "stub" / "sweep.json").read_text())
+    assert 0 < total <= record["seconds"] <= wall + 0.01
+    assert record["runs"] == {"seed0": "finished", "seed1": "finished"}
+
+
+def test_the_progress_file_starts_and_ends_stages(tmp_path, monkeypatch):
+    path = tmp_path / "progress.json"
+    monkeypatch.setenv(progress.PROGRESS_ENV, str(path))
+    monkeypatch.setattr(progress, "_state", {"stages": {}, "current": None, "written": 0.0})
+    progress.report("data", 10, 40, "sequences")
+    progress.report("data", 40, 40, "sequences")
+    progress.report("fit", 1, 600, "steps")
+    state = progress.read(path)
+    assert state["current"] == "fit" and state["stages"]["data"]["done"] == 40
+    assert state["stages"]["data"]["end"] <= state["stages"]["fit"]["start"]
+    progress.finish("fit")
+    assert progress.read(path)["current"] is None and "end" in progress.read(path)["stages"]["fit"]
+    monkeypatch.delenv(progress.PROGRESS_ENV)
+    progress.report("test", 1, 2, "batches")  # without the variable: nothing written
+    assert "test" not in progress.read(path)["stages"]
+
+
+def test_the_eta_adds_the_fit_left_and_the_runs_to_come():
+    now = time.time()
+    finished = [{"fit": {"seconds": 100.0, "steps_per_s": 6.0}, "test": {"seconds": 20.0}}]
+    fit = {"done": 300, "total": 600, "start": now - 50.0}
+    # 300 steps left at 6 steps/s, the test after it (20 s), then two runs of 120 s.
+    eta = estimate_remaining(finished, [{"stage": "fit", "started": now - 50.0, "fit": fit}], 2)
+    assert abs(eta - (50.0 + 20.0 + 240.0)) < 0.5
+    assert estimate_remaining([], [{"stage": "data", "started": now, "fit": None}], 1) is None  # nothing measured
+    # A faster run (a blind bound) does not predict the camera runs after it.
+    blind = {"fit": {"seconds": 40.0, "steps_per_s": 15.0}, "test": {"seconds": 10.0}}
+    assert estimate_remaining([blind, *finished], [], 1) == 120.0
+
+
+def test_the_display_line_and_its_plain_lines_in_a_log(tmp_path):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "progress.json").write_text(json.dumps({"current": "fit", "stages": {
+        "fit": {"start": time.time() - 10, "done": 240, "total": 600, "unit": "steps"}}}))
+    out = io.StringIO()
+    display = SweepDisplay(6, out, tty=False)
+    display.skipped("blind-seed0")
+    display.start("baseline-seed0", folder)
+    line = display.line()
+    display.close()
+    assert line.startswith("sweep 1/6 runs | baseline-seed0: fit 240/600 steps | elapsed ")
+    assert line.endswith("ETA --")  # no finished run of this sweep yet to say how long the rest takes
+    assert out.getvalue().splitlines() == ["[skip] blind-seed0: finished", "[start] baseline-seed0"]
+
+
+def test_the_report_cost_table_and_its_machine_warning(tmp_path):
+    class Run:
+        def __init__(self, name, cpu):
+            self.name, self.folder = name, tmp_path / name
+            self.folder.mkdir()
+            (self.folder / "run.json").write_text(json.dumps({"stages": {
+                "fit": {"seconds": 300.0, "steps_per_s": 2.0}, "data": {"seconds": 100.0, "within": "fit"},
+                "test": {"seconds": 60.0}, "closed-loop (policy)": {"seconds": 40.0, "within": "test"}},
+                "machine": {"cpu": cpu, "cpu_capability": "AVX2", "cores": 2, "torch_threads": 2, "device": "cpu"}}))
+
+    (tmp_path / "sweep.json").write_text(json.dumps({"seconds": 730.0, "start": "a", "end": "b"}))
+    lines = cost_section([Run("a-seed0", "AMD EPYC"), Run("b-seed0", "Intel Xeon")], tmp_path)
+    text = "\n".join(lines)
+    assert "| a-seed0 | 300 (2.00 steps/s) | 100 | 60 | 40 | 0 | 360 |" in text
+    assert "The stages sum to 720 s; the last `redlight sweep` took 730 s" in text
+    assert "Warning: these runs ran on different machines" in text
