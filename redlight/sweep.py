@@ -515,7 +515,7 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     results: dict[str, str] = {}
-    from redlight.sweep_progress import SweepDisplay
+    from redlight.sweep_progress import SweepDisplay, busy_cores, busy_warning
 
     display = SweepDisplay(len(runs), out)
     began = time.time()
@@ -540,6 +540,10 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
         slots = list(range(max(1, parallel)))
         while pending and state["stop"] is None:
             while pending and len(active) < len(slots) and state["stop"] is None:
+                if not active:  # the sweep's own runs idle: what is busy now is someone else's
+                    warning = busy_warning(busy_cores(), os.cpu_count())
+                    if warning:
+                        display.message(warning)
                 run = pending.pop(0)
                 used = {s for _, s in active}
                 slot = next(s for s in slots if s not in used)

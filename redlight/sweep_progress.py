@@ -45,6 +45,41 @@ def machine() -> dict:
             "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
 
 
+BUSY_SHARE = 0.5
+"""Other processes using this many cores or more make the sweep warn (``busy_cores``)."""
+
+
+def busy_cores(interval_s: float = 0.5) -> float | None:
+    """Cores in use over ``interval_s``, from ``/proc/stat`` (None where there is none): taken before a run
+    starts, this is what other processes use. On 2 cores a 2-thread training step of the tiny model runs 3.4x
+    slower beside one busy process (OpenMP's threads wait on the taken core); OpenMP's passive wait makes that
+    1.4x but costs 8% on an idle machine, and one thread 0.9x, at other numbers (``bench_busy_machine.py``). So
+    the sweep warns, and leaves the threads, and so the numbers, as they are."""
+    def sample():
+        fields = [float(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+        return sum(fields), fields[3] + (fields[4] if len(fields) > 4 else 0.0)
+
+    try:
+        total0, idle0 = sample()
+        time.sleep(interval_s)
+        total1, idle1 = sample()
+    except (OSError, ValueError, IndexError):
+        return None
+    import os
+
+    spent = total1 - total0
+    return 0.0 if spent <= 0 else (1.0 - (idle1 - idle0) / spent) * (os.cpu_count() or 1)
+
+
+def busy_warning(busy: float | None, cores: int | None) -> str | None:
+    """The warning for ``busy`` cores in use by others, or None."""
+    if busy is None or busy < BUSY_SHARE:
+        return None
+    return (f"warning: other processes use {busy:.1f} of {cores} cores; torch's threads wait on taken cores (a "
+            "2-thread step ran 3.4x slower beside one busy process). Free the cores, or set OMP_NUM_THREADS to the "
+            "free ones (other numbers than an idle run's)")
+
+
 def _clock(seconds: float | None) -> str:
     if seconds is None:
         return "--"

@@ -124,3 +124,19 @@ def test_the_report_cost_table_and_its_machine_warning(tmp_path):
     assert "| a-seed0 | 300 (2.00 steps/s) | 100 | 60 | 40 | 0 | 360 |" in text
     assert "The stages sum to 720 s; the last `redlight sweep` took 730 s" in text
     assert "Warning: these runs ran on different machines" in text
+
+
+def test_a_busy_core_is_measured_and_warned_of():
+    import subprocess
+    import sys
+
+    from redlight.sweep_progress import busy_cores, busy_warning
+
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        busy = busy_cores(0.5)
+    finally:
+        hog.kill()
+    assert busy is not None and busy >= 0.7  # the spinning process's core
+    assert "other processes use" in busy_warning(busy, 2) and busy_warning(0.1, 2) is None
