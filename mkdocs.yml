@@ -34,4 +34,5 @@ nav:
   - Sweeps and the report: sweeps.md
   - Benchmarks: benchmarks.md
   - Results: results.md
+  - History: history.md
   - Design notes: design.md

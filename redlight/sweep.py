@@ -571,9 +571,19 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
         for r in failed:
             info = json.loads((r.folder / "run.json").read_text())
             print(f"  {r.name}: {info.get('stage')} exited {info.get('returncode')}; log {info.get('log')}", file=out)
+            for line in _tail(info.get("log")):
+                print(f"    | {line}", file=out)
         return 1
     print(f"sweep {sweep.name}: {len(runs)} runs finished under {sweep.runs[0].folder.parent}", file=out)
     return 0
+
+
+def _tail(log: str | None, lines: int = 15) -> list[str]:
+    """The last ``lines`` lines of a stage's log (what the failing process said last), or none."""
+    try:
+        return Path(log).read_text(errors="replace").splitlines()[-lines:] if log else []
+    except OSError:
+        return []
 
 
 def _write_sweep_record(sweep: Sweep, runs: list[Run], began: float, ended: float, results: dict) -> None:

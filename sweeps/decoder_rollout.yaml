@@ -1,7 +1,7 @@
 # A diagnostic, not the benchmark: the 2x2 and its bounds with the decoder trained on its own rollouts
 # (model.vla.decoder.training: rollout) instead of the expert's previous chunks (teacher forcing, the default).
 # Given the expert's chunks the trained decoders plan over a red line the expert stops at on 0-31% of the
-# braking frames; rolled out on their own, on 4-74% (docs/results.md, "Four times the budget").
+# braking frames; rolled out on their own, on 4-74% (docs/history.md, "World v5, scoring 1: four times the budget").
 # Each run pairs with the same condition and seed of sweeps/2x2.yaml (common random numbers).
 #   redlight sweep sweeps/decoder_rollout.yaml --closed-loop 100
 name: decoder_rollout

@@ -2,7 +2,7 @@
 # frames in their training split too (world.decision_frames.in_train), to tell whether the oracle's failure on
 # the decision slice is the training data's (25 red-decision frames among the 14,000 training frames) or the
 # model's. Compare with the same runs of sweeps/2x2.yaml. Oversampling decision points is what BR's weights do
-# by another route, so no shipped condition trains this way (docs/results.md, "The oracle on the decision slice").
+# by another route, so no shipped condition trains this way (docs/history.md, "The oracle on the decision slice").
 #   redlight sweep sweeps/oracle_decision_train.yaml --closed-loop 100 && redlight report runs/oracle_decision_train
 name: oracle_decision_train
 method: grid

@@ -178,6 +178,8 @@ def test_failed_runs_are_listed_and_the_sweep_exits_non_zero(tiny_dataset, tmp_p
     result = subprocess.run(sweep_cmd(path, tmp_path / "runs"), capture_output=True, text=True, timeout=300)
     assert result.returncode == 1
     assert "failed runs:" in result.stdout and "fit.log" in result.stdout
+    # ... with the last lines the failing stage wrote (its error names the missing dataset).
+    assert "    | " in result.stdout and "/nonexistent/dir" in result.stdout.split("failed runs:")[1]
 
 
 CLOSED_LOOP_STUB = """import json, os, sys

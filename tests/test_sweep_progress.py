@@ -140,3 +140,14 @@ def test_a_busy_core_is_measured_and_warned_of():
         hog.kill()
     assert busy is not None and busy >= 0.7  # the spinning process's core
     assert "other processes use" in busy_warning(busy, 2) and busy_warning(0.1, 2) is None
+
+
+def test_data_generation_reports_its_sequences(tmp_path, monkeypatch):
+    from redlight.data.synthetic.generate import generate_dataset
+
+    path = tmp_path / "progress.json"
+    monkeypatch.setenv(progress.PROGRESS_ENV, str(path))
+    monkeypatch.setattr(progress, "_state", {"stages": {}, "current": None, "written": 0.0})
+    generate_dataset(tmp_path / "data", sequences=4, seed=1, workers=1, progress=False)
+    data = progress.read(path)["stages"]["data"]
+    assert (data["done"], data["total"], data["unit"]) == (4, 4, "sequences") and data["end"] >= data["start"]

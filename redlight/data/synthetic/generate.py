@@ -163,7 +163,7 @@ def generate_dataset(
     assignment = split_assignment(sequences, seed, val_fraction, test_fraction)
     workers = workers if workers is not None else min(mp.cpu_count(), 8)
     bar = tqdm(total=sequences, desc=f"synth {out}", unit="seq", disable=not progress)
-    splits, visibility = {}, {}
+    splits, visibility, made = {}, {}, {"sequences": 0}
     pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
     try:
         for split in SPLITS:
@@ -176,7 +176,8 @@ def generate_dataset(
             def frames(results=results, counts=counts):
                 for samples, seen in results:
                     bar.update(1)
-                    run_progress.report("data", bar.n, sequences, "sequences")
+                    made["sequences"] += 1
+                    run_progress.report("data", made["sequences"], sequences, "sequences")
                     counts["frames"] += seen["frames"]
                     counts["visible"] += seen["visible"]
                     yield from samples
