@@ -191,6 +191,6 @@ def paired_figure(panels: list[tuple[str, list[tuple[str, dict[int, float], floa
         ax.set_yticks(range(len(comparisons)), [c[0] for c in comparisons][::-1], fontsize=10)
         ax.set_title(title, fontsize=11)
         ax.tick_params(axis="x", labelsize=9)
-    fig.suptitle("Paired differences (condition - reference): dots = seeds, bar = mean with 95% CI", fontsize=10)
-    fig.tight_layout()
+    fig.suptitle("Paired differences (condition - reference): dots = seeds, bar = mean with 95% CI", fontsize=11)
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.45 / fig.get_figheight()))  # room for the title above the grid
     return save(fig, path)
