@@ -27,7 +27,9 @@ def _path() -> Path | None:
 
 def report(stage: str, done: int, total: int | None, unit: str, force: bool = False) -> None:
     """Record that ``stage`` has done ``done`` of ``total`` ``unit`` (steps, sequences, scenarios, rounds).
-    The first report of a stage starts it (and ends the stage before); ``finish`` ends the last."""
+    The first report of a stage starts it (and ends the stage before); ``finish`` ends the last. A stage entered
+    again (DAgger's drives, one a round) adds its new interval to ``seconds``; ``first`` is the count its first
+    report gave (a resumed fit's restored step), so a rate is (done - first) / seconds."""
     path = _path()
     if path is None:
         return
@@ -35,9 +37,11 @@ def report(stage: str, done: int, total: int | None, unit: str, force: bool = Fa
     stages = _state["stages"]
     current = _state["current"]
     if current != stage:
-        if current is not None and "end" not in stages[current]:
-            stages[current]["end"] = now
-        stages.setdefault(stage, {"start": now})
+        if current is not None:
+            _close(stages[current], now)
+        record = stages.setdefault(stage, {"start": now, "seconds": 0.0, "first": int(done)})
+        record.pop("end", None)
+        record["since"] = now
         _state["current"] = stage
         force = True
     stages[stage].update({"done": int(done), "total": None if total is None else int(total), "unit": unit})
@@ -45,12 +49,26 @@ def report(stage: str, done: int, total: int | None, unit: str, force: bool = Fa
         _write(path, now)
 
 
+def _close(record: dict, now: float) -> None:
+    if "end" not in record:
+        record["seconds"] = record.get("seconds", 0.0) + now - record.get("since", record["start"])
+        record["end"] = now
+
+
+def seconds(record: dict, now: float | None = None) -> float:
+    """A stage record's time so far (its closed intervals, and the open one up to ``now``)."""
+    if "end" in record:
+        return float(record.get("seconds", record["end"] - record["start"]))
+    now = time.time() if now is None else now
+    return float(record.get("seconds", 0.0) + now - record.get("since", record["start"]))
+
+
 def finish(stage: str) -> None:
     """End ``stage`` (its last report stands)."""
     path = _path()
     if path is None or stage not in _state["stages"]:
         return
-    _state["stages"][stage].setdefault("end", time.time())
+    _close(_state["stages"][stage], time.time())
     if _state["current"] == stage:
         _state["current"] = None
     _write(path, time.time())

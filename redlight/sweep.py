@@ -156,13 +156,13 @@ def dagger_drive_request(sweep: Sweep) -> DriveRequest:
     return DriveRequest(split="test", scenarios=sweep.closed_loop or 100, lateral=tuple(MODE_FOLDERS))
 
 
-def dagger_command(sweep: Sweep, run: Run, control: bool = False) -> list[str]:
+def dagger_command(sweep: Sweep, run: Run, control: bool = False, fitted: bool = False) -> list[str]:
     """``redlight dagger`` on the run's fit config and tested checkpoint: rounds into ``<run>/dagger``, the
     final model tested and driven (``--closed-loop`` scenarios, else 100) as the run ``dagger_folder``.
     ``control``: the same with ``--fine_tune_only``, rounds into ``<run>/dagger_control``, evaluated as the run
     ``control_folder``."""
     return [sys.executable, "-m", "redlight", "dagger", "--config", str(run.folder / "config.yaml"),
-            "--ckpt_path", str(run.tested_checkpoint), "--rounds", str(sweep.dagger),
+            "--ckpt_path", str(_tested(run, fitted)), "--rounds", str(sweep.dagger),
             "--out", str(run.folder / ("dagger_control" if control else "dagger")),
             "--evaluate", str(_evaluated_folder(run, control)),
             "--closed-loop", str(dagger_drive_request(sweep).scenarios)] + (["--fine_tune_only"] if control else [])
@@ -307,6 +307,13 @@ def base_command(sweep: Sweep, run: Run) -> list[str]:
     return out
 
 
+def _tested(run: Run, fitted: bool) -> Path:
+    """The checkpoint test and DAgger load: ``run.tested_checkpoint``, or for a fit still to come (``fitted``) the
+    ``best.ckpt`` it leaves (``base.yaml``'s ``RunCheckpoint`` monitors ``val/tl/ade@3s``; a config that drops it
+    would test ``last.ckpt``, which the dry run cannot know before the fit)."""
+    return run.best_checkpoint if fitted else run.tested_checkpoint
+
+
 def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None,
                   num_nodes: int | None = None, fitted: bool = False) -> list[str]:
     """The fit or test command of a run, with its folder and checkpoint wired in (``fitted``: the test command
@@ -330,8 +337,7 @@ def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None
         if run.last_checkpoint.is_file():
             cmd.append(f"--ckpt_path={run.last_checkpoint}")
     else:
-        tested = run.best_checkpoint if fitted else run.tested_checkpoint
-        cmd += [f"--ckpt_path={tested}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
+        cmd += [f"--ckpt_path={_tested(run, fitted)}", f"--model.metrics_path={run.folder / 'metrics.json'}"]
         if stage == "test" and sweep.closed_loop and _missing_modes(sweep, run):
             cmd += closed_loop_callback_args(sweep)
     return cmd
@@ -361,33 +367,42 @@ def _write_status(run: Run, status: str, **extra) -> None:
 
 
 def _record_stage(run: Run, stage: str, start: float, end: float, code: int, child: dict | None) -> None:
-    """Add a stage's times to run.json: its start, end and seconds, and what its process reported of the stages
-    inside it (data generation and the fit's steps in the fit; the test and each closed-loop mode in the test)."""
+    """Add a stage's times to run.json: its start, end and seconds (summed over attempts: an interrupted fit and
+    its resumption), and what its process reported of the stages inside it, as ``<stage>/<name>`` (data
+    generation in the fit, the closed-loop modes in the test or in DAgger) beside the fit's steps and their
+    rate."""
     if global_rank() != 0:
         return
     info = _read_status(run)
     stages = info.setdefault("stages", {})
-    stages[stage] = {"start": _iso(start), "end": _iso(end), "seconds": round(end - start, 3), "returncode": code}
+    prior = stages.get(stage)
+    record = {"start": _iso(start), "end": _iso(end), "seconds": round(end - start, 3), "returncode": code}
+    if prior:  # an earlier attempt of this stage (interrupted or failed): its time counts too
+        record.update(start=prior["start"], seconds=round(prior["seconds"] + end - start, 3),
+                      attempts=prior.get("attempts", 1) + 1)
+    stages[stage] = record
     for name, rec in ((child or {}).get("stages") or {}).items():
         if "start" not in rec:
             continue
-        sub = {"start": _iso(rec["start"]), "end": _iso(rec.get("end", end)),
-               "seconds": round(rec.get("end", end) - rec["start"], 3), "done": rec.get("done"),
-               "total": rec.get("total"), "unit": rec.get("unit")}
-        if name == stage:  # the fit's own record: its steps and their rate, beside the stage's wall time
-            stages[stage].update({k: sub[k] for k in ("done", "total", "unit")})
-            if sub["unit"] == "steps" and sub["seconds"] > 0:
-                stages[stage]["steps_per_s"] = round(sub["done"] / sub["seconds"], 3)
+        spent = progress.seconds(rec, end)
+        sub = {"start": _iso(rec["start"]), "end": _iso(rec.get("end", end)), "seconds": round(spent, 3),
+               "done": rec.get("done"), "total": rec.get("total"), "unit": rec.get("unit")}
+        if name == stage:  # the stage's own count (the fit's steps), beside the stage's wall time
+            record.update({k: sub[k] for k in ("done", "total", "unit")})
+            steps = (rec.get("done") or 0) - (rec.get("first") or 0)  # a resumed fit's restored steps excluded
+            if sub["unit"] == "steps" and spent > 0 and steps > 0:
+                record["steps_per_s"] = round(steps / spent, 3)
         else:
-            stages[name] = {**sub, "within": stage}
+            stages[f"{stage}/{name}"] = sub
     atomic_write_json(run.folder / "run.json", info)
 
 
 def machine_record(env: dict) -> dict:
-    """The machine a run's stages ran on (``sweep_progress.machine``), with the torch threads its processes get."""
+    """The machine a run's stages ran on (``sweep_progress.machine``), with the torch threads and the GPU its
+    processes get (the slot's ``OMP_NUM_THREADS`` and ``CUDA_VISIBLE_DEVICES``)."""
     from redlight.sweep_progress import machine
 
-    record = machine()
+    record = machine(env.get("CUDA_VISIBLE_DEVICES"))
     if env.get("OMP_NUM_THREADS"):
         record["torch_threads"] = int(env["OMP_NUM_THREADS"])
     return record
@@ -424,7 +439,8 @@ def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children
         return _closed_loop_stages(sweep, run, env, children, stopping, [], [])
     run.folder.mkdir(parents=True, exist_ok=True)
     fit_cmd = stage_command(sweep, run, "fit", devices, num_nodes)
-    _write_status(run, "running", fit_command=fit_cmd, machine=machine_record(env))
+    machine = {"machine": machine_record(env)} if global_rank() == 0 else {}  # rank 0 writes run.json
+    _write_status(run, "running", fit_command=fit_cmd, **machine)
     ended = _stage(sweep, run, "fit", fit_cmd, env, children, stopping)
     if ended:
         return ended
@@ -559,7 +575,8 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
         display.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    _write_sweep_record(sweep, runs, began, time.time(), results)
+    if only is None:  # an array task (--only) covers one run: its wall time is not the sweep's
+        _write_sweep_record(sweep, runs, began, time.time(), results)
     failed = [r for r in runs if results.get(r.name) == "failed"]
     if state["stop"] is not None:
         name = signal.Signals(state["stop"]).name
@@ -613,7 +630,8 @@ def planned_stages(sweep: Sweep, run: Run, devices: int | None = None, num_nodes
                                                            int(threads) if threads else None)))
     for control in (False, True):
         if sweep.dagger and not _dagger_done(sweep, run, control):
-            planned.append(("dagger-control" if control else "dagger", dagger_command(sweep, run, control)))
+            planned.append(("dagger-control" if control else "dagger",
+                            dagger_command(sweep, run, control, fitted=not run.finished)))
     return planned
 
 

@@ -25,9 +25,9 @@ TTY_INTERVAL_S = 1.0
 STAGE_ORDER = ("fit", "test", "closed-loop", "dagger", "dagger-control")
 
 
-def machine() -> dict:
+def machine(visible_gpus: str | None = None) -> dict:
     """What the run's numbers depend on: cores, the CPU's model, torch's threads and CPU kernels' instruction set,
-    and the device."""
+    and the device (the first of ``visible_gpus``, a ``CUDA_VISIBLE_DEVICES`` value, where given)."""
     import torch
 
     model = platform.processor() or ""
@@ -42,7 +42,14 @@ def machine() -> dict:
 
     return {"cores": os.cpu_count(), "cpu": model, "torch_threads": torch.get_num_threads(),
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
+            "device": _device(torch, visible_gpus)}
+
+
+def _device(torch, visible_gpus: str | None) -> str:
+    if not torch.cuda.is_available():
+        return "cpu"
+    first = (visible_gpus or "0").split(",")[0].strip()
+    return torch.cuda.get_device_name(int(first)) if first.isdigit() else f"cuda ({first})"
 
 
 BUSY_SHARE = 0.5
@@ -95,7 +102,7 @@ def run_seconds(stages: dict) -> float:
 
 def work_seconds(stages: dict) -> float:
     """``run_seconds`` without data generation (done inside the first run's fit, once for the sweep)."""
-    return run_seconds(stages) - float((stages.get("data") or {}).get("seconds", 0.0))
+    return run_seconds(stages) - float((stages.get("fit/data") or {}).get("seconds", 0.0))
 
 
 def estimate_remaining(finished: list[dict], active: list[dict], pending: int) -> float | None:
@@ -113,8 +120,9 @@ def estimate_remaining(finished: list[dict], active: list[dict], pending: int) -
     total = 0.0
     for run in active:
         fit = run.get("fit")
-        if run.get("stage") == "fit" and fit and fit.get("total") and fit.get("done", 0) > 0:
-            left = (fit["total"] - fit["done"]) / (fit["done"] / max(time.time() - fit["start"], 1e-9))
+        steps = (fit or {}).get("done", 0) - (fit or {}).get("first", 0)  # a resumed fit's restored steps excluded
+        if run.get("stage") == "fit" and fit and fit.get("total") and steps > 0:
+            left = (fit["total"] - fit["done"]) / (steps / max(progress.seconds(fit), 1e-9))
             if after_fit is None:
                 return None
             total += left + after_fit

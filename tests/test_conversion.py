@@ -94,3 +94,20 @@ def test_a_failing_log_is_named_and_the_rerun_converts_only_the_rest(pickles, tm
 def test_bad_engine_input_is_named(pickles, tmp_path):
     with pytest.raises(Exception, match="--workers 0"):
         convert_pickles(pickles, tmp_path / "x", rear_axle_offset=0.0, workers=0)
+
+
+def test_a_rerun_with_other_options_converts_every_log_again(pickles, tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    for path in sorted(pickles.glob("*.pkl"))[:4]:
+        (src / path.name).write_bytes(path.read_bytes())
+    good = (src / "s3.pkl").read_bytes()
+    (src / "s3.pkl").write_bytes(b"not yet copied")
+    out = tmp_path / "out"
+    with pytest.raises(ScenarioError, match="1 of 4 logs failed"):
+        convert_pickles(src, out, rear_axle_offset=0.0, frame_stride=10)
+    (src / "s3.pkl").write_bytes(good)
+    summary = convert_pickles(src, out, rear_axle_offset=0.0, frame_stride=5)  # not the parts' stride
+    assert summary["timings"]["resumed_logs"] == 0
+    convert_pickles(src, tmp_path / "clean", rear_axle_offset=0.0, frame_stride=5)
+    assert digest(out) == digest(tmp_path / "clean")

@@ -82,7 +82,7 @@ def test_the_progress_file_starts_and_ends_stages(tmp_path, monkeypatch):
 def test_the_eta_adds_the_fit_left_and_the_runs_to_come():
     now = time.time()
     finished = [{"fit": {"seconds": 100.0, "steps_per_s": 6.0}, "test": {"seconds": 20.0}}]
-    fit = {"done": 300, "total": 600, "start": now - 50.0}
+    fit = {"done": 300, "total": 600, "start": now - 50.0, "since": now - 50.0, "seconds": 0.0, "first": 0}
     # 300 steps left at 6 steps/s, the test after it (20 s), then two runs of 120 s.
     eta = estimate_remaining(finished, [{"stage": "fit", "started": now - 50.0, "fit": fit}], 2)
     assert abs(eta - (50.0 + 20.0 + 240.0)) < 0.5
@@ -114,8 +114,9 @@ def test_the_report_cost_table_and_its_machine_warning(tmp_path):
             self.name, self.folder = name, tmp_path / name
             self.folder.mkdir()
             (self.folder / "run.json").write_text(json.dumps({"stages": {
-                "fit": {"seconds": 300.0, "steps_per_s": 2.0}, "data": {"seconds": 100.0, "within": "fit"},
-                "test": {"seconds": 60.0}, "closed-loop (policy)": {"seconds": 40.0, "within": "test"}},
+                "fit": {"seconds": 300.0, "steps_per_s": 2.0}, "fit/data": {"seconds": 100.0},
+                "test": {"seconds": 60.0}, "test/closed-loop (policy)": {"seconds": 40.0},
+                "dagger/closed-loop (policy)": {"seconds": 30.0}},
                 "machine": {"cpu": cpu, "cpu_capability": "AVX2", "cores": 2, "torch_threads": 2, "device": "cpu"}}))
 
     (tmp_path / "sweep.json").write_text(json.dumps({"seconds": 730.0, "start": "a", "end": "b"}))
@@ -151,3 +152,17 @@ def test_data_generation_reports_its_sequences(tmp_path, monkeypatch):
     generate_dataset(tmp_path / "data", sequences=4, seed=1, workers=1, progress=False)
     data = progress.read(path)["stages"]["data"]
     assert (data["done"], data["total"], data["unit"]) == (4, 4, "sequences") and data["end"] >= data["start"]
+
+
+def test_a_stage_entered_again_adds_its_time_and_a_resumed_fit_its_rate(tmp_path, monkeypatch):
+    path = tmp_path / "progress.json"
+    monkeypatch.setenv(progress.PROGRESS_ENV, str(path))
+    monkeypatch.setattr(progress, "_state", {"stages": {}, "current": None, "written": 0.0})
+    clock = iter([100.0, 101.0, 105.0, 106.0, 110.0, 111.0, 111.0])
+    monkeypatch.setattr(progress.time, "time", lambda: next(clock))
+    progress.report("fit", 8000, 10000, "steps")  # resumed at step 8000 (t = 100)
+    progress.report("closed-loop (policy)", 0, 10, "scenarios")  # t = 101: the fit's interval ends
+    progress.report("fit", 8100, 10000, "steps")  # t = 105: entered again
+    progress.finish("fit")  # t = 106
+    fit = progress.read(path)["stages"]["fit"]
+    assert fit["seconds"] == 2.0 and fit["first"] == 8000 and fit["done"] == 8100  # 1 s + 1 s, 100 steps

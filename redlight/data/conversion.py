@@ -90,8 +90,24 @@ def part_of(out: Location, job: LogJob) -> Location:
     return out / PARTS_DIR / job.key
 
 
-def _done_part(out: Location, job: LogJob) -> LogDone | None:
-    """The outcome recorded in a committed part, or None when the part is missing or incomplete."""
+def fingerprint(options: dict, codec: FrameCodec) -> str:
+    """A digest of everything a part's samples depend on beside its log: the task's options, the codec and the
+    schema version. A part made with other options is not reused (it is converted again)."""
+    from dataclasses import asdict, is_dataclass
+
+    from redlight.data.schema import SCHEMA_VERSION
+
+    def plain(value):
+        return asdict(value) if is_dataclass(value) else str(value)
+
+    text = json.dumps({"options": options, "codec": codec.manifest(), "schema": SCHEMA_VERSION}, sort_keys=True,
+                      default=plain)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _done_part(out: Location, job: LogJob, digest: str) -> LogDone | None:
+    """The outcome recorded in a committed part made with the same options (``digest``), or None when the part
+    is missing, incomplete or made otherwise."""
     part = part_of(out, job)
     if not (part / "manifest.json").is_file():
         return None
@@ -100,7 +116,7 @@ def _done_part(out: Location, job: LogJob) -> LogDone | None:
     except DatasetError:
         return None
     generator = manifest["generator"]
-    if generator.get("source") != job.source:
+    if generator.get("source") != job.source or generator.get("fingerprint") != digest:
         return None
     return LogDone(job, samples=int(manifest["splits"]["samples"]["frames"]), stages=generator["stages"],
                    summary=generator["summary"], resumed=True)
@@ -108,14 +124,15 @@ def _done_part(out: Location, job: LogJob) -> LogDone | None:
 
 def run_job(job: LogJob, task: Callable[[LogJob, dict], LogOutput], options: dict, out: str,
             codec: FrameCodec) -> LogDone:
-    """Convert one log into its part, unless an earlier run did (a worker process's or a Ray task's body).
-    Any error is returned, not raised, so that the other logs go on."""
+    """Convert one log into its part, unless an earlier run did with the same options (a worker process's or a
+    Ray task's body). Any error is returned, not raised, so that the other logs go on."""
     root = Location.of(out)
-    done = _done_part(root, job)
-    if done is not None:
-        return done
+    digest = fingerprint(options, codec)
     part = part_of(root, job)
     try:
+        done = _done_part(root, job, digest)
+        if done is not None:
+            return done
         part.mkdir()
         clear_incomplete(part)
         output = task(job, options)
@@ -125,7 +142,8 @@ def run_job(job: LogJob, task: Callable[[LogJob, dict], LogOutput], options: dic
             splits[name] = write_split(part, name, samples, SHARD_SAMPLES, codec)
         stages = {**output.stages, "write": time.perf_counter() - start}
         write_manifest(part, splits, {"name": "redlight.part", "log": job.name, "source": job.source,
-                                      "split": job.split, "summary": output.summary, "stages": stages}, codec)
+                                      "split": job.split, "summary": output.summary, "stages": stages,
+                                      "fingerprint": digest}, codec)
     except Exception as err:  # noqa: BLE001 (a log's failure of any kind is named and the run goes on)
         return LogDone(job, error=f"{type(err).__name__}: {err}")
     return LogDone(job, samples=int(splits["samples"]["frames"]), stages=stages, summary=output.summary)
@@ -144,9 +162,12 @@ def _processes(jobs, task, options, out, codec, workers: int) -> Iterator[LogDon
     # the adapter made (py123d's take 4.5 s to import), where a spawned one would pay them again.
     context = get_context("fork" if "fork" in get_all_start_methods() else "spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures = [pool.submit(run_job, job, task, options, out, codec) for job in jobs]
+        futures = {pool.submit(run_job, job, task, options, out, codec): job for job in jobs}
         for future in as_completed(futures):
-            yield future.result()
+            try:
+                yield future.result()
+            except Exception as err:  # noqa: BLE001 (a worker that died, e.g. killed for memory: that log failed)
+                yield LogDone(futures[future], error=f"{type(err).__name__}: {err}")
 
 
 def _ray(jobs, task, options, out, codec, address: str, workers: int | None) -> Iterator[LogDone]:
@@ -161,11 +182,16 @@ def _ray(jobs, task, options, out, codec, address: str, workers: int | None) -> 
                  include_dashboard=False, log_to_driver=False, configure_logging=False)
         started = True
     try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(run_job)
-        pending = [remote.remote(job, task, options, out, codec) for job in jobs]
+        # Ray retries a task whose worker died (a node lost, the memory monitor); run_job returns its own errors.
+        remote = ray.remote(num_cpus=1, max_retries=2, retry_exceptions=False)(run_job)
+        refs = {remote.remote(job, task, options, out, codec): job for job in jobs}
+        pending = list(refs)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(ready[0])
+            try:
+                yield ray.get(ready[0])
+            except Exception as err:  # noqa: BLE001 (the task failed beyond its retries: that log failed)
+                yield LogDone(refs[ready[0]], error=f"{type(err).__name__}: {err}")
     finally:
         if started:
             ray.shutdown()
@@ -208,6 +234,8 @@ def convert_logs(jobs: list[LogJob], task: Callable[[LogJob, dict], LogOutput], 
     if len(set(names)) != len(names):
         twice = sorted({n for n in names if names.count(n) > 1})
         raise ConfigError(f"two logs share the name {twice[0]!r}: log names must be unique within a conversion")
+    if root.is_local:  # the tasks may run elsewhere (Ray): an absolute path means the same folder there
+        root = Location.of(root.local_path().resolve())
     root.mkdir()
     (root / PARTS_DIR).mkdir()
     clear_incomplete(root)
@@ -228,6 +256,10 @@ def convert_logs(jobs: list[LogJob], task: Callable[[LogJob, dict], LogOutput], 
             bar.set_postfix(frames=frames, failed=sum(d.error is not None for d in outcomes.values()), refresh=False)
             bar.update(1)
     ordered = [outcomes[job.name] for job in jobs]
+    for d in ordered:  # a part a task wrote where this process cannot see it (a Ray node's own disk) is no part
+        if d.error is None and not (part_of(root, d.job) / "manifest.json").is_file():
+            d.error = (f"its part {part_of(root, d.job)} is not visible here: on a Ray cluster, --out must be "
+                       "shared by every node (object storage such as s3://, or a shared filesystem)")
     failures = [d for d in ordered if d.error is not None]
     failures_file = root / PARTS_DIR / FAILURES
     if failures:

@@ -270,8 +270,8 @@ _MAPS: dict[tuple, tuple] = {}
 
 
 def _cached_map_content(map_api, scene, maps_root, log_dir: Path):
-    """``_map_content``, once per map and process: a per-log map is keyed by its log, a dataset's map (a city
-    that thousands of logs share) by its maps root, dataset and location."""
+    """``_map_content``, once per map and process for a dataset's map (a city that thousands of logs share), keyed
+    by its maps root, dataset and location; a per-log map is read with its log, as nothing else shares it."""
     meta = scene.log_metadata.map_metadata
     if map_api is None or meta is None or meta.map_is_per_log:
         return _map_content(map_api, log_dir)
@@ -629,10 +629,10 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
 
     split_of = {i: split for split, indices in split_logs(len(logs), seed, val_fraction, test_fraction).items()
                 for i in indices}
-    jobs = [LogJob(log.relative_to(src).as_posix(), str(log), split_of[i]) for i, log in enumerate(logs)]
+    jobs = [LogJob(log.relative_to(src).as_posix(), str(log.resolve()), split_of[i]) for i, log in enumerate(logs)]
     options = {"camera": camera, "image_size": tuple(image_size) if image_size is not None else None,
                "frame_stride": frame_stride, "targets": targets, "conditioning": conditioning, "codec": codec,
-               "maps_root": None if maps_root is None else str(maps_root)}
+               "maps_root": None if maps_root is None else str(Path(maps_root).resolve())}
     splits, done = convert_logs(jobs, convert_one_log, options, out, codec, workers, ray, progress, Log123dError)
     records = [d.summary for d in done]
     counts: Counter = Counter()

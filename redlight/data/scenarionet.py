@@ -327,7 +327,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
         raise InputNotFoundError(f"--src {src}: no .pkl scenario files")
     split_of = {i: split for split, indices in split_logs(len(files), seed, val_fraction, test_fraction).items()
                 for i in indices}
-    jobs = [LogJob(path.relative_to(src).as_posix(), str(path), split_of[i]) for i, path in enumerate(files)]
+    jobs = [LogJob(path.relative_to(src).as_posix(), str(path.resolve()), split_of[i]) for i, path in enumerate(files)]
     options = {"frame_stride": frame_stride, "targets": targets, "conditioning": conditioning,
                "rear_axle_offset": rear_axle_offset}
     splits, done = convert_logs(jobs, convert_one_scenario, options, out, FrameCodec(), workers, ray, progress,

@@ -42,11 +42,11 @@ def cost_section(runs, sweep_dir: Path) -> list[str]:
     total = 0.0
     for name, rec in timed.items():
         stages = rec["stages"]
-        driving = sum(v.get("seconds", 0.0) for k, v in stages.items() if k.startswith("closed-loop ("))
+        driving = sum(v.get("seconds", 0.0) for k, v in stages.items() if k.startswith("test/closed-loop ("))
         dagger = sum((stages.get(k) or {}).get("seconds", 0.0) for k in ("dagger", "dagger-control"))
         seconds = run_seconds(stages)
         total += seconds
-        lines.append(f"| {name} | {_cell(stages.get('fit'), rate=True)} | {_cell(stages.get('data'))} | "
+        lines.append(f"| {name} | {_cell(stages.get('fit'), rate=True)} | {_cell(stages.get('fit/data'))} | "
                      f"{_cell(stages.get('test'))} | {driving:.0f} | {dagger:.0f} | {seconds:.0f} |")
     lines.append("")
     try:
