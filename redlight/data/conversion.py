@@ -318,8 +318,3 @@ def timing_summary(done: list[LogDone], slowest: int = 5) -> dict:
     return {"slowest_logs": [{"log": d.job.name, "seconds": round(d.seconds, 3)} for d in ranked],
             "stage_share": {k: round(v / spent, 4) for k, v in sorted(totals.items(), key=lambda kv: -kv[1])},
             "log_seconds": round(spent, 3), "resumed_logs": sum(d.resumed for d in done)}
-
-
-def json_safe(value):
-    """A value as JSON holds it (numpy scalars and arrays as numbers and lists)."""
-    return json.loads(json.dumps(value, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)))

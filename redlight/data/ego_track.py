@@ -101,6 +101,17 @@ class TrackReport:
     abs_accel: np.ndarray = field(default_factory=lambda: np.zeros(0))
     abs_jerk: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
+    def to_record(self) -> dict:
+        """The report as JSON holds it (a conversion part's manifest records it); ``from_record`` reads it back."""
+        return {**{k: v.item() if isinstance(v, np.generic) else v for k, v in vars(self).items()},
+                "abs_accel": np.asarray(self.abs_accel, dtype=np.float64).tolist(),
+                "abs_jerk": np.asarray(self.abs_jerk, dtype=np.float64).tolist()}
+
+    @classmethod
+    def from_record(cls, record: dict) -> TrackReport:
+        return cls(**{**record, "abs_accel": np.asarray(record["abs_accel"], dtype=np.float64),
+                      "abs_jerk": np.asarray(record["abs_jerk"], dtype=np.float64)})
+
 
 def step_profile(pos: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """|a| (m/s²) and |jerk| (m/s³) of each step from positions (T, 2) on the 0.1 s grid, over runs of

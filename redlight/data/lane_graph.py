@@ -24,7 +24,7 @@ FORK_REACHED_M = 5.0
 a log that never gets there leaves the straightest exit."""
 
 
-def _stretch(path: np.ndarray, length: float) -> np.ndarray:
+def first_metres(path: np.ndarray, length: float) -> np.ndarray:
     """The first ``length`` metres of a polyline (N, 2): its points up to that arc length."""
     if len(path) < 2:
         return path
@@ -220,12 +220,12 @@ class Lanes:
         if not matches:
             return None
         nearest = min(matches, key=lambda m: m[2])
-        ahead = _stretch(np.asarray(driven, dtype=np.float64), DRIVEN_MATCH_M)
+        ahead = first_metres(np.asarray(driven, dtype=np.float64), DRIVEN_MATCH_M)
         if len(matches) == 1 or len(ahead) < 2 or np.linalg.norm(ahead[-1] - ahead[0]) < LANE_MATCH_M:
             return nearest[0], nearest[1]
         ahead = ahead[:: max(1, len(ahead) // 30)]  # about 1 m apart at most: the score needs no more
         reach = DRIVEN_MATCH_M * 1.5
-        scores = {(fid, i): float(distances_to_path(ahead, _stretch(self.route((fid, i), driven, reach)[0],
+        scores = {(fid, i): float(distances_to_path(ahead, first_metres(self.route((fid, i), driven, reach)[0],
                                                                     reach + LANE_MATCH_M)).mean())
                   for fid, i, _ in matches}
         best = min(scores, key=scores.get)

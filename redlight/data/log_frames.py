@@ -16,8 +16,8 @@ from redlight.data.history import STATES_NEEDED, measured_history, velocity_from
 from redlight.data.lane_graph import (
     Lanes,
     StopLines,
-    _stretch,
     arc_position,
+    first_metres,
     resample_polyline,
     route_turn_deg,
     to_ego_frame,
@@ -93,7 +93,7 @@ def ego_frame(pos: np.ndarray, heading: np.ndarray, valid: np.ndarray, t0: int, 
     if start is not None:
         length = max(path_length, ROUTE_LENGTH_M)
         path, route_lanes = lanes.route(start, driven, length)
-        path = path[: len(_stretch(path, length + 20.0)) + 1]  # a long last lane: only what is read of it
+        path = path[: len(first_metres(path, length + 20.0)) + 1]  # a long last lane: only what is read of it
     else:
         path, route_lanes = driven, []
     route = to_ego_frame(resample_polyline(path, ROUTE_SPACING_M, ROUTE_POINTS + 1), origin, h0)

@@ -49,7 +49,6 @@ from redlight.data.conversion import (
     LogJob,
     LogOutput,
     convert_logs,
-    json_safe,
     part_columns,
     remove_parts,
     timing_summary,
@@ -564,16 +563,6 @@ def find_logs(src: Path, maps: Path | None = None) -> tuple[list[Path], Path | N
     return logs, Path(maps) if maps is not None else (src / "maps" if (src / "maps").is_dir() else None)
 
 
-def _report_record(report: TrackReport) -> dict:
-    """A track report as JSON holds it (a part's manifest records it)."""
-    return json_safe(asdict(report))
-
-
-def _report_from(record: dict) -> TrackReport:
-    return TrackReport(**{**record, "abs_accel": np.asarray(record["abs_accel"], dtype=np.float64),
-                          "abs_jerk": np.asarray(record["abs_jerk"], dtype=np.float64)})
-
-
 def convert_one_log(job: LogJob, options: dict) -> LogOutput:
     """The engine's task for one 123D log (``conversion.convert_logs``): read it, convert it, and say what it
     found. ``options``: camera, image_size, frame_stride, targets, conditioning, codec, maps_root.
@@ -592,7 +581,7 @@ def convert_one_log(job: LogJob, options: dict) -> LogOutput:
         raise Log123dError(f"{log_dir}: {type(err).__name__}: {err}") from err
     summary = {"name": content.name, "dataset": content.dataset, "camera": content.camera or None,
                "unknown_rules": content.unknown_rules, "unknown_statuses": dict(result.unknown_statuses),
-               "offset": content.rear_axle_behind_centre_m, "track": _report_record(result.track),
+               "offset": content.rear_axle_behind_centre_m, "track": result.track.to_record(),
                "counts": {"frames": result.frames, "missing_camera": result.missing_camera,
                           "rules_unknown": result.rules_unknown, "detections_off_map": result.detections_off_map,
                           "passed_through": result.passed_through}}
@@ -665,7 +654,7 @@ def convert_directory(src: str | Path, out: str | Path, camera: str | None = DEF
                                  "cameras": {r["name"]: r["camera"] for r in records if r["camera"]},
                                  "image_size": coverage["image_size"]}, codec)
     remove_parts(out)
-    quality = track_quality([(r["dataset"], _report_from(r["track"])) for r in records], conditioning)
+    quality = track_quality([(r["dataset"], TrackReport.from_record(r["track"])) for r in records], conditioning)
     return {"logs": len(logs), "converted": len(kept), "logs_without_frames": len(logs) - len(kept),
             "frames": {k: v["frames"] for k, v in splits.items()}, "camera_coverage": coverage,
             "unknown_light_statuses": dict(sorted(unknown.items())),

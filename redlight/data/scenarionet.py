@@ -40,7 +40,6 @@ from redlight.data.conversion import (
     LogJob,
     LogOutput,
     convert_logs,
-    json_safe,
     part_columns,
     remove_parts,
     timing_summary,
@@ -295,7 +294,7 @@ def convert_one_scenario(job: LogJob, options: dict) -> LogOutput:
             options["rear_axle_offset"]).samples
     summary = {"file": path.name, "source": str(scenario["metadata"].get("dataset", "scenarionet")),
                "skipped": result.skipped, "unknown_states": dict(result.unknown_states), "offset": result.offset,
-               "track": json_safe(asdict(result.track))}
+               "track": result.track.to_record()}
     return LogOutput(result.samples, summary, {"read": read, "convert": time.perf_counter() - began - read},
                      extra)
 
@@ -340,8 +339,7 @@ def convert_directory(src: str | Path, out: str | Path, val_fraction: float = 0.
     for d in done:
         record = d.summary
         unknown.update(record["unknown_states"])
-        track = TrackReport(**{**record["track"], "abs_accel": np.asarray(record["track"]["abs_accel"]),
-                               "abs_jerk": np.asarray(record["track"]["abs_jerk"])})
+        track = TrackReport.from_record(record["track"])
         if track.repaired_timestamps:
             repairs[record["file"]] = track.repaired_timestamps
         if record["skipped"]:
