@@ -6,6 +6,7 @@ import bench_convert_123d
 import bench_convert_scale
 import bench_data
 import bench_decoder
+import bench_ema
 import bench_lane_index
 import bench_metrics
 import bench_report
@@ -23,6 +24,7 @@ if __name__ == "__main__":
     bench_lane_index.main()
     bench_reweighting.main()
     bench_train.main()
+    bench_ema.main()
     bench_decoder.main()
     bench_metrics.main()
     bench_report.main()

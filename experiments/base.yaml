@@ -28,6 +28,12 @@ trainer:
         filename: best
         save_last: true
         save_top_k: 1
+    # An exponential moving average of the weights (time constant about 100 steps): validation and the
+    # checkpoints hold the average (the trained weights ride along as `current_model_state`), so `test` on
+    # last.ckpt evaluates the average at the last step; `--model.eval_weights raw` evaluates the trained ones.
+    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+      init_args:
+        decay: 0.99
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step

@@ -79,12 +79,15 @@ def _data_parser(sub) -> None:
 
 
 def _engine_arguments(parser) -> None:
-    parser.add_argument("--workers", type=int, default=1, metavar="N",
-                        help="convert logs in N local processes (default 1: this process); with --ray, the CPUs of "
-                             "the local Ray it starts")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="convert logs in N local processes (default: this process); with --ray, the CPUs of "
+                             "the local Ray it starts (default: every CPU Ray finds, or the cluster's)")
     parser.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                         help="convert logs as Ray tasks, one a log: on a local Ray (no ADDRESS) or the cluster at "
                              "ADDRESS (e.g. ray://head:10001 or auto); the tasks write the output")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the complete dataset at --out (refused without it): every log is converted "
+                             "again, and the old dataset stays readable until the new one's manifest replaces it")
 
 
 def _codec_arguments(parser, default: str) -> None:
@@ -160,7 +163,8 @@ def _run_data(args) -> int:
         summary = convert_directory(args.src, args.out, val_fraction=args.val_fraction,
                                     test_fraction=args.test_fraction, seed=args.seed,
                                     frame_stride=args.frame_stride, conditioning=TrackConditioning(smooth=args.smooth),
-                                    rear_axle_offset=args.rear_axle_offset, workers=args.workers, ray=args.ray)
+                                    rear_axle_offset=args.rear_axle_offset, workers=args.workers, ray=args.ray,
+                                    overwrite=args.overwrite)
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "convert-123d":
         from redlight.data.ego_track import TrackConditioning
@@ -170,7 +174,7 @@ def _run_data(args) -> int:
                                image_size=tuple(args.image_size), frame_stride=args.frame_stride,
                                val_fraction=args.val_fraction, test_fraction=args.test_fraction, seed=args.seed,
                                conditioning=TrackConditioning(smooth=args.smooth), maps=args.maps,
-                               codec=_codec(args), workers=args.workers, ray=args.ray)
+                               codec=_codec(args), workers=args.workers, ray=args.ray, overwrite=args.overwrite)
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "export-123d":
         from redlight.data.synthetic.export_123d import export_world
@@ -263,7 +267,7 @@ def _sweep_parser(sub) -> None:
     sw.add_argument("--seeds", help="comma-separated seeds: adds a seed_everything axis to any sweep")
     sw.add_argument("--only", help="comma-separated run indices (used by SLURM array tasks)")
     sw.add_argument("--closed-loop", type=int, default=None, metavar="N",
-                    help="after test, drive each run's best checkpoint through N test scenarios in closed loop "
+                    help="after test, drive each run's tested checkpoint through N test scenarios in closed loop "
                          "(both the full loop and --lateral lane)")
     sw.add_argument("--dagger", type=int, default=None, metavar="ROUNDS",
                     help="after test (and closed loop), fine-tune each run with ROUNDS of DAgger and evaluate it as "
@@ -271,6 +275,10 @@ def _sweep_parser(sub) -> None:
     sw.add_argument("--dagger-control", action="store_true",
                     help="with --dagger: also DAgger's control, the same rounds of fine-tuning without its frames "
                          "(redlight dagger --fine_tune_only), evaluated as the run <condition>_finetune-seed<S>")
+    sw.add_argument("--test-checkpoint", choices=("final", "best"), default="final",
+                    help="what every run is tested, driven and fine-tuned on: final = last.ckpt, the weights at "
+                         "the last step (their EMA under base.yaml), the same budget for every condition; best = "
+                         "best.ckpt, each run's best validation (runs may then be tested at different steps)")
     sw.add_argument("--slurm", action="store_true", help="write runs/<sweep>/sweep.sbatch instead of running")
     sw.add_argument("--slurm-gpus", type=int, default=1, help="GPUs per run per node under SLURM")
     sw.add_argument("--slurm-nodes", type=int, default=1, help="nodes per run under SLURM")
@@ -290,7 +298,8 @@ def _run_sweep(args) -> int:
     from redlight.sweep import dry_run, load_sweep, run_sweep, write_slurm
 
     sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds), closed_loop=args.closed_loop,
-                       dagger=args.dagger, dagger_control=args.dagger_control)
+                       dagger=args.dagger, dagger_control=args.dagger_control,
+                       test_checkpoint=args.test_checkpoint)
     gpus = args.gpus.split(",") if args.gpus else None
     if args.dry_run:
         dry_run(sweep, args.devices, only=_ints(args.only), num_nodes=args.nodes, parallel=args.parallel, gpus=gpus)
@@ -307,13 +316,16 @@ def _report_parser(sub) -> None:
     rp = sub.add_parser("report", help="tables, figures and one HTML page from runs/<sweep>")
     rp.add_argument("sweep_dir", help="runs/<sweep>")
     rp.add_argument("--out", help="output folder (default: <sweep_dir>/report)")
+    rp.add_argument("--pool", nargs="+", default=[], metavar="SWEEP_DIR",
+                    help="the same sweep's folders from other machines, pooled: each (seed, machine kind) pair is "
+                         "one draw, paired within its machine")
     rp.add_argument("--print", action="store_true", help="also print the Markdown tables")
 
 
 def _run_report(args) -> int:
     from redlight.report.build import build_report
 
-    md, page, text = build_report(args.sweep_dir, args.out)
+    md, page, text = build_report(args.sweep_dir, args.out, pool=args.pool)
     if args.print:
         print(text)
     print(f"wrote {md} and {page}")

@@ -27,6 +27,7 @@ from redlight.metrics.functional.config import MetricConfig
 from redlight.metrics.functional.sensitivity import perturbed_inputs, sensitivity_rows
 from redlight.metrics.results import (
     SEQUENCE_SUMS_FILE,
+    TESTED_FILE,
     collection_columns,
     collection_results,
     collection_sequence_sums,
@@ -124,6 +125,11 @@ class RedLightModule(L.LightningModule):
             every validation too; false = at test and predict only. The checkpoint is
             chosen on ``val/tl/ade@3s``, which the probe does not touch, so switching it off changes no test
             number; the sweeps' CPU settings do (``experiments/sweep_cpu.yaml``).
+        eval_weights: which weights of a checkpoint ``test``, ``validate`` and ``predict`` evaluate when the fit
+            averaged them (``EMAWeightAveraging`` in the trainer's callbacks, whose checkpoints hold the average
+            as their weights and the trained ones beside it): ``averaged`` (the checkpoint's weights) or ``raw``
+            (the trained weights, the same as a fit without the average). A checkpoint without an average has
+            one set of weights, and both read it.
     """
 
     def __init__(
@@ -136,6 +142,7 @@ class RedLightModule(L.LightningModule):
         on_nonfinite: Literal["raise", "skip"] = "raise",
         metrics_path: str | None = None,
         probe_at_validation: bool = True,
+        eval_weights: Literal["averaged", "raw"] = "averaged",
     ):
         super().__init__()
         vla, loss, optim = (copy.deepcopy(as_config(cls, v)) for cls, v in
@@ -150,6 +157,9 @@ class RedLightModule(L.LightningModule):
         self.metric_config, self.bootstrap_config = metrics, bootstrap
         self.on_nonfinite, self.metrics_path = on_nonfinite, metrics_path
         self.probe_at_validation = probe_at_validation
+        self.eval_weights = eval_weights
+        self.tested: dict | None = None
+        """What the last checkpoint loaded outside a fit holds: its step and which weights were read."""
         self.vla = VLA(vla)
         collections = stage_collections(metrics)
         self.val_metrics, self.test_metrics = collections["val"], collections["test"]
@@ -347,6 +357,8 @@ class RedLightModule(L.LightningModule):
                 # Per-sequence sums first: a run with metrics.json is finished, and its report pairs seeds on them.
                 with atomic_path(Path(path).with_name(SEQUENCE_SUMS_FILE), suffix=".npz") as tmp:
                     np.savez(tmp, **{k: np.asarray(v) for k, v in sums.items()})
+                if self.tested is not None:  # before metrics.json: a finished run always names what it tested
+                    atomic_write_json(Path(path).with_name(TESTED_FILE), self.tested)
                 atomic_write_json(path, json_safe(self.last_test_results))
                 frames = self.qualitative_frames()
                 if frames is not None:
@@ -375,6 +387,7 @@ class RedLightModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         self._apply_stored_decoder_defaults(checkpoint)
+        self._choose_eval_weights(checkpoint)
         rng = checkpoint.get("redlight_rng")
         if not rng:
             return
@@ -385,6 +398,20 @@ class RedLightModule(L.LightningModule):
         random.setstate((p["version"], tuple(int(x) for x in p["state"].tolist()), p["gauss"]))
         if "cuda" in rng and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(rng["cuda"])
+
+    def _choose_eval_weights(self, checkpoint: dict) -> None:
+        """Outside a fit, record the checkpoint's step and weights (``tested.json`` beside ``metrics.json``) and,
+        for ``eval_weights: raw``, put the trained weights where Lightning loads from (this hook runs before
+        the state dict is loaded). In a fit the averaging callback restores both sets itself."""
+        trainer = self._trainer
+        if trainer is None or trainer.state.fn in (None, "fit"):
+            return
+        averaged = "current_model_state" in checkpoint
+        if averaged and self.eval_weights == "raw":
+            checkpoint["state_dict"] = checkpoint["current_model_state"]
+        self.tested = {"step": int(checkpoint.get("global_step", -1)),
+                       "weights": ("ema" if self.eval_weights == "averaged" else "raw") if averaged else "raw",
+                       "checkpoint": str(trainer.ckpt_path) if trainer.ckpt_path else None}
 
     def _apply_stored_decoder_defaults(self, checkpoint: dict) -> None:
         """A checkpoint whose stored decoder config lacks a field of ``DecoderConfig.STORED_DEFAULTS`` was made

@@ -3,9 +3,10 @@
 The same YAML runs under ``wandb sweep`` + ``wandb agent`` (its ``command`` uses ``${env}``/``${args}``) and
 here, with no server: every grid combination becomes one run folder ``runs/<sweep>/<run-name>/`` holding
 ``run.json`` (command, parameters, status), ``fit.log``/``test.log``, the resolved config, checkpoints and
-``metrics.json`` (test on the best checkpoint, with CIs). A run with ``metrics.json`` is finished and skipped;
-one with ``checkpoints/last.ckpt`` resumes from it; a failed run is listed at the end with its log path and
-the sweep exits non-zero. SIGTERM stops the children, keeps finished runs, and a rerun picks up the rest.
+``metrics.json`` (test on the final weights, ``last.ckpt``, with CIs; ``tested.json`` names the step and
+weights). A run with ``metrics.json`` is finished and skipped; one with ``checkpoints/last.ckpt`` resumes
+from it; a failed run is listed at the end with its log path and the sweep exits non-zero. SIGTERM stops the
+children, keeps finished runs, and a rerun picks up the rest.
 """
 
 from __future__ import annotations
@@ -61,6 +62,10 @@ class Run:
     params: dict
     folder: Path
     condition: str
+    test_checkpoint: str = "final"
+    """Which checkpoint test, closed loop and DAgger evaluate: ``final`` (``last.ckpt``: the weights at the
+    fit's last step, averaged when the fit averages them; every run of a grid at the same budget) or ``best``
+    (``best.ckpt``, each run's best validation, so runs of one grid may be tested at different steps)."""
 
     @property
     def finished(self) -> bool:
@@ -76,8 +81,11 @@ class Run:
 
     @property
     def tested_checkpoint(self) -> Path:
-        """What test and closed loop evaluate: ``best.ckpt``, or ``last.ckpt`` when there is no best."""
-        return self.best_checkpoint if self.best_checkpoint.is_file() else self.last_checkpoint
+        """What test and closed loop evaluate: ``last.ckpt``; with ``test_checkpoint: best``, ``best.ckpt`` (or
+        ``last.ckpt`` when there is no best)."""
+        if self.test_checkpoint == "best" and self.best_checkpoint.is_file():
+            return self.best_checkpoint
+        return self.last_checkpoint
 
 
 @dataclass
@@ -105,7 +113,7 @@ def drive_request(sweep: Sweep) -> DriveRequest:
 
 
 def closed_loop_command(sweep: Sweep, run: Run, modes: list[str], threads: int | None = None) -> list[str]:
-    """``redlight closed-loop`` on the run's fit config and best checkpoint, on the test split, for the
+    """``redlight closed-loop`` on the run's fit config and tested checkpoint, on the test split, for the
     ``--lateral`` modes still missing (one process; each mode writes its folder in the run folder). Used when
     a run was tested before (a resumed sweep); a fresh run drives inside its test stage
     (``ClosedLoopAfterTest``)."""
@@ -235,10 +243,12 @@ def format_arg(key: str, value) -> str:
 
 
 def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int] | None = None,
-               closed_loop: int | None = None, dagger: int | None = None, dagger_control: bool = False) -> Sweep:
+               closed_loop: int | None = None, dagger: int | None = None, dagger_control: bool = False,
+               test_checkpoint: str = "final") -> Sweep:
     """Parse and expand a sweep YAML. ``seeds`` adds (or replaces) a ``seed_everything`` axis; ``closed_loop``
     (scenarios) adds the closed-loop stages after test, ``dagger`` (rounds) the DAgger stage after those, and
-    ``dagger_control`` its fine-tune-only control after that.
+    ``dagger_control`` its fine-tune-only control after that; ``test_checkpoint`` (``final`` or ``best``) is
+    what every run is tested on (``Run.test_checkpoint``).
     They are flags, not YAML keys: W&B validates sweep YAMLs against its schema, which allows no additional
     top-level keys."""
     path = Path(path)
@@ -273,6 +283,8 @@ def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int
         raise SweepError(f"{path}: --dagger needs a positive number of rounds, got {dagger}")
     if dagger_control and not dagger:
         raise SweepError(f"{path}: --dagger-control is DAgger's control: it needs --dagger ROUNDS")
+    if test_checkpoint not in ("final", "best"):
+        raise SweepError(f"{path}: --test-checkpoint is 'final' or 'best', got {test_checkpoint!r}")
     sweep = Sweep(name=name, path=path, command=[str(c) for c in command], parameters=axes,
                   seeds=list(seeds) if seeds is not None else None, closed_loop=closed_loop, dagger=dagger,
                   dagger_control=dagger_control)
@@ -286,7 +298,8 @@ def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int
             raise SweepError(f"{path}: two grid points share the run name {rn!r}")
         seen.add(rn)
         condition = Path(str(p["config"])).stem if "config" in p else name
-        sweep.runs.append(Run(name=rn, params=p, folder=root / rn, condition=condition))
+        sweep.runs.append(Run(name=rn, params=p, folder=root / rn, condition=condition,
+                              test_checkpoint=test_checkpoint))
     return sweep
 
 
@@ -308,16 +321,19 @@ def base_command(sweep: Sweep, run: Run) -> list[str]:
 
 
 def _tested(run: Run, fitted: bool) -> Path:
-    """The checkpoint test and DAgger load: ``run.tested_checkpoint``, or for a fit still to come (``fitted``) the
-    ``best.ckpt`` it leaves (``base.yaml``'s ``RunCheckpoint`` monitors ``val/tl/ade@3s``; a config that drops it
-    would test ``last.ckpt``, which the dry run cannot know before the fit)."""
-    return run.best_checkpoint if fitted else run.tested_checkpoint
+    """The checkpoint test and DAgger load: ``run.tested_checkpoint``, or for a fit still to come (``fitted``)
+    the one it leaves: ``last.ckpt``, or with ``test_checkpoint: best`` the ``best.ckpt`` (``base.yaml``'s
+    ``RunCheckpoint`` monitors ``val/tl/ade@3s``; a config that drops it would test ``last.ckpt``, which the dry
+    run cannot know before the fit)."""
+    if fitted:
+        return run.best_checkpoint if run.test_checkpoint == "best" else run.last_checkpoint
+    return run.tested_checkpoint
 
 
 def stage_command(sweep: Sweep, run: Run, stage: str, devices: int | None = None,
                   num_nodes: int | None = None, fitted: bool = False) -> list[str]:
     """The fit or test command of a run, with its folder and checkpoint wired in (``fitted``: the test command
-    as it will run after a fit still to come, which leaves ``best.ckpt``).
+    as it will run after a fit still to come, which leaves ``last.ckpt`` and ``best.ckpt``).
 
     Only logger-independent arguments are added (every Lightning logger has ``save_dir``), so a sweep runs
     with W&B, CSV or TensorBoard alike; W&B's run fields travel as environment variables
@@ -361,9 +377,23 @@ def _write_status(run: Run, status: str, **extra) -> None:
     if global_rank() != 0:
         return  # under srun with several tasks only the first writes
     kept = {k: v for k, v in _read_status(run).items() if k in ("stages", "machine")}
+    tested = tested_record(run)
+    if tested is not None:
+        kept["tested"] = tested
     info = {"name": run.name, "condition": run.condition, "params": run.params, **kept, "status": status,
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
     atomic_write_json(run.folder / "run.json", info)
+
+
+def tested_record(run: Run) -> dict | None:
+    """What the run's test evaluated (``tested.json`` beside ``metrics.json``, written by the test: the step,
+    ``ema`` or ``raw`` weights, the checkpoint), or None before its test."""
+    from redlight.metrics.results import TESTED_FILE
+
+    try:
+        return json.loads((run.folder / TESTED_FILE).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _record_stage(run: Run, stage: str, start: float, end: float, code: int, child: dict | None) -> None:
@@ -431,8 +461,8 @@ def _run_stage(cmd: list[str], log: Path, env: dict, children: list) -> int:
 
 def execute_run(sweep: Sweep, run: Run, devices: int | None, env: dict, children: list, stopping,
                 num_nodes: int | None = None) -> str:
-    """Fit (resuming if possible), then test on the best checkpoint, then (``sweep.closed_loop``) drive it in
-    closed loop. Returns the final status."""
+    """Fit (resuming if possible), then test on the tested checkpoint (``Run.test_checkpoint``), then
+    (``sweep.closed_loop``) drive it in closed loop. Returns the final status."""
     if run_complete(sweep, run):
         return "finished"
     if run.finished:
@@ -674,6 +704,8 @@ def write_slurm(sweep: Sweep, script: Path, gpus_per_run: int = 1, nodes: int = 
         cmd += ["--closed-loop", str(sweep.closed_loop)]
     if sweep.dagger:  # each task runs its run's later stages too
         cmd += ["--dagger", str(sweep.dagger)] + (["--dagger-control"] if sweep.dagger_control else [])
+    if sweep.runs and sweep.runs[0].test_checkpoint != "final":
+        cmd += ["--test-checkpoint", sweep.runs[0].test_checkpoint]
     if devices:
         cmd += ["--devices", str(devices)]
     if nodes > 1:

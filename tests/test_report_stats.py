@@ -80,13 +80,20 @@ def test_sequences_are_paired_by_id_not_by_position():
 def test_the_minimum_detectable_difference_has_the_stated_power_in_simulation():
     cfg = StatsConfig()
     sigma_w, sigma_b, seeds = 0.02, 0.03, 5
-    mdd = minimum_detectable_difference(sigma_w, sigma_b, seeds, cfg)
-    assert mdd == pytest.approx(2.8016 * math.sqrt((sigma_w ** 2 + sigma_b ** 2) / seeds), rel=1e-3)
-    rng = np.random.default_rng(1)
-    per_seed = mdd + rng.normal(0, sigma_b, (40_000, seeds)) + rng.normal(0, sigma_w, (40_000, seeds))
-    se = math.sqrt((sigma_w ** 2 + sigma_b ** 2) / seeds)
-    power = float(np.mean(np.abs(per_seed.mean(axis=1)) > 1.959964 * se))
-    assert power == pytest.approx(0.80, abs=0.01)
+    for seeds, multiplier in ((3, 5.653), (5, 3.761), (10, 3.150)):
+        mdd = minimum_detectable_difference(sigma_w, sigma_b, seeds, cfg)
+        # t_{0.975, S-1} + t_{0.80, S-1} is 5.36, 3.72 and 3.14: the exact noncentral-t answer is a little wider.
+        assert mdd == pytest.approx(multiplier * math.sqrt((sigma_w ** 2 + sigma_b ** 2) / seeds), rel=2e-3)
+        # The verdict's own test (the t interval excludes 0) at that difference rejects 80% of the time.
+        rng = np.random.default_rng(seeds)
+        per_seed = mdd + rng.normal(0, sigma_b, (40_000, seeds)) + rng.normal(0, sigma_w, (40_000, seeds))
+        se = per_seed.std(axis=1, ddof=1) / math.sqrt(seeds)
+        critical = {3: 4.302653, 5: 2.776445, 10: 2.262157}[seeds]
+        power = float(np.mean(np.abs(per_seed.mean(axis=1)) > critical * se))
+        assert power == pytest.approx(0.80, abs=0.01), seeds
+    # Normal quantiles (what the power model used before) would claim 2.80: half the MDD at three seeds.
+    assert minimum_detectable_difference(sigma_w, sigma_b, 3) > 2 * 2.8016 * math.sqrt(
+        (sigma_w ** 2 + sigma_b ** 2) / 3)
 
 
 def test_seeds_needed_is_the_fewest_whose_detectable_difference_reaches_the_effect():
@@ -141,7 +148,8 @@ def test_the_report_opens_with_paired_verdicts_names_missing_runs_and_draws_the_
     assert "| aux - baseline | +0.010, +0.010 | +0.010 [+0.010, +0.010] | 0/2 | 2 seeds: no verdict |" in text
     assert "aux has no seed 2 (run baseline-seed2 has no partner)" in text
     assert "| baseline - blind | -0.050, -0.050, -0.050 |" in text
-    assert "Power, red-light overshoot:" in text and "needs 1 seed(s) at 80% power" in text  # no noise here
+    # No noise here: the fewest seeds a t test can use.
+    assert "Power, red-light overshoot:" in text and "needs 2 seed(s) at 80% power" in text
     assert (tmp_path / "report" / "paired.png").is_file()
 
 
@@ -206,3 +214,85 @@ def test_recovery_conditions_are_paired_with_the_same_condition_without_recovery
     pairs = comparisons([*runs, dagger, control])
     assert ("baseline", "baseline_finetune") in pairs and ("baseline_finetune", "baseline_dagger") in pairs
     assert not any(ref == "baseline_finetune" for ref, name in pairs if name != "baseline_dagger")
+
+
+def _set_run(folder, machine: dict | None = None, tested: dict | None = None):
+    import json
+
+    status = json.loads((folder / "run.json").read_text())
+    if machine is not None:  # the cost section lists the machines of runs with stage times
+        status.update(machine=machine, stages={"fit": {"seconds": 10.0, "returncode": 0}})
+    (folder / "run.json").write_text(json.dumps(status))
+    if tested is not None:
+        (folder / "tested.json").write_text(json.dumps(tested))
+
+
+def test_runs_from_two_machines_pool_as_draws_paired_within_each_machine(tmp_path):
+    """Seed s on machine A and seed s on machine B are two draws; Baseline of one machine never pairs with AUX of
+    the other. Machine A's AUX is 0.10 below its Baseline on every seed, machine B's 0.30 below: pooled, the six
+    draws' mean is -0.20 with the t interval over six values, and the same-seed spread check has its numbers."""
+    from redlight.report.build import build_report
+
+    a, b = tmp_path / "a" / "2x2", tmp_path / "b" / "2x2"
+    kinds = {a: {"cpu": "AMD EPYC", "cpu_capability": "AVX2", "device": "cpu"},
+             b: {"cpu": "AMD EPYC", "cpu_capability": "AVX512", "device": "cpu"}}
+    shifts = {a: -0.10, b: -0.30}
+    rng = np.random.default_rng(5)
+    for root in (a, b):
+        for seed in (0, 1, 2):
+            # A level that differs by machine and seed, shared by both conditions of that machine and seed.
+            base = 0.2 + 0.1 * seed + (0.3 if root == b else 0.0) + 0.01 * rng.random(10)
+            for name, aux, shift in (("baseline", False, 0.0), ("aux", True, shifts[root])):
+                paired_run(root, f"{name}-seed{seed}", {"aux": {"tl": aux, "sl": aux}}, [], seed, shift, base)
+                _set_run(root / f"{name}-seed{seed}", machine=kinds[root],
+                         tested={"step": 600, "weights": "ema", "checkpoint": "last.ckpt"})
+    _, _, alone = build_report(a, tmp_path / "alone")
+    assert "| aux - baseline | -0.100, -0.100, -0.100 | -0.100 [-0.100, -0.100] | 3/3 | better |" in alone
+    assert "pooled" not in alone and "all at step 600, EMA weights" in alone
+    _, _, text = build_report(a, tmp_path / "pooled", pool=[b])
+    assert "m1 = AMD EPYC / AVX2 / cpu; m2 = AMD EPYC / AVX512 / cpu" in text
+    assert "Each (seed, machine) pair is one draw" in text
+    row = next(line for line in text.splitlines() if line.startswith("| aux - baseline | "))
+    # Draws sort as 0@m1, 0@m2, 1@m1, ...: each machine's own difference, never across machines.
+    assert row.startswith("| aux - baseline | -0.100, -0.300, -0.100, -0.300, -0.100, -0.300 | -0.200 [")
+    # By hand: mean -0.2, sd 0.109545 (ddof 1), t_{0.975, 5} = 2.570582 -> half width 0.114960.
+    assert "-0.200 [-0.315, -0.085] | 6/6 | better |" in row
+    # Same seed, other machine: every seed's two draws differ by 0.2 (sd 0.141421); all six draws: 0.109545.
+    assert "0.141 / 0.110" in text
+    # The cost section's warning says what a run from another machine is.
+    assert "each (seed, machine) pair is a draw, paired within its machine" in text
+
+
+def test_the_run_table_names_the_step_and_weights_each_run_was_tested_on(tmp_path):
+    from redlight.report.build import build_report
+
+    for seed in (0, 1, 2):
+        for name, aux in (("baseline", False), ("aux", True)):
+            paired_run(tmp_path, f"{name}-seed{seed}", {"aux": {"tl": aux, "sl": aux}}, [], seed, 0.0,
+                       np.full(5, 0.3))
+            step = 400 if (name, seed) == ("aux", 1) else 600
+            _set_run(tmp_path / f"{name}-seed{seed}", tested={"step": step, "weights": "raw", "checkpoint": "x"})
+    _, _, text = build_report(tmp_path)
+    assert "| aux-seed1 | finished | 400, raw |" in text and "| aux-seed0 | finished | 600, raw |" in text
+    assert "runs tested at different steps or weights" in text
+
+
+def test_seed_spread_reads_a_variant_of_the_same_runs(tmp_path, capsys):
+    """The variance study's table: mean and sd over seeds per condition, for the run's test or its variant's."""
+    import json
+
+    from redlight.report.variance import grid_folders, main, seed_spread
+
+    key = "test/rule/decision/red_overshoot"
+    for seed, (tested, raw) in enumerate(((0.2, 0.1), (0.4, 0.5), (0.9, 0.3))):
+        run = tmp_path / f"aux-seed{seed}"
+        (run / "raw").mkdir(parents=True)
+        (run / "metrics.json").write_text(json.dumps({key: {"value": tested, "n": 5}}))
+        (run / "raw" / "metrics.json").write_text(json.dumps({key: {"value": raw, "n": 5}}))
+    (tmp_path / "aux-seed3").mkdir()  # not tested yet: left out
+    mean, sd, n = seed_spread(grid_folders(tmp_path))["aux"][key]
+    assert (mean, n) == (pytest.approx(0.5), 3) and sd == pytest.approx(np.std([0.2, 0.4, 0.9], ddof=1))
+    mean, sd, n = seed_spread(grid_folders(tmp_path, "raw"), seeds=[0, 1])["aux"][key]
+    assert (mean, n) == (pytest.approx(0.3), 2) and sd == pytest.approx(np.std([0.1, 0.5], ddof=1))
+    assert main([str(tmp_path), "--variant", "raw"]) == 0
+    assert "| aux | 0.300 ± 0.200 (3) |" in capsys.readouterr().out

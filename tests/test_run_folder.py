@@ -83,5 +83,5 @@ def test_predict_evaluate_and_compare_from_a_sweep_run_folder(tiny_dataset, tmp_
     from redlight.report.build import build_report
 
     _, page, text = build_report(baseline.folder.parent)
-    assert "| aux | ? | off | 1/1 |" in text and "Counterfactual probe" in text  # no run.json: in-process
+    assert "| aux | ? | 2, ema | off | 1/1 |" in text and "Counterfactual probe" in text  # no run.json: in-process
     assert page.read_text().count("data:image/png;base64,") >= 1

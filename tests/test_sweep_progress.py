@@ -33,7 +33,7 @@ def test_the_dry_run_prints_exactly_what_the_sweep_then_runs(tmp_path):
     assert "# seed1 (new)" in text.getvalue() and "seed0" not in text.getvalue()  # --only is honoured
     planned = _commands(text.getvalue())
     assert [c[2] for c in planned] == ["fit", "test"]
-    assert any(w.endswith("checkpoints/best.ckpt") for w in planned[1])  # what the test will load after the fit
+    assert any(w.endswith("checkpoints/last.ckpt") for w in planned[1])  # the final weights: one budget for all
     assert run_sweep(sweep, only=[1], out=open(os.devnull, "w")) == 0
     run = tmp_path / "runs" / "stub" / "seed1"
     executed = [shlex.split(next(line[2:] for line in (run / f"{stage}.log").read_text().splitlines()

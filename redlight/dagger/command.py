@@ -1,7 +1,7 @@
 """``redlight dagger``: closed-loop fine-tuning of a trained run with the world's expert as labeller.
 
     redlight dagger --config runs/2x2/baseline-seed0/config.yaml \\
-        --ckpt_path runs/2x2/baseline-seed0/checkpoints/best.ckpt --rounds 2
+        --ckpt_path runs/2x2/baseline-seed0/checkpoints/last.ckpt --rounds 2
 
 Rounds go to ``--out`` (default: ``dagger/`` beside the config; ``rounds.py`` describes them and how a rerun
 resumes). With ``--evaluate DIR`` the last round's model is then tested on the run's test split and driven

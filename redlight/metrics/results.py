@@ -14,6 +14,9 @@ from redlight.metrics.bootstrap import BootstrapConfig, bootstrap_intervals, seq
 from redlight.metrics.functional.summary import Spec
 
 SEQUENCE_SUMS_FILE = "metrics_sequences.npz"
+TESTED_FILE = "tested.json"
+"""Beside ``metrics.json``: what was tested, ``{"step": global step, "weights": "ema" | "raw", "checkpoint":
+path}``."""
 """Written beside ``metrics.json`` by ``test``: the per-sequence sums and counts of every test metric
 (``collection_sequence_sums``; the counts are each key's denominator, a sum of weights for a ratio spec),
 which ``report/stats.py`` pairs across conditions and seeds."""

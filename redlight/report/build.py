@@ -1,6 +1,7 @@
 """``redlight report runs/<sweep>``: ``report/report.md`` and one self-contained ``report/report.html``.
 
-Everything comes from the run folders: ``metrics.json`` (test on the best checkpoint, with CIs),
+Everything comes from the run folders: ``metrics.json`` (test on the tested checkpoint, with CIs; ``tested.json``
+names its step and weights; ``run.json`` the machine),
 ``config.yaml`` (the resolved LightningCLI config), ``qualitative.npz`` (overlay frames) and, when the runs
 were driven in closed loop, ``closed_loop*/closed_loop.json`` and their traces.
 """
@@ -51,6 +52,43 @@ class RunRecord:
     metrics: dict
     config: dict
     status: str
+    machine_label: str | None = None
+    """Set when the report pools runs from several kinds of machine (``collect_runs``): the short label of this
+    run's kind (``m1``, ``m2``, ...), so each (seed, machine) pair is its own draw."""
+
+    @cached_property
+    def run_status(self) -> dict:
+        path = self.folder / "run.json"
+        try:
+            return json.loads(path.read_text()) if path.is_file() else {}
+        except ValueError:
+            return {}
+
+    @cached_property
+    def tested(self) -> dict | None:
+        """What the test evaluated: ``{"step", "weights", "checkpoint"}`` (``tested.json``), or None for a run
+        tested before it was recorded."""
+        path = self.folder / "tested.json"
+        try:
+            return json.loads(path.read_text()) if path.is_file() else self.run_status.get("tested")
+        except ValueError:
+            return None
+
+    @property
+    def machine_kind(self) -> str:
+        """The kind of machine the run trained on, what byte-for-byte reproduction needs to be equal: the CPU
+        model, torch's CPU kernels' instruction set and the device (``run.json``); ``unknown`` without one."""
+        m = self.run_status.get("machine") or {}
+        if not m:
+            return "unknown"
+        return f"{m.get('cpu') or '?'} / {m.get('cpu_capability') or '?'} / {m.get('device') or '?'}"
+
+    @property
+    def draw(self):
+        """The key a paired comparison pairs on: the seed, or ``<seed>@<machine label>`` when runs of several
+        machine kinds are pooled (another CPU kind is another draw of the training noise)."""
+        seed = self.seed if self.seed is not None else 0
+        return seed if self.machine_label is None else f"{seed}@{self.machine_label}"
 
     def get(self, dotted: str, default=None):
         node = self.config
@@ -133,8 +171,26 @@ class RunRecord:
         return float(self.get("model.loss.reweighting.w_max", 15.0))
 
 
-def collect_runs(sweep_dir: str | Path) -> list[RunRecord]:
-    sweep_dir = Path(sweep_dir)
+def collect_runs(sweep_dir: str | Path, pool: list[str | Path] = ()) -> list[RunRecord]:
+    """The runs of ``sweep_dir`` and of the ``pool`` folders (the same sweep run on other machines). When they
+    span several machine kinds, each run gets its kind's label (``machine_labels``) and pairs only within it."""
+    runs = [r for folder in (sweep_dir, *pool) for r in _collect_folder(Path(folder))]
+    labels = machine_labels(runs)
+    if len(labels) > 1:
+        for r in runs:
+            r.machine_label = labels[r.machine_kind]
+    return runs
+
+
+def machine_labels(runs: list[RunRecord]) -> dict[str, str]:
+    """Machine kind -> ``m1``, ``m2``, ... in order of first appearance."""
+    labels: dict[str, str] = {}
+    for r in runs:
+        labels.setdefault(r.machine_kind, f"m{len(labels) + 1}")
+    return labels
+
+
+def _collect_folder(sweep_dir: Path) -> list[RunRecord]:
     if not sweep_dir.is_dir():
         raise InputNotFoundError(f"{sweep_dir}: no such sweep folder")
     runs = []
@@ -168,33 +224,39 @@ def delta_references(runs: list[RunRecord], base: RunRecord | None) -> dict[str,
     baselines = [r for r in runs if r.is_baseline]
     out = {}
     for r in runs:
-        same = [b for b in baselines if b.seed == r.seed and b.train_fraction == r.train_fraction]
-        same = same or [b for b in baselines if b.seed == r.seed]
+        same = [b for b in baselines if b.draw == r.draw and b.train_fraction == r.train_fraction]
+        same = same or [b for b in baselines if b.draw == r.draw]
         ref = max(same, key=lambda b: b.train_fraction) if same else base
         if ref is not None:
             out[r.name] = ref.name
     return out
 
 
-def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tuple[Path, Path, str]:
-    """Write report.md, report.html and the PNGs; returns their paths and the Markdown text."""
+def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None,
+                 pool: list[str | Path] = ()) -> tuple[Path, Path, str]:
+    """Write report.md, report.html and the PNGs; returns their paths and the Markdown text. ``pool``: folders
+    of the same sweep run on other machines, pooled with ``sweep_dir``'s runs (``collect_runs``)."""
     sweep_dir = Path(sweep_dir)
     out = Path(out_dir) if out_dir else sweep_dir / "report"
-    runs = _order(collect_runs(sweep_dir))
+    runs = _order(collect_runs(sweep_dir, pool))
     done = [r for r in runs if r.metrics]
     table = {r.name: r.metrics for r in done}
     base = _baseline(done)
     refs = delta_references(done, base)
-    several_seeds = len({r.seed for r in done}) > 1
+    several_seeds = len({r.draw for r in done}) > 1
     md = [f"# redlight report: {sweep_dir.name}", "",
-          f"{len(done)} of {len(runs)} runs have test metrics (best checkpoint, test split); values are "
+          f"{len(done)} of {len(runs)} runs have test metrics ({_tested_summary(done)}, test split); values are "
           "`value [95% CI] (n)`, CIs from a sequence-level bootstrap."
           + ((" Δ is against the Baseline of the same seed." if several_seeds else f" Δ is against `{base.name}`.")
              if base else ""), ""]
     md += verdict_matrix(done) if done else []
-    md += ["| run | status | BR weighters | aux TL/SL | train fraction | w_max |", "|---|---|---|---|---|---|"]
-    md += [f"| {r.name} | {r.status} | {'+'.join(r.weighters) or 'off'} | {int(r.aux[0])}/{int(r.aux[1])} | "
-           f"{r.train_fraction:g} | {r.w_max:g} |" for r in runs]
+    pooled = any(r.machine_label for r in runs)
+    md += pooling_lines(runs) if pooled else []
+    md += ["| run | status | tested (step, weights) | BR weighters | aux TL/SL | train fraction | w_max |"
+           + (" machine |" if pooled else ""), "|---|---|---|---|---|---|---|" + ("---|" if pooled else "")]
+    md += [f"| {r.name} | {r.status} | {_tested_cell(r)} | {'+'.join(r.weighters) or 'off'} | "
+           f"{int(r.aux[0])}/{int(r.aux[1])} | {r.train_fraction:g} | {r.w_max:g} |"
+           + (f" {r.machine_label} |" if pooled else "") for r in runs]
     md.append("")
     if done:
         # What the sweep found first: the paired verdicts' figure and the bounds figure, then the verdict
@@ -243,6 +305,36 @@ def build_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> tu
     html_path = out / "report.html"
     atomic_write_bytes(html_path, markdown_to_html(text, out, title=f"redlight report: {sweep_dir.name}").encode())
     return md_path, html_path, text
+
+
+def _tested_cell(run: RunRecord) -> str:
+    t = run.tested
+    return "-" if not t else f"{t.get('step', '?')}, {t.get('weights', '?')}"
+
+
+def _tested_summary(runs: list[RunRecord]) -> str:
+    """One phrase for what the runs were tested on: ``step 600, EMA weights`` when every run agrees, else what
+    differs (a grid compared at different budgets mixes the condition's effect with the selection's)."""
+    kinds = {(t.get("step"), t.get("weights")) if (t := r.tested) else None for r in runs}
+    if kinds == {None}:
+        return "checkpoint not recorded"
+    if len(kinds) == 1:
+        step, weights = next(iter(kinds))
+        return f"all at step {step}, {'EMA' if weights == 'ema' else 'trained'} weights"
+    return "**runs tested at different steps or weights: see the run table**"
+
+
+def pooling_lines(runs: list[RunRecord]) -> list[str]:
+    """The pooling note: the machine kinds and what a draw is."""
+    labels = machine_labels(runs)
+    return ["Runs from several kinds of machine are pooled: "
+            + "; ".join(f"{label} = {kind}" for kind, label in labels.items())
+            + ". A trained run reproduces byte for byte only on one kind of CPU; on another, the kernels round "
+            "differently and training draws new noise, as a new seed would. Each (seed, machine) pair is one "
+            "draw, paired only with the other conditions of its own seed and machine. Draws with the same seed "
+            "share their initial weights and data order, so they are not fully independent; the verdicts count "
+            "them as independent draws, and the check under the verdict matrix compares their spread with that "
+            "of different seeds.", ""]
 
 
 HEADLINE_KEYS = [("TL ADE@3s (m)", "tl/ade@3s"), ("non-TL ADE@3s (m)", "nontl/ade@3s"),

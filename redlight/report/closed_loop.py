@@ -4,7 +4,7 @@ colour over time with the ego's speed, and camera frames the policy saw).
 
 Each mode opens with paired verdicts: every scenario is driven by every condition and seed (the first N test
 sequences), so a condition's difference from its reference is taken within one seed on the same scenarios and
-resampled hierarchically (seeds, then scenarios) exactly as the open-loop verdicts resample test sequences
+compared over seeds exactly as the open-loop verdicts are, with the scenario in place of the test sequence
 (``stats.py``): a scenario row's (numerator, denominator) per metric is its per-sequence sum.
 
 Reads ``<run>/closed_loop/closed_loop.json`` and ``closed_loop_traces.npz`` (``redlight closed-loop``).
@@ -157,9 +157,9 @@ def paired_closed_loop(runs, results: dict[str, dict], cfg: StatsConfig = StatsC
     if not tables:
         return []
     return ["### Paired verdicts", "",
-            "Each Δ is condition - reference within one seed on the same scenarios; the 95% CI is a hierarchical "
-            "bootstrap (seeds, then scenarios within each seed); k/n counts the seeds on which the condition is "
-            "better; fewer than three seeds give no verdict.", "", *tables]
+            "Each Δ is condition - reference within one seed on the same scenarios; the 95% CI is Student's t over "
+            "the per-seed differences, as in the open-loop verdicts; k/n counts the seeds on which the condition "
+            "is better (a description); fewer than three seeds give no verdict.", "", *tables]
 
 
 def _condition(name: str) -> str:

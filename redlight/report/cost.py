@@ -31,7 +31,9 @@ def _cell(record: dict | None, rate: bool = False) -> str:
 def cost_section(runs, sweep_dir: Path) -> list[str]:
     """Markdown lines: the cost table (seconds per stage and run; data generation and the closed-loop modes are
     inside the stage that ran them), its sum against the sweep's wall time, and the machines."""
-    records = {r.name: _status(r.folder) for r in runs}
+    # Pooled runs of several machines share their names: each is listed as <name>@<machine label>.
+    records = {(f"{r.name}@{r.machine_label}" if getattr(r, "machine_label", None) else r.name): _status(r.folder)
+               for r in runs}
     timed = {name: rec for name, rec in records.items() if rec.get("stages")}
     if not timed:
         return []
@@ -65,9 +67,17 @@ def cost_section(runs, sweep_dir: Path) -> list[str]:
         lines.append("")
         kinds = {(m.get("cpu"), m.get("cpu_capability"), m.get("device")) for m in machines.values()}
         if len(kinds) > 1:
+            pooled = any(getattr(r, "machine_label", None) for r in runs)
             lines += ["**Warning: these runs ran on different machines** "
                       f"({'; '.join(' / '.join(str(x) for x in k) for k in sorted(kinds, key=str))}). Same seed, "
-                      "same bytes holds on one kind of CPU only; paired differences between runs of different "
-                      "machines mix the conditions' effect with the kernels' rounding.", ""]
+                      "same bytes holds on one kind of CPU only: on another, the kernels round differently and "
+                      "training draws new noise, as another seed would, so a run from another CPU kind is another "
+                      "draw, not a reproduction. "
+                      + ("This report pools them: each (seed, machine) pair is a draw, paired within its machine "
+                         "(see the verdicts' note)." if pooled else
+                         "Paired differences between runs of different machines mix the conditions' effect with "
+                         "that noise: give each machine's runs their own folder and pool them with `redlight "
+                         "report DIR --pool OTHER_DIR`, which pairs each run only within its seed and machine."),
+                      ""]
     return lines
 

@@ -170,7 +170,7 @@ def bounds_figure(metrics: list[tuple[str, str]], conditions: dict[str, list[dic
 def paired_figure(panels: list[tuple[str, list[tuple[str, dict[int, float], float, float, float]]]],
                   path: Path) -> Path:
     """Paired differences per metric: one panel per metric, one row per comparison, a dot per seed's
-    within-seed difference, and the mean with its hierarchical-bootstrap CI as a bar; 0 dashed.
+    within-seed difference, and the mean with its seed-level CI (Student's t; ``stats.py``) as a bar; 0 dashed.
 
     ``panels``: [(metric label, [(comparison label, {seed: difference}, mean, low, high), ...]), ...]."""
     rows = max(len(p[1]) for p in panels)

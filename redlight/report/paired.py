@@ -14,7 +14,14 @@ import re
 from pathlib import Path
 
 from redlight.report import figures
-from redlight.report.stats import PAPER_EFFECTS, PairedComparison, SequenceSums, StatsConfig, paired_comparison
+from redlight.report.stats import (
+    PAPER_EFFECTS,
+    PairedComparison,
+    SequenceSums,
+    StatsConfig,
+    paired_comparison,
+    same_seed_spread,
+)
 
 PREFIX = "test/"
 PAIRED_KEYS = [("red-light overshoot", "rule/red_overshoot"), ("TL ADE@3s (m)", "tl/ade@3s"),
@@ -39,7 +46,7 @@ def condition_of(run) -> str:
 def _by_condition(runs) -> dict[str, dict[int, object]]:
     out: dict[str, dict[int, object]] = {}
     for r in runs:
-        out.setdefault(condition_of(r), {})[r.seed if r.seed is not None else 0] = r
+        out.setdefault(condition_of(r), {})[r.draw] = r
     return out
 
 
@@ -95,11 +102,12 @@ def paired_section(runs, out: Path, cfg: StatsConfig = StatsConfig()) -> list[st
     seeds = sorted({s for g in groups.values() for s in g})
     md = ["## Verdicts: paired comparisons across seeds", "",
           f"Seeds {', '.join(map(str, seeds))}. Each Δ is condition - reference within one seed (the same initial "
-          "weights in every shared module, the same data order and test sequences); the mean's 95% CI is a "
-          "hierarchical bootstrap (seeds, then test sequences within each seed); k/n counts the seeds on which "
-          "the condition is better; the verdict is better / worse when the CI excludes 0, else unresolved, and "
-          "fewer than three seeds give none. MDD: the smallest difference these seeds and frames detect with 80% "
-          "power.", ""]
+          "weights in every shared module, the same data order and test sequences); the mean's 95% CI is "
+          "Student's t over the per-seed differences (calibrated at few seeds; each seed's difference carries its "
+          "test sequences' noise in); the verdict is better / worse when that CI excludes 0, else unresolved, and "
+          "fewer than three seeds give none. k/n counts the seeds on which the condition is better: a "
+          "description, not evidence (3/3 happens 1 time in 8 with no effect). MDD: the smallest difference "
+          "these seeds detect with 80% power (t test).", ""]
     missing_lines = []
     for ref, name in pairs:
         for side, other in ((ref, name), (name, ref)):
@@ -173,22 +181,36 @@ def verdict_matrix(runs, cfg: StatsConfig = StatsConfig()) -> list[str]:  # noqa
         return []
     sums = {name: {seed: SequenceSums.load(r.folder) for seed, r in g.items()} for name, g in groups.items()}
     seeds = sorted({s for g in groups.values() for s in g})
-    rows = []
+    pooled = any(isinstance(s, str) for s in seeds)
+    rows, spread_rows = [], []
     for ref, name in pairs:
-        cells = []
+        cells, spreads = [], []
         for _, key in MATRIX_KEYS:
             a = {s: v for s, v in sums[ref].items() if v is not None}
             b = {s: v for s, v in sums[name].items() if v is not None}
             result = paired_comparison(a, b, PREFIX + key, cfg) if a and b else None
             cells.append("n/a" if result is None else f"{_cell(result.mean)} [{_cell(result.low)}, "
                          f"{_cell(result.high)}] {result.verdict}")
+            if pooled:
+                within, overall, shared = same_seed_spread(result.per_seed) if result else (math.nan,) * 2 + (0,)
+                spreads.append("n/a" if not shared else f"{within:.3f} / {overall:.3f}")
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
-    return ["## Verdicts against Baseline", "",
-            f"Seeds {', '.join(map(str, seeds))}: each cell is the condition's mean paired difference from Baseline "
-            "(condition - Baseline within a seed) with its 95% CI and the verdict; lower is better but for the "
-            "probe's travel difference. The tables below give every comparison and seed.", "",
-            "| condition | " + " | ".join(label for label, _ in MATRIX_KEYS) + " |",
-            "|---" * (len(MATRIX_KEYS) + 1) + "|", *rows, ""]
+        spread_rows.append(f"| {name} | " + " | ".join(spreads) + " |")
+    draws = "draws (seed@machine)" if pooled else "Seeds"
+    md = ["## Verdicts against Baseline", "",
+          f"{draws} {', '.join(map(str, seeds))}: each cell is the condition's mean paired difference from Baseline "
+          "(condition - Baseline within a seed) with its 95% CI and the verdict; lower is better but for the "
+          "probe's travel difference. The tables below give every comparison and seed.", "",
+          "| condition | " + " | ".join(label for label, _ in MATRIX_KEYS) + " |",
+          "|---" * (len(MATRIX_KEYS) + 1) + "|", *rows, ""]
+    if pooled:
+        md += ["Same seed on other machines: the sd of the per-draw differences among draws of one seed "
+               "(pooled over the seeds that ran on several machines) / the sd over all draws. Near-equal sds say "
+               "another machine redraws the training noise as another seed does; a same-seed sd well below the "
+               "other says draws of one seed are correlated and the pooled verdicts overstate the evidence.", "",
+               "| condition | " + " | ".join(label for label, _ in MATRIX_KEYS) + " |",
+               "|---" * (len(MATRIX_KEYS) + 1) + "|", *spread_rows, ""]
+    return md
 
 
 def _all(group: dict, flag: str) -> bool:
