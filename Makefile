@@ -11,8 +11,8 @@ PARALLEL ?= 1
 SWEEP_ARGS ?=
 # Test scenarios each sweep-2x2 run drives in closed loop after its test (both modes; see the README).
 CLOSED_LOOP ?= 100
-# Seeds of sweep-2x2 (comma-separated): one seed by default; `make sweep-2x2 SEEDS=0,1,2` runs and reports three,
-# with the paired verdicts of the report's first section.
+# Seeds of sweep-2x2 (comma-separated): one seed by default; `make sweep-2x2 SEEDS=0,1,2,3,4` runs and reports five,
+# with the paired verdicts of the report's first section (the README says how many seeds each headline needs).
 SEEDS ?=
 # DAgger rounds of sweep-dagger (redlight dagger's other defaults: 100 train scenarios and 200 steps a round).
 DAGGER_ROUNDS ?= 2
@@ -24,8 +24,12 @@ DAGGER_CONTROL ?= 1
 .PHONY: help install install-123d test docs screenshot lint bench data sweep-2x2 sweep-recovery sweep-dagger sweep-4x4 sweep-w-max sweep-triggers sweep-aux-lambda \
         sweep-rule-tokens sweep-data-scaling sweep-weighters sweep-decoder report clean
 
+# The variables a target's help text may name as $(NAME): `make help` shows their values.
+HELP_VARIABLES := DAGGER_ROUNDS DAGGER_CONTROL CLOSED_LOOP SEEDS PARALLEL RUNS TORCH_SPEC
+
 help: ## list the targets
-	@grep -E '^[a-zA-Z0-9_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  %-20s %s\n", $$1, $$2}'
+	@grep -E '^[a-zA-Z0-9_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  %-20s %s\n", $$1, $$2}' \
+	    | sed $(foreach v,$(HELP_VARIABLES),-e 's|$$($(v))|$(or $($(v)),(unset))|g')
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 from bench_train import _batches, _step_fn
-from common import alternating_medians, tiny_config, write_result
+from common import alternating_medians, timeit, tiny_config, write_result
 from torch.optim.swa_utils import AveragedModel, get_ema_avg_fn
 
 from redlight.model.vla import VLA
@@ -27,9 +27,13 @@ def main() -> dict:
         average.update_parameters(model)
 
     plain, averaged = alternating_medians(step, with_ema, pairs=40)
+    # The update alone, the only work the callback adds to a step: its share of a step bounds the cost even
+    # on a loaded machine, where whole steps vary more than the update costs.
+    update = timeit(lambda: average.update_parameters(model), repeat=50, warmup=5)
     params = sum(p.numel() for p in model.parameters())
     return write_result("ema", {"step_s": round(plain, 5), "step_with_ema_s": round(averaged, 5),
-                                "ratio": round(averaged / plain, 4), "parameters": params,
+                                "ratio": round(averaged / plain, 4), "update_s": round(update, 6),
+                                "update_share_of_step": round(update / plain, 5), "parameters": params,
                                 "torch_threads": torch.get_num_threads()})
 
 

@@ -265,7 +265,8 @@ def _sweep_parser(sub) -> None:
     sw.add_argument("--gpus", help="comma-separated GPU ids handed out one per parallel slot")
     sw.add_argument("--devices", type=int, help="devices per run (multi-GPU DDP)")
     sw.add_argument("--seeds", help="comma-separated seeds: adds a seed_everything axis to any sweep")
-    sw.add_argument("--only", help="comma-separated run indices (used by SLURM array tasks)")
+    sw.add_argument("--only", help="comma-separated run names (aux-seed0) or grid indices (3; SLURM array tasks "
+                                   "use these), as --dry-run lists them")
     sw.add_argument("--closed-loop", type=int, default=None, metavar="N",
                     help="after test, drive each run's tested checkpoint through N test scenarios in closed loop "
                          "(both the full loop and --lateral lane)")
@@ -295,21 +296,23 @@ def _ints(text):
 def _run_sweep(args) -> int:
     from pathlib import Path
 
-    from redlight.sweep import dry_run, load_sweep, run_sweep, write_slurm
+    from redlight.sweep import dry_run, load_sweep, run_sweep, select_runs, write_slurm
 
     sweep = load_sweep(args.yaml, args.runs, seeds=_ints(args.seeds), closed_loop=args.closed_loop,
                        dagger=args.dagger, dagger_control=args.dagger_control,
                        test_checkpoint=args.test_checkpoint)
     gpus = args.gpus.split(",") if args.gpus else None
     if args.dry_run:
-        dry_run(sweep, args.devices, only=_ints(args.only), num_nodes=args.nodes, parallel=args.parallel, gpus=gpus)
+        dry_run(sweep, args.devices, only=select_runs(sweep, args.only), num_nodes=args.nodes,
+                parallel=args.parallel, gpus=gpus)
         return 0
     if args.slurm:
         script = write_slurm(sweep, Path(args.runs) / sweep.name / "sweep.sbatch", args.slurm_gpus,
                              args.slurm_nodes, args.slurm_time, args.slurm_partition)
         print(f"wrote {script}; submit with: sbatch {script}")
         return 0
-    return run_sweep(sweep, args.parallel, args.devices, gpus, only=_ints(args.only), num_nodes=args.nodes)
+    return run_sweep(sweep, args.parallel, args.devices, gpus, only=select_runs(sweep, args.only),
+                     num_nodes=args.nodes)
 
 
 def _report_parser(sub) -> None:

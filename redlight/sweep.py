@@ -303,6 +303,28 @@ def load_sweep(path: str | Path, runs_root: str | Path = "runs", seeds: list[int
     return sweep
 
 
+def select_runs(sweep: Sweep, only: str | None) -> list[int] | None:
+    """The run indices ``--only`` names: a comma-separated list of grid indices (``3``) or run names
+    (``aux-seed0``), mixed as the user likes; None selects every run. A name or index the grid does not have
+    is a ``SweepError`` that lists what it has."""
+    if only is None:
+        return None
+    names = {run.name: i for i, run in enumerate(sweep.runs)}
+    chosen = []
+    for token in (t.strip() for t in only.split(",")):
+        if not token:
+            continue
+        if token.isdigit() and int(token) < len(sweep.runs):
+            chosen.append(int(token))
+        elif token in names:
+            chosen.append(names[token])
+        else:
+            shown = ", ".join(f"{i}: {name}" for name, i in names.items())
+            raise SweepError(f"{sweep.path}: --only {token!r} is neither a run name nor an index of this grid of "
+                             f"{len(sweep.runs)} runs ({shown})")
+    return chosen
+
+
 def base_command(sweep: Sweep, run: Run) -> list[str]:
     """The YAML's command with ``${env}`` dropped, ``redlight`` bound to this interpreter, ``${args}`` filled."""
     out: list[str] = []
@@ -563,7 +585,7 @@ def run_sweep(sweep: Sweep, parallel: int = 1, devices: int | None = None, gpus:
     results: dict[str, str] = {}
     from redlight.sweep_progress import SweepDisplay, busy_cores, busy_warning
 
-    display = SweepDisplay(len(runs), out)
+    display = SweepDisplay(len(runs), out, slots=parallel)
     began = time.time()
     try:
         pending = [r for r in runs if not run_complete(sweep, r)]
@@ -665,10 +687,11 @@ def planned_stages(sweep: Sweep, run: Run, devices: int | None = None, num_nodes
     return planned
 
 
-def dry_run(sweep: Sweep, devices: int | None = None, out=sys.stdout, only: list[int] | None = None,
+def dry_run(sweep: Sweep, devices: int | None = None, out=None, only: list[int] | None = None,
             num_nodes: int | None = None, parallel: int = 1, gpus: list[str] | None = None) -> None:
     """Print what ``run_sweep`` with the same arguments would run: per selected run, its state and each stage's
     environment and command (``planned_stages``)."""
+    out = out or sys.stdout  # the stream of the call, not of the import (a redirected or captured stdout)
     runs = [r for i, r in enumerate(sweep.runs) if only is None or i in only]
     for slot, run in enumerate(r for r in runs if not run_complete(sweep, r)):
         state = "tested" if run.finished else ("resume" if run.last_checkpoint.is_file() else "new")

@@ -105,9 +105,11 @@ def work_seconds(stages: dict) -> float:
     return run_seconds(stages) - float((stages.get("fit/data") or {}).get("seconds", 0.0))
 
 
-def estimate_remaining(finished: list[dict], active: list[dict], pending: int) -> float | None:
-    """Seconds left: ``finished`` are the finished runs' stage records (this sweep's), ``active`` the running runs'
-    (their stage, its progress and start), ``pending`` the runs not started. None until a rate is measured."""
+def estimate_remaining(finished: list[dict], active: list[dict], pending: int, slots: int = 1) -> float | None:
+    """Wall seconds left: ``finished`` are the finished runs' stage records (this sweep's), ``active`` the running
+    runs' (their stage, its progress and start), ``pending`` the runs not started, ``slots`` the runs that run at
+    once (``--parallel``). Each active run ends after its own remaining time; each pending run then takes the
+    slot that frees first. None until a rate is measured."""
     if finished:
         latest = finished[-1]
         rate = _steps_per_s(latest)
@@ -117,7 +119,7 @@ def estimate_remaining(finished: list[dict], active: list[dict], pending: int) -
         after_fit = sum(run_seconds({k: v for k, v in f.items() if k != "fit"}) for f in alike) / len(alike)
     else:
         per_run = after_fit = None
-    total = 0.0
+    ends = []  # when each slot frees, from now
     for run in active:
         fit = run.get("fit")
         steps = (fit or {}).get("done", 0) - (fit or {}).get("first", 0)  # a resumed fit's restored steps excluded
@@ -125,16 +127,19 @@ def estimate_remaining(finished: list[dict], active: list[dict], pending: int) -
             left = (fit["total"] - fit["done"]) / (steps / max(progress.seconds(fit), 1e-9))
             if after_fit is None:
                 return None
-            total += left + after_fit
+            ends.append(left + after_fit)
         elif per_run is None:
             return None
         else:
-            total += max(per_run - (time.time() - run["started"]), 0.0)
+            ends.append(max(per_run - (time.time() - run["started"]), 0.0))
     if pending:
         if per_run is None:
             return None
-        total += pending * per_run
-    return total
+        ends += [0.0] * max(slots - len(ends), 0)  # idle slots take pending runs at once
+        for _ in range(pending):
+            first = ends.index(min(ends))
+            ends[first] += per_run
+    return max(ends, default=0.0)
 
 
 def _steps_per_s(stages: dict) -> float | None:
@@ -144,10 +149,11 @@ def _steps_per_s(stages: dict) -> float | None:
 
 class SweepDisplay:
     """The live display of one sweep run: ``start``/``done`` as runs begin and end, ``message`` for a line above
-    it, ``close`` at the end. ``runs``: the number of runs this invocation covers."""
+    it, ``close`` at the end. ``runs``: the number of runs this invocation covers; ``slots``: how many run at
+    once (``--parallel``), which the ETA divides them among."""
 
-    def __init__(self, runs: int, out=sys.stdout, tty: bool | None = None):
-        self.total, self.out = runs, out
+    def __init__(self, runs: int, out=sys.stdout, tty: bool | None = None, slots: int = 1):
+        self.total, self.out, self.slots = runs, out, max(1, slots)
         self.tty = out.isatty() if tty is None else tty
         self.began = time.time()
         self.finished: list[dict] = []
@@ -203,7 +209,7 @@ class SweepDisplay:
                 active.append({"stage": stage, "started": run["started"],
                                "fit": record if stage == "fit" else None})
             pending = self.total - self.done - len(self.active)
-            eta = estimate_remaining(self.finished, active, pending)
+            eta = estimate_remaining(self.finished, active, pending, self.slots)
         return (f"sweep {self.done}/{self.total} runs | {'; '.join(parts) or 'idle'} | elapsed "
                 f"{_clock(time.time() - self.began)} | ETA {_clock(eta)}")
 

@@ -296,3 +296,25 @@ def test_seed_spread_reads_a_variant_of_the_same_runs(tmp_path, capsys):
     assert (mean, n) == (pytest.approx(0.3), 2) and sd == pytest.approx(np.std([0.1, 0.5], ddof=1))
     assert main([str(tmp_path), "--variant", "raw"]) == 0
     assert "| aux | 0.300 ± 0.200 (3) |" in capsys.readouterr().out
+
+
+def test_the_cost_table_columns_add_up_to_the_total(tmp_path):
+    """A run tested before drives in a closed-loop stage of its own: it has its column, and fit + test + that
+    stage + DAgger is the total."""
+    import json
+
+    from redlight.report.build import collect_runs
+    from redlight.report.cost import cost_section
+
+    paired_run(tmp_path, "baseline-seed0", {"aux": {"tl": False, "sl": False}}, [], 0, 0.0, np.full(3, 0.2))
+    stages = {"fit": {"seconds": 100.0}, "test": {"seconds": 30.0}, "test/closed-loop (policy)": {"seconds": 10.0},
+              "closed-loop": {"seconds": 40.0}, "dagger": {"seconds": 5.0}}
+    (tmp_path / "baseline-seed0" / "run.json").write_text(json.dumps({"status": "finished", "stages": stages}))
+    lines = cost_section(collect_runs(tmp_path), tmp_path)
+    header = next(line for line in lines if line.startswith("| run |"))
+    row = next(line for line in lines if line.startswith("| baseline-seed0 |"))
+    cells = dict(zip(header.strip("|").split(" | "), row.strip("|").split(" | ")))
+    cells = {k.strip(): v.strip() for k, v in cells.items()}
+    assert cells["closed loop (own stage)"] == "40" and cells["of which closed loop"] == "10"
+    added = sum(float(cells[k]) for k in ("fit", "test", "closed loop (own stage)", "DAgger"))
+    assert added == float(cells["total"]) == 175.0

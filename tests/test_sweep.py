@@ -172,6 +172,27 @@ def test_only_runs_the_named_grid_points(tmp_path):
     assert not (runs / "stub" / "seed0").exists() and (runs / "stub" / "seed1" / "metrics.json").is_file()
 
 
+def test_only_takes_run_names_or_indices_and_names_a_wrong_one(tmp_path, capfd):
+    from redlight.commands import run_project_verb
+    from redlight.sweep import select_runs
+
+    sweep = load_sweep(stub_sweep(tmp_path), tmp_path / "runs", seeds=[0, 1, 2])
+    assert [r.name for r in sweep.runs] == ["seed0", "seed1", "seed2"]
+    assert select_runs(sweep, "seed2,0") == [2, 0] and select_runs(sweep, None) is None
+    with pytest.raises(ValueError, match=r"--only 'aux-seed0' is neither a run name nor an index of this grid of 3 "
+                                         r"runs \(0: seed0, 1: seed1, 2: seed2\)"):
+        select_runs(sweep, "seed1,aux-seed0")
+    with pytest.raises(ValueError, match="--only '3' is neither"):
+        select_runs(sweep, "3")
+    # From the command line: the dry run of a name, and a clear error (no traceback) for a wrong one.
+    path = str(sweep.path)
+    assert run_project_verb(["sweep", path, "--runs", str(tmp_path / "runs"), "--seeds", "0,1,2", "--dry-run",
+                             "--only", "seed1"]) == 0
+    assert "# seed1 (new)" in capfd.readouterr().out
+    assert run_project_verb(["sweep", path, "--runs", str(tmp_path / "runs"), "--dry-run", "--only", "seed7"]) != 0
+    assert "--only 'seed7' is neither a run name nor an index" in capfd.readouterr().err
+
+
 @pytest.mark.slow
 def test_failed_runs_are_listed_and_the_sweep_exits_non_zero(tiny_dataset, tmp_path):
     path = tiny_sweep(tmp_path, tiny_dataset, conditions=("baseline",), extra=("--data.path=/nonexistent/dir",))

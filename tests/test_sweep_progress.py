@@ -92,6 +92,20 @@ def test_the_eta_adds_the_fit_left_and_the_runs_to_come():
     assert estimate_remaining([blind, *finished], [], 1) == 120.0
 
 
+def test_the_eta_counts_the_parallel_slots():
+    """4 slots, 4 runs halfway through their fits of 100 s (+20 s of test): each ends in 70 s, side by side,
+    not one after another (280 s); 2 pending runs of 120 s then start in the first two slots to free."""
+    now = time.time()
+    finished = [{"fit": {"seconds": 100.0, "steps_per_s": 6.0}, "test": {"seconds": 20.0}}]
+    fit = {"done": 300, "total": 600, "start": now - 50.0, "since": now - 50.0, "seconds": 0.0, "first": 0}
+    halfway = [{"stage": "fit", "started": now - 50.0, "fit": dict(fit)} for _ in range(4)]
+    assert abs(estimate_remaining(finished, halfway, 0, slots=4) - 70.0) < 0.5
+    assert abs(estimate_remaining(finished, halfway, 2, slots=4) - 190.0) < 0.5
+    assert abs(estimate_remaining(finished, halfway[:1], 0, slots=1) - 70.0) < 0.5
+    # Idle slots start pending runs at once: 5 runs on 2 slots take 3 rounds of 120 s.
+    assert estimate_remaining(finished, [], 5, slots=2) == 360.0
+
+
 def test_the_display_line_and_its_plain_lines_in_a_log(tmp_path):
     folder = tmp_path / "run"
     folder.mkdir()

@@ -38,9 +38,10 @@ def cost_section(runs, sweep_dir: Path) -> list[str]:
     if not timed:
         return []
     lines = ["## Cost", "", "Wall seconds per run and stage (`run.json`); data generation runs inside the first "
-             "fit, the closed loop inside the test.", "",
-             "| run | fit | of which data | test | of which closed loop | DAgger | total |",
-             "|---|---|---|---|---|---|---|"]
+             "fit, the closed loop inside the test, or in a stage of its own for a run tested before; fit, test, "
+             "that closed-loop stage and DAgger add up to the total.", "",
+             "| run | fit | of which data | test | of which closed loop | closed loop (own stage) | DAgger | total |",
+             "|---|---|---|---|---|---|---|---|"]
     total = 0.0
     for name, rec in timed.items():
         stages = rec["stages"]
@@ -49,7 +50,8 @@ def cost_section(runs, sweep_dir: Path) -> list[str]:
         seconds = run_seconds(stages)
         total += seconds
         lines.append(f"| {name} | {_cell(stages.get('fit'), rate=True)} | {_cell(stages.get('fit/data'))} | "
-                     f"{_cell(stages.get('test'))} | {driving:.0f} | {dagger:.0f} | {seconds:.0f} |")
+                     f"{_cell(stages.get('test'))} | {driving:.0f} | {_cell(stages.get('closed-loop'))} | "
+                     f"{dagger:.0f} | {seconds:.0f} |")
     lines.append("")
     try:
         sweep = json.loads((Path(sweep_dir) / "sweep.json").read_text())
