@@ -79,15 +79,12 @@ def _data_parser(sub) -> None:
 
 
 def _engine_arguments(parser) -> None:
-    parser.add_argument("--workers", type=int, default=None, metavar="N",
-                        help="convert logs in N local processes (default: this process); with --ray, the CPUs of "
-                             "the local Ray it starts (default: every CPU Ray finds, or the cluster's)")
+    parser.add_argument("--workers", type=int, default=1, metavar="N",
+                        help="convert logs in N local processes (default 1: this process); with --ray, the CPUs of "
+                             "the local Ray it starts")
     parser.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                         help="convert logs as Ray tasks, one a log: on a local Ray (no ADDRESS) or the cluster at "
                              "ADDRESS (e.g. ray://head:10001 or auto); the tasks write the output")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace the complete dataset at --out (refused without it): every log is converted "
-                             "again, and the old dataset stays readable until the new one's manifest replaces it")
 
 
 def _codec_arguments(parser, default: str) -> None:
@@ -163,8 +160,7 @@ def _run_data(args) -> int:
         summary = convert_directory(args.src, args.out, val_fraction=args.val_fraction,
                                     test_fraction=args.test_fraction, seed=args.seed,
                                     frame_stride=args.frame_stride, conditioning=TrackConditioning(smooth=args.smooth),
-                                    rear_axle_offset=args.rear_axle_offset, workers=args.workers, ray=args.ray,
-                                    overwrite=args.overwrite)
+                                    rear_axle_offset=args.rear_axle_offset, workers=args.workers, ray=args.ray)
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "convert-123d":
         from redlight.data.ego_track import TrackConditioning
@@ -174,7 +170,7 @@ def _run_data(args) -> int:
                                image_size=tuple(args.image_size), frame_stride=args.frame_stride,
                                val_fraction=args.val_fraction, test_fraction=args.test_fraction, seed=args.seed,
                                conditioning=TrackConditioning(smooth=args.smooth), maps=args.maps,
-                               codec=_codec(args), workers=args.workers, ray=args.ray, overwrite=args.overwrite)
+                               codec=_codec(args), workers=args.workers, ray=args.ray)
         return _print_conversion(summary, args.smooth)
     if args.data_verb == "export-123d":
         from redlight.data.synthetic.export_123d import export_world
