@@ -136,7 +136,7 @@ def test_the_report_cost_table_and_its_machine_warning(tmp_path):
     (tmp_path / "sweep.json").write_text(json.dumps({"seconds": 730.0, "start": "a", "end": "b"}))
     lines = cost_section([Run("a-seed0", "AMD EPYC"), Run("b-seed0", "Intel Xeon")], tmp_path)
     text = "\n".join(lines)
-    assert "| a-seed0 | 300 (2.00 steps/s) | 100 | 60 | 40 | 0 | 360 |" in text
+    assert "| a-seed0 | 300 (2.00 steps/s) | 100 | 60 | 40 | - | 0 | 360 |" in text
     assert "The stages sum to 720 s; the last `redlight sweep` took 730 s" in text
     assert "Warning: these runs ran on different machines" in text
 
